@@ -1,0 +1,254 @@
+"""Mode dynamics f_i(x, t) of a finger whose tip slides on a straight surface segment (paper eq. 3).
+
+State ``x = (q, v)`` with ``n`` free joints (``nx = 2n``).  In mode ``i`` the tip slides along the segment
+direction ``t_i`` (unit, world x–z plane) with normal ``n_i``.  The constrained dynamics are the KKT system
+
+    M(q) a + h(q, v) = tau_c(q, v, t) - D v + J(q)^T w lambda        (rigid body + controller + damping)
+    n_i . (J(q) a + gamma(q, v)) = -beta n_i . J(q) v                (zero normal tip acceleration)
+
+with ``J`` the tip's linear Jacobian (LOCAL_WORLD_ALIGNED), ``gamma`` its classical-acceleration drift and
+``w = n_i - mu s(v_t) t_i`` the direction of the contact force: normal reaction ``lambda`` plus Coulomb friction
+``-mu lambda s(v_t) t_i`` opposing the tangential tip velocity ``v_t = t_i . J v``.  Friction is smoothed with
+``s(v_t) = tanh(v_t / eps)`` so that f is C^2 (paper: f_i at least C^2 in x).  ``beta`` (Baumgarte) drives a
+normal velocity left by an impulse back to zero instead of letting the tip drift off the segment.
+
+The first derivatives ``D1 f`` and ``D2 f`` come from Pinocchio's analytic derivatives (RNEA derivatives,
+point classical-acceleration derivatives, the kinematic Hessian for ``d(J^T w)/dq``) and implicit
+differentiation of the KKT system.  The second derivative ``D1^2 f`` (needed by the second-order adjoint,
+eq. 16) is the central finite difference of the analytic ``D1 f``, as the issue allows.
+
+Model/data split: :class:`ModeDynamics` is an immutable description; :class:`DynamicsWorkspace` holds the
+Pinocchio ``Data`` and buffers that evaluations fill.  One workspace per thread.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+import pinocchio as pin
+
+LWA = pin.ReferenceFrame.LOCAL_WORLD_ALIGNED
+
+
+class _Desired(Protocol):
+    def q(self, t: float) -> np.ndarray: ...
+    def qdot(self, t: float) -> np.ndarray: ...
+
+
+@dataclass(frozen=True, eq=False)
+class JointPD:
+    """Joint-space PD controller ``tau = kp (q_d(t) - q) - kd qdot (+ g(q))``."""
+
+    kp: np.ndarray
+    kd: np.ndarray
+    desired: _Desired
+    gravity_compensation: bool = False
+
+    @classmethod
+    def from_spec(cls, spec) -> JointPD:
+        """Build from a :class:`featloc.scenario.ControllerSpec`."""
+        if spec.kind != "joint_pd":
+            raise ValueError(f"controller kind {spec.kind!r} is not supported (only 'joint_pd')")
+        return cls(np.asarray(spec.kp, float), np.asarray(spec.kd, float), spec.desired,
+                   bool(spec.gravity_compensation))
+
+
+@dataclass(frozen=True, eq=False)
+class ModeDynamics:
+    """The dynamics ``f_i`` of one surface-segment mode: an immutable description.
+
+    Parameters
+    ----------
+    robot: a :class:`featloc.robot.Robot` (its reduced Pinocchio model, tip frame and joint damping).
+    tangent, normal: unit 3-vectors of the segment in the world x–z plane.
+    friction: Coulomb coefficient ``mu``.
+    controller: the joint controller.
+    friction_smoothing: ``eps`` in m/s of ``tanh(v_t/eps)``.
+    baumgarte: ``beta`` in 1/s.
+    name: the mode's name (for reports).
+    """
+
+    robot: object
+    tangent: np.ndarray
+    normal: np.ndarray
+    friction: float
+    controller: JointPD
+    friction_smoothing: float = 0.01
+    baumgarte: float = 20.0
+    name: str = ""
+    fd_step: float = 1e-6
+
+    @classmethod
+    def from_mode(cls, robot, mode, controller: JointPD, contact) -> ModeDynamics:
+        """Build from scenario descriptions (``Mode`` and ``ContactSpec``)."""
+        return cls(robot, np.asarray(mode.tangent, float), np.asarray(mode.normal, float), float(mode.friction),
+                   controller, float(contact.friction_smoothing), float(contact.baumgarte), mode.name)
+
+    @property
+    def nv(self) -> int:
+        return self.robot.model.nv
+
+    @property
+    def nx(self) -> int:
+        return 2 * self.robot.model.nv
+
+    def workspace(self) -> DynamicsWorkspace:
+        """A fresh workspace (Pinocchio Data and buffers) for evaluating this robot's modes."""
+        return DynamicsWorkspace(self.robot)
+
+    # -- evaluation -------------------------------------------------------------------------------------
+    def _solve(self, ws: DynamicsWorkspace, q: np.ndarray, v: np.ndarray, t: float):
+        """Solve the KKT system at (q, v, t); fills ``ws`` with the quantities the derivatives reuse."""
+        model, data, fid = self.robot.model, ws.data, self.robot.tip_frame_id
+        ctrl = self.controller
+        pin.computeJointJacobians(model, data, q)
+        J = pin.getFrameJacobian(model, data, fid, LWA)[:3]
+        pin.forwardKinematics(model, data, q, v, ws.zero)
+        vel = pin.getFrameVelocity(model, data, fid, LWA).linear
+        gamma = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
+        M = pin.crba(model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        h = pin.rnea(model, data, q, v, ws.zero)  # Coriolis, centrifugal and gravity terms
+        tau = ctrl.kp * (ctrl.desired.q(t) - q) - ctrl.kd * v - self.robot.damping * v
+        if ctrl.gravity_compensation:
+            tau = tau + pin.computeGeneralizedGravity(model, data, q)
+        vt = self.tangent @ vel
+        s = np.tanh(vt / self.friction_smoothing)
+        w = self.normal - self.friction * s * self.tangent
+        Jn = self.normal @ J
+        Jw = w @ J
+        sol = np.linalg.solve(M, np.column_stack((tau - h, Jw)))
+        a0, b = sol[:, 0], sol[:, 1]
+        denom = Jn @ b
+        lam = -(self.normal @ gamma + self.baumgarte * (self.normal @ vel) + Jn @ a0) / denom
+        a = a0 + lam * b
+        ws.J, ws.M, ws.w, ws.s, ws.lam, ws.Jn, ws.Jw = J, M, w, s, lam, Jn, Jw
+        return a, lam
+
+    def f(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> np.ndarray:
+        """``f_i(x, t) = (v, a)``, paper eq. (3)."""
+        ws = ws or self.workspace()
+        n = self.nv
+        a, _ = self._solve(ws, x[:n], x[n:], t)
+        return np.concatenate((x[n:], a))
+
+    def contact_force(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> float:
+        """Normal reaction ``lambda`` (N; positive when the surface pushes the tip along the normal)."""
+        ws = ws or self.workspace()
+        n = self.nv
+        return float(self._solve(ws, x[:n], x[n:], t)[1])
+
+    def _accel_jacobians(self, ws: DynamicsWorkspace, q, v, t):
+        """(a, da/dq, da/dv, da/dt) by implicit differentiation of the KKT system."""
+        model, data, fid = self.robot.model, ws.data, self.robot.tip_frame_id
+        ctrl = self.controller
+        n = self.nv
+        a, lam = self._solve(ws, q, v, t)
+        J, M, w, s = ws.J, ws.M, ws.w, ws.s
+        # d(M a + h)/dx at fixed a
+        pin.computeRNEADerivatives(model, data, q, v, a)
+        dR_dq = data.dtau_dq.copy()
+        dR_dv = data.dtau_dv.copy()
+        # controller and damping
+        dR_dv += np.diag(ctrl.kd + self.robot.damping)
+        dR_dq += np.diag(ctrl.kp)
+        if ctrl.gravity_compensation:
+            dR_dq -= pin.computeGeneralizedGravityDerivatives(model, data, q)
+        # point classical acceleration and velocity derivatives of the tip
+        pin.computeForwardKinematicsDerivatives(model, data, q, v, a)
+        frame = model.frames[fid]
+        v_dq, a_dq, a_dv, _ = pin.getPointClassicAccelerationDerivatives(
+            model, data, frame.parentJoint, frame.placement, LWA)
+        v_dq, a_dq, a_dv = v_dq.copy(), a_dq.copy(), a_dv.copy()
+        # d(J^T w)/dq at fixed w: column j of J is dp/dq_j, so d J[:, j]/dq = d(J e_j)/dq is the point-velocity
+        # derivative for the unit velocity e_j (Pinocchio's LWA kinematic Hessian is not this point quantity).
+        dJTw_dq = ws.dJTw
+        for j in range(n):
+            pin.computeForwardKinematicsDerivatives(model, data, q, ws.eye[j], ws.zero)
+            dJ_j = pin.getPointVelocityDerivatives(model, data, frame.parentJoint, frame.placement, LWA)[0]
+            dJTw_dq[j] = w @ dJ_j
+        # friction direction varies with the tangential velocity: dw = -mu s'(v_t) dv_t t
+        ds = (1.0 - s * s) / self.friction_smoothing
+        dvt_dq = self.tangent @ v_dq
+        dvt_dv = self.tangent @ J
+        JTt = J.T @ self.tangent
+        coef = lam * self.friction * ds
+        dR_dq -= lam * dJTw_dq - coef * np.outer(JTt, dvt_dq)
+        dR_dv += coef * np.outer(JTt, dvt_dv)
+        # constraint row c = n.(J a + gamma) + beta n.(J v)
+        dc_dq = self.normal @ (a_dq + self.baumgarte * v_dq)
+        dc_dv = self.normal @ (a_dv + self.baumgarte * J)
+        K = ws.K
+        K[:n, :n] = M
+        K[:n, n] = -ws.Jw
+        K[n, :n] = ws.Jn
+        K[n, n] = 0.0
+        rhs = ws.rhs
+        rhs[:n, :n] = dR_dq
+        rhs[:n, n:2 * n] = dR_dv
+        rhs[n, :n] = dc_dq
+        rhs[n, n:2 * n] = dc_dv
+        rhs[:n, 2 * n] = -ctrl.kp * ctrl.desired.qdot(t)  # d tau_c / dt enters R with a minus sign
+        rhs[n, 2 * n] = 0.0
+        sol = -np.linalg.solve(K, rhs)
+        return a, sol[:n, :n], sol[:n, n:2 * n], sol[:n, 2 * n]
+
+    def derivatives(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None):
+        """``(f, D1f, D2f)``: the vector field, its Jacobian in x (nx, nx) and its partial in t (nx,)."""
+        ws = ws or self.workspace()
+        n = self.nv
+        a, da_dq, da_dv, da_dt = self._accel_jacobians(ws, x[:n], x[n:], t)
+        A = np.zeros((2 * n, 2 * n))
+        A[:n, n:] = np.eye(n)
+        A[n:, :n] = da_dq
+        A[n:, n:] = da_dv
+        ft = np.zeros(2 * n)
+        ft[n:] = da_dt
+        return np.concatenate((x[n:], a)), A, ft
+
+    def second_derivative(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> np.ndarray:
+        """``D1^2 a``: tensor (n, nx, nx) with ``T[j, k, l] = d^2 a_j / dx_k dx_l``.
+
+        Central differences of the analytic Jacobian (the position rows of f are linear in x, so only the
+        accelerations have curvature).  ``psi o D1^2 f`` of eq. (16) is ``einsum('j,jkl', psi[n:], T)``.
+        """
+        ws = ws or self.workspace()
+        n = self.nv
+        nx = 2 * n
+        T = np.empty((n, nx, nx))
+        scale = np.maximum(1.0, np.abs(x))
+        for k in range(nx):
+            hk = self.fd_step * scale[k]
+            xp = x.copy()
+            xp[k] += hk
+            xm = x.copy()
+            xm[k] -= hk
+            _, dqp, dvp, _ = self._accel_jacobians(ws, xp[:n], xp[n:], t)
+            _, dqm, dvm, _ = self._accel_jacobians(ws, xm[:n], xm[n:], t)
+            T[:, :n, k] = (dqp - dqm) / (2 * hk)
+            T[:, n:, k] = (dvp - dvm) / (2 * hk)
+        return 0.5 * (T + T.transpose(0, 2, 1))
+
+
+@dataclass(eq=False)
+class DynamicsWorkspace:
+    """Mutable buffers for evaluating mode dynamics (the 'data' of the model/data split)."""
+
+    robot: object
+    data: pin.Data = field(init=False)
+    zero: np.ndarray = field(init=False)
+    K: np.ndarray = field(init=False)
+    rhs: np.ndarray = field(init=False)
+    eye: np.ndarray = field(init=False)
+    dJTw: np.ndarray = field(init=False)
+
+    def __post_init__(self) -> None:
+        n = self.robot.model.nv
+        self.data = self.robot.model.createData()
+        self.zero = np.zeros(n)
+        self.K = np.zeros((n + 1, n + 1))
+        self.rhs = np.zeros((n + 1, 2 * n + 1))
+        self.eye = np.eye(n)
+        self.dJTw = np.zeros((n, n))
