@@ -208,27 +208,36 @@ class ModeDynamics:
         ft[n:] = da_dt
         return np.concatenate((x[n:], a)), A, ft
 
-    def second_derivative(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> np.ndarray:
+    def second_derivative(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None,
+                          A: np.ndarray | None = None, central: bool = False) -> np.ndarray:
         """``D1^2 a``: tensor (n, nx, nx) with ``T[j, k, l] = d^2 a_j / dx_k dx_l``.
 
-        Central differences of the analytic Jacobian (the position rows of f are linear in x, so only the
-        accelerations have curvature).  ``psi o D1^2 f`` of eq. (16) is ``einsum('j,jkl', psi[n:], T)``.
+        Finite differences of the analytic Jacobian (the position rows of f are linear in x, so only the
+        accelerations have curvature): forward differences from ``A`` (the Jacobian at x, computed if not
+        given) by default, central differences when ``central``.  ``psi o D1^2 f`` of eq. (16) is
+        ``einsum('j,jkl', psi[n:], T)``.
         """
         ws = ws or self.workspace()
         n = self.nv
         nx = 2 * n
         T = np.empty((n, nx, nx))
         scale = np.maximum(1.0, np.abs(x))
+        if not central and A is None:
+            A = self.derivatives(x, t, ws)[1]
         for k in range(nx):
-            hk = self.fd_step * scale[k]
+            hk = (self.fd_step if central else self.fd_step * 0.3) * scale[k]
             xp = x.copy()
             xp[k] += hk
-            xm = x.copy()
-            xm[k] -= hk
             _, dqp, dvp, _ = self._accel_jacobians(ws, xp[:n], xp[n:], t)
-            _, dqm, dvm, _ = self._accel_jacobians(ws, xm[:n], xm[n:], t)
-            T[:, :n, k] = (dqp - dqm) / (2 * hk)
-            T[:, n:, k] = (dvp - dvm) / (2 * hk)
+            if central:
+                xm = x.copy()
+                xm[k] -= hk
+                _, dqm, dvm, _ = self._accel_jacobians(ws, xm[:n], xm[n:], t)
+                T[:, :n, k] = (dqp - dqm) / (2 * hk)
+                T[:, n:, k] = (dvp - dvm) / (2 * hk)
+            else:
+                T[:, :n, k] = (dqp - A[n:, :n]) / hk
+                T[:, n:, k] = (dvp - A[n:, n:]) / hk
         return 0.5 * (T + T.transpose(0, 2, 1))
 
 

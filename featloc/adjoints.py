@@ -1,0 +1,213 @@
+"""First- and second-order adjoints, gradient and Hessian of the localization cost (paper Section II-B-3).
+
+One backward RK4 sweep from ``tf`` integrates the first-order adjoint ``psi`` (eq. 6) and, when the Hessian is
+wanted, the second-order adjoint ``Omega`` (eq. 16) through all segments; a forward sweep integrates the state
+transition ``Phi`` between consecutive impulse times.  The number of integrations does not depend on the number
+of impulses (Section II-C): every gradient and Hessian entry is then assembled from ``psi(tau_k)``,
+``Omega(tau_k)``, ``Phi(tau_i, tau_j)`` and quantities at the impulse instants.
+
+With the additive impulse map ``x(tau^+) = x(tau^-) + E delta``, ``psi`` and ``Omega`` are continuous across
+impulses.  Notation: ``f-`` and ``f+`` are the vector fields before and after impulse k at ``x(tau_k^-)`` and
+``x(tau_k^+)``, ``X^k = f- - f+`` (eq. 9), ``Delta^k = E`` (eq. 14), ``D1l = (x - x_r)^T Q``.
+
+The diagonal time-time term uses ``dX/dtau = A- f- + dt f- - A+ f- - dt f+``; the paper's Theorem 1 prints the
+``D2 f`` terms with the opposite sign, which the finite-difference tests rule out.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import DynamicsWorkspace
+from .hybrid import HybridSystem, HybridTrajectory
+
+
+@dataclass(eq=False)
+class AdjointResult:
+    """What one backward sweep produced: the gradient, optionally the Hessian, and the adjoints at each tau."""
+
+    grad: np.ndarray  # (K + K m,) ordered (tau_1..tau_K, delta_1, ..., delta_K)
+    hess: np.ndarray | None
+    psi: np.ndarray  # (K, nx) psi(tf, tau_k)
+    Omega: np.ndarray | None  # (K, nx, nx)
+    Phi: np.ndarray | None  # (K-1, nx, nx) Phi(tau_{k+1}, tau_k)
+
+
+def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: DynamicsWorkspace,
+                            second_order: bool, accurate: bool = False):
+    """A = D1f (and the tensor D1^2 a) at every node and step midpoint of every segment; D2f at segment ends."""
+    out = []
+    for seg in traj.segments:
+        mode = system.modes[seg.mode]
+        xm = seg.x_mid()
+        tm = seg.t[:-1] + 0.5 * seg.h
+        m, nx = seg.x.shape
+        A_nodes = np.empty((m, nx, nx))
+        A_mid = np.empty((m - 1, nx, nx))
+        ft_ends = []
+        for k in range(m):
+            _, A_nodes[k], ft = mode.derivatives(seg.x[k], seg.t[k], ws)
+            if k == 0 or k == m - 1:
+                ft_ends.append(ft)
+        for k in range(m - 1):
+            A_mid[k] = mode.derivatives(xm[k], tm[k], ws)[1]
+        if second_order:
+            # D1^2 f by forward differences at the nodes and, at the step midpoints, the mean of the two ends
+            # (O(h^2) in this term alone; halves the cost of the Hessian sweep).  ``accurate``: central
+            # differences everywhere, midpoints included.
+            n = nx // 2
+            T_nodes = np.empty((m, n, nx, nx))
+            for k in range(m):
+                T_nodes[k] = mode.second_derivative(seg.x[k], seg.t[k], ws, A=A_nodes[k], central=accurate)
+            if accurate:
+                T_mid = np.array([mode.second_derivative(xm[k], tm[k], ws, central=True) for k in range(m - 1)])
+            else:
+                T_mid = 0.5 * (T_nodes[:-1] + T_nodes[1:])
+        else:
+            T_nodes = T_mid = None
+        out.append((A_nodes, A_mid, T_nodes, T_mid, xm, ft_ends))
+    return out
+
+
+def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | None = None,
+                  hessian: bool = True, ws: DynamicsWorkspace | None = None,
+                  accurate: bool = False) -> AdjointResult:
+    """Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) of J at the trajectory ``traj``.
+
+    ``accurate`` evaluates ``D1^2 f`` by central differences at every RK4 stage time (about twice the cost)."""
+    ws = ws or system.modes[0].workspace()
+    segs = traj.segments
+    K = system.n_impulses
+    nx = system.nx
+    n = nx // 2
+    E = system.impulse.E
+    mdim = E.shape[1]
+    Q = np.ones(nx) if weights is None else np.asarray(weights, float)
+    lin = _segment_linearizations(system, traj, ws, hessian, accurate)
+
+    # ---- backward sweep: psi (eq. 6) and Omega (eq. 16) -------------------------------------------------
+    psi = np.zeros(nx)
+    Om = np.zeros((nx, nx))
+    psi_at = np.zeros((K, nx))
+    Om_at = np.zeros((K, nx, nx)) if hessian else None
+    Qm = np.diag(Q)
+
+    def g_psi(p, A, e):
+        return -(Q * e) - p @ A
+
+    def g_Om(p, O, A, T):
+        return -Qm - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
+
+    for s in range(len(segs) - 1, -1, -1):
+        seg = segs[s]
+        A_nodes, A_mid, T_nodes, T_mid, xm, _ = lin[s]
+        e_nodes = seg.x - seg.xr_nodes
+        e_mid = xm - seg.xr_mid
+        h = seg.h
+        for k in range(len(h) - 1, -1, -1):
+            hk = h[k]
+            if hessian:
+                k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
+                K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1])
+                p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
+                k2 = g_psi(p2, A_mid[k], e_mid[k])
+                K2 = g_Om(p2, O2, A_mid[k], T_mid[k])
+                p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
+                k3 = g_psi(p3, A_mid[k], e_mid[k])
+                K3 = g_Om(p3, O3, A_mid[k], T_mid[k])
+                p4, O4 = psi - hk * k3, Om - hk * K3
+                k4 = g_psi(p4, A_nodes[k], e_nodes[k])
+                K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k])
+                Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
+            else:
+                k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
+                k2 = g_psi(psi - 0.5 * hk * k1, A_mid[k], e_mid[k])
+                k3 = g_psi(psi - 0.5 * hk * k2, A_mid[k], e_mid[k])
+                k4 = g_psi(psi - hk * k3, A_nodes[k], e_nodes[k])
+            psi = psi - hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        if s > 0:
+            psi_at[s - 1] = psi
+            if hessian:
+                Om = 0.5 * (Om + Om.T)
+                Om_at[s - 1] = Om
+
+    # ---- quantities at the impulse instants ---------------------------------------------------------
+    grad = np.zeros(K + K * mdim)
+    X = np.zeros((K, nx))
+    for k in range(K):
+        before, after = segs[k], segs[k + 1]
+        e_m = before.x[-1] - before.xr_nodes[-1]
+        e_p = after.x[0] - after.xr_nodes[0]
+        X[k] = before.f[-1] - after.f[0]  # eq. (9)
+        grad[k] = 0.5 * (Q @ (e_m * e_m)) - 0.5 * (Q @ (e_p * e_p)) + psi_at[k] @ X[k]  # eq. (5)
+        grad[K + k * mdim:K + (k + 1) * mdim] = psi_at[k] @ E  # Lemma 2
+    if not hessian:
+        return AdjointResult(grad, None, psi_at, None, None)
+
+    # ---- state transitions between consecutive impulses (forward RK4 on the same nodes) ------------
+    Phi = np.zeros((max(K - 1, 0), nx, nx))
+    for k in range(1, K):
+        A_nodes, A_mid = lin[k][0], lin[k][1]
+        P = np.eye(nx)
+        for j, hj in enumerate(segs[k].h):
+            k1 = A_nodes[j] @ P
+            k2 = A_mid[j] @ (P + 0.5 * hj * k1)
+            k3 = A_mid[j] @ (P + 0.5 * hj * k2)
+            k4 = A_nodes[j + 1] @ (P + hj * k3)
+            P = P + hj / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        Phi[k - 1] = P
+
+    def transition(i: int, j: int) -> np.ndarray:
+        """Phi(tau_i, tau_j) for j <= i."""
+        P = np.eye(nx)
+        for k in range(j, i):
+            P = Phi[k] @ P
+        return P
+
+    hess = np.zeros((grad.size, grad.size))
+    xr_dot = np.asarray(reference.dot(traj.tau)).reshape(K, nx)
+
+    def it(k):
+        return k
+
+    def idl(k):
+        return slice(K + k * mdim, K + (k + 1) * mdim)
+
+    for i in range(K):
+        before, after = segs[i], segs[i + 1]
+        f_m, f_p = before.f[-1], after.f[0]
+        A_m, A_p = lin[i][0][-1], lin[i + 1][0][0]
+        ft_m, ft_p = lin[i][5][-1], lin[i + 1][5][0]
+        dl_m = Q * (before.x[-1] - before.xr_nodes[-1])
+        dl_p = Q * (after.x[0] - after.xr_nodes[0])
+        p, O, Xi = psi_at[i], Om_at[i], X[i]
+        # same impulse (Theorem 1 i = j, Theorem 2, Theorem 3 tau_i = tau_j)
+        Xii = A_m @ f_m + A_p @ f_p - 2 * A_p @ f_m + ft_m - ft_p
+        hess[it(i), it(i)] = (dl_m @ (f_m - xr_dot[i]) - dl_p @ (2 * f_m - f_p - xr_dot[i]) + p @ Xii
+                              + Xi @ O @ Xi)
+        row_td = (-dl_p - p @ A_p + Xi @ O) @ E
+        hess[it(i), idl(i)] = row_td
+        hess[idl(i), idl(i)] = E.T @ O @ E
+        # earlier impulses j < i (Theorem 1 i > j, Theorem 3 tau_i > tau_j, Theorem 2)
+        row_t = dl_m - dl_p + p @ (A_m - A_p) + Xi @ O
+        for j in range(i):
+            P = transition(i, j)
+            eta_t = P @ X[j]
+            eta_d = P @ E
+            hess[it(i), it(j)] = row_t @ eta_t
+            hess[it(i), idl(j)] = row_t @ eta_d
+            hess[idl(i), it(j)] = E.T @ O @ eta_t
+            hess[idl(i), idl(j)] = E.T @ O @ eta_d
+    # fill the upper triangle from the lower one (the entries above were written for b no later than a)
+    lower = np.zeros_like(hess, dtype=bool)
+    for i in range(K):
+        lower[it(i), it(i)] = True
+        lower[idl(i), idl(i)] = True
+        lower[it(i), idl(i)] = True
+        for j in range(i):
+            lower[it(i), it(j)] = lower[it(i), idl(j)] = True
+            lower[idl(i), it(j)] = lower[idl(i), idl(j)] = True
+    hess = np.where(lower, hess, hess.T)
+    return AdjointResult(grad, hess, psi_at, Om_at, Phi)

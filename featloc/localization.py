@@ -1,0 +1,356 @@
+"""Feature localization: least squares over impulse times tau and impulses delta (paper Section II-B).
+
+The optimizer follows Section II-B-2: steepest descent first, then Newton's method on the Hessian of
+Theorems 1-3, with eigenvalues of a non-positive-definite Hessian replaced (quasi-Newton), and an Armijo line
+search that keeps the impulse times ordered and inside the open horizon.  The features are the tip positions
+by forward kinematics at ``q(tau_k)`` (Section II).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .adjoints import AdjointResult, sensitivities
+from .dynamics import JointPD, ModeDynamics
+from .hybrid import HybridSystem, HybridTrajectory, ImpulseMap, check_times, simulate
+
+
+class LocalizationError(ValueError):
+    """Bad optimizer input (initial guesses, options)."""
+
+
+@dataclass(frozen=True)
+class Feature:
+    """A localized surface feature: the corner (or friction boundary) crossed at impulse time ``time``."""
+
+    index: int
+    time: float
+    time_std: float
+    position: np.ndarray  # (2,) [x, z] on the surface, m
+    position_std: np.ndarray  # (2,) from tau's standard error and the tip velocity
+    tip: np.ndarray  # (3,) tip-centre position at tau
+    q: np.ndarray  # joint angles at tau
+    from_mode: str
+    to_mode: str
+
+    def to_dict(self) -> dict:
+        return {"index": self.index, "time": self.time, "time_std": self.time_std,
+                "position": self.position.tolist(), "position_std": self.position_std.tolist(),
+                "tip": self.tip.tolist(), "q": self.q.tolist(), "from": self.from_mode, "to": self.to_mode}
+
+
+@dataclass
+class LocalizationResult:
+    """Outcome of :func:`localize`, in the spirit of scipy's ``OptimizeResult``."""
+
+    sequence: tuple[str, ...]
+    tau: np.ndarray
+    delta: np.ndarray  # (K, m)
+    tau0: np.ndarray
+    delta0: np.ndarray
+    cost: float
+    grad_norm: float
+    iterations: int
+    converged: bool
+    reason: str
+    history: dict[str, list]
+    features: list[Feature]
+    tau_std: np.ndarray
+    delta_std: np.ndarray
+    residual_variance: float
+    hessian: np.ndarray | None
+    elapsed_s: float
+    trajectory: HybridTrajectory | None = field(default=None, repr=False)
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary (the trajectory itself is left out)."""
+        return {
+            "sequence": list(self.sequence), "tau": self.tau.tolist(), "delta": self.delta.tolist(),
+            "tau0": self.tau0.tolist(), "delta0": self.delta0.tolist(),
+            "tau_std": self.tau_std.tolist(), "delta_std": self.delta_std.tolist(),
+            "features": [f.to_dict() for f in self.features], "cost": self.cost, "grad_norm": self.grad_norm,
+            "iterations": self.iterations, "converged": self.converged, "reason": self.reason,
+            "residual_variance": self.residual_variance, "history": self.history, "elapsed_s": self.elapsed_s,
+        }
+
+
+def refine_grid(t: np.ndarray, substeps: int) -> np.ndarray:
+    """Split every sample interval into ``substeps`` equal RK4 steps."""
+    if substeps <= 1:
+        return np.asarray(t, float)
+    frac = np.arange(substeps) / substeps
+    inner = (t[:-1, None] + np.diff(t)[:, None] * frac[None, :]).ravel()
+    return np.concatenate((inner, t[-1:]))
+
+
+@dataclass(frozen=True, eq=False)
+class LocalizationProblem:
+    """The least-squares problem (eq. 4) for one mode sequence: immutable description."""
+
+    system: HybridSystem
+    reference: object  # x_r(t), vectorised, with .dot(t)
+    grid: np.ndarray
+    x0: np.ndarray
+    weights: np.ndarray
+    sequence: tuple[str, ...]
+
+    @property
+    def K(self) -> int:
+        return self.system.n_impulses
+
+    @property
+    def m(self) -> int:
+        return self.system.impulse.m
+
+    def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return p[:self.K], p[self.K:].reshape(self.K, self.m)
+
+    def trajectory(self, p: np.ndarray, ws=None) -> HybridTrajectory:
+        tau, delta = self.split(p)
+        return simulate(self.system, self.x0, tau, delta, self.grid, self.reference, self.weights, ws)
+
+    def cost(self, p: np.ndarray, ws=None) -> float:
+        return self.trajectory(p, ws).cost
+
+    def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None) -> tuple[HybridTrajectory, AdjointResult]:
+        traj = self.trajectory(p, ws)
+        return traj, sensitivities(self.system, traj, self.reference, self.weights, hessian, ws)
+
+
+def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
+                  weights: np.ndarray | None = None) -> LocalizationProblem:
+    """Assemble the hybrid system of ``scenario`` along ``sequence`` (default: the scenario's) on the
+    reference's sample grid; ``x0 = x_r(t0)``."""
+    if sequence is None:
+        if scenario.sequence is None:
+            raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")
+        sequence = scenario.sequence
+    seq = tuple(sequence)
+    robot = scenario.robot
+    ctrl = JointPD.from_spec(scenario.controller)
+    cache: dict[str, ModeDynamics] = {}
+    for name in seq:
+        if name not in scenario.modes:
+            raise LocalizationError(f"sequence names an unknown mode {name!r}; modes: {list(scenario.modes)}")
+        if name not in cache:
+            cache[name] = ModeDynamics.from_mode(robot, scenario.modes[name], ctrl, scenario.contact)
+    system = HybridSystem(tuple(cache[s] for s in seq), ImpulseMap.velocity(robot.nv))
+    grid = refine_grid(np.asarray(reference.samples.t, float), substeps)
+    if weights is None:
+        weights = np.asarray(reference.weights, float)
+    x0 = np.asarray(reference(grid[0]), float).ravel()
+    return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq)
+
+
+def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float = 1.0):
+    """Section II-B-2: eigenvalues close to zero or negative are replaced, ``H = P lambda* P^T``.
+
+    Returns (H*, positive_definite) where the flag says no eigenvalue needed replacing."""
+    lam, P = np.linalg.eigh(0.5 * (H + H.T))
+    scale = max(np.max(np.abs(lam)), 1e-300)
+    bad = lam <= threshold * scale
+    lam_star = np.where(bad, replacement, lam)
+    return (P * lam_star) @ P.T, not bool(np.any(bad))
+
+
+def _max_feasible_step(tau: np.ndarray, dtau: np.ndarray, t0: float, tf: float, margin: float) -> float:
+    """Largest alpha keeping t0 + margin < tau_1 + alpha dtau_1 < ... < tf - margin (order preserved)."""
+    alpha = np.inf
+    bounds = np.concatenate(([t0 + margin], tau, [tf - margin]))
+    moves = np.concatenate(([0.0], dtau, [0.0]))
+    gaps = np.diff(bounds)
+    closing = -np.diff(moves)  # rate at which each gap shrinks
+    sel = closing > 0
+    if np.any(sel):
+        alpha = np.min((gaps[sel] - margin) / closing[sel])
+    return max(float(alpha), 0.0)
+
+
+def initial_delta(reference, tau0: np.ndarray, window: float) -> np.ndarray:
+    """delta0 from the measured velocity jump across each tau0: qdot_r(tau+w) - qdot_r(tau-w)."""
+    n = reference.n
+    t0, tf = reference.t0, reference.tf
+    hi = np.minimum(tau0 + window, tf)
+    lo = np.maximum(tau0 - window, t0)
+    return np.asarray(reference(hi))[..., n:].reshape(-1, n) - np.asarray(reference(lo))[..., n:].reshape(-1, n)
+
+
+def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, max_iter: int = 60,
+             steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
+             eig_threshold: float = 1e-12, eig_replacement: float = 1.0, max_backtracks: int = 40,
+             max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
+             callback=None) -> tuple[np.ndarray, dict]:
+    """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
+
+    ``steepest_descent_iterations=None`` switches automatically: Newton is used from the first iteration at
+    which the Hessian is positive definite and its step passes the Armijo test at full length; before that,
+    steepest descent.  An integer reproduces the paper's fixed count (10 in Section III).
+    Returns ``(p, info)`` with the history and the last adjoint result.
+    """
+    t0, tf = float(problem.grid[0]), float(problem.grid[-1])
+    K = problem.K
+    tau0 = check_times(tau0, t0, tf, K)
+    delta0 = np.asarray(delta0, float)
+    if delta0.shape != (K, problem.m):
+        raise LocalizationError(f"delta0 must have shape ({K}, {problem.m}) (one impulse of {problem.m} "
+                                f"components per impulse time), got {delta0.shape}")
+    if not np.all(np.isfinite(delta0)):
+        raise LocalizationError("delta0 contains non-finite values")
+    ws = problem.system.modes[0].workspace()
+    p = np.concatenate((tau0, delta0.ravel()))
+    dt_grid = float(np.min(np.diff(problem.grid)))
+    margin = min_gap if min_gap is not None else 2.0 * dt_grid
+    if max_tau_step is None:
+        max_tau_step = 0.02 * (tf - t0)
+    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": []}
+    phase_newton = False
+    sd_alpha = np.inf
+    converged, reason = False, f"maximum number of iterations ({max_iter}) reached"
+    traj, res = None, None
+    it = 0
+    try:
+        traj, res = problem.derivatives(p, hessian=True, ws=ws)
+        for it in range(max_iter + 1):
+            J, g = traj.cost, res.grad
+            gn = float(np.linalg.norm(g))
+            hist["cost"].append(J)
+            hist["grad_norm"].append(gn)
+            hist["tau"].append(p[:K].tolist())
+            if callback is not None:
+                callback(it, p, J, gn)
+            if not (np.isfinite(J) and np.isfinite(gn)):
+                reason = "cost or gradient became non-finite"
+                break
+            if gn < tol:
+                converged, reason = True, f"gradient norm {gn:.3g} < tol {tol:g}"
+                hist["step"].append(0.0)
+                hist["method"].append("converged")
+                break
+            if it == max_iter:
+                hist["step"].append(0.0)
+                hist["method"].append("stop")
+                break
+            Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
+            z_newton = -np.linalg.solve(Hs, g)
+            if steepest_descent_iterations is not None:
+                use_newton = it >= steepest_descent_iterations
+            else:
+                use_newton = phase_newton or pd
+            accepted = False
+            for method in (("newton", "steepest") if use_newton else ("steepest",)):
+                z = z_newton if method == "newton" else -g
+                slope = float(g @ z)
+                if slope >= 0:
+                    continue
+                a_max = _max_feasible_step(p[:K], z[:K], t0, tf, margin)
+                if method == "newton":
+                    alpha = 1.0
+                else:
+                    # steepest descent has no natural step length: cap the trial move of tau and delta
+                    cap = max_tau_step / max(np.max(np.abs(z[:K])), 1e-300)
+                    cap = min(cap, max_delta_step / max(np.max(np.abs(z[K:])), 1e-300))
+                    alpha = min(sd_alpha, cap)
+                alpha = min(alpha, 0.95 * a_max)
+                for _ in range(max_backtracks):
+                    try:
+                        Jn = problem.cost(p + alpha * z, ws)
+                    except FloatingPointError:
+                        Jn = np.inf
+                    if np.isfinite(Jn) and Jn <= J + armijo_c * alpha * slope:
+                        accepted = True
+                        break
+                    alpha *= 0.5
+                if accepted:
+                    if method == "newton":
+                        phase_newton = phase_newton or alpha == 1.0 or steepest_descent_iterations is not None
+                    else:
+                        sd_alpha = alpha * 4.0
+                    break
+            if not accepted:
+                reason = (f"line search found no decrease at |DJ| = {gn:.3g} (the adjoint gradient's accuracy "
+                          "is limited by the integration step; try substeps=2)")
+                hist["step"].append(0.0)
+                hist["method"].append("failed")
+                break
+            hist["step"].append(float(alpha * np.linalg.norm(z)))
+            hist["method"].append(method)
+            p = p + alpha * z
+            traj, res = problem.derivatives(p, hessian=True, ws=ws)
+    except FloatingPointError as exc:
+        reason = f"simulation diverged: {exc}"
+    return p, {"history": hist, "converged": converged, "reason": reason, "iterations": it,
+               "trajectory": traj, "adjoint": res}
+
+
+def _corner(robot, tip: np.ndarray, n_before: np.ndarray, n_after: np.ndarray) -> np.ndarray:
+    """Surface point for a tip of radius r centred at ``tip``: the intersection of the two surface lines, each
+    the tip-centre line moved by r against its normal (a friction boundary: the point under the tip)."""
+    r = float(getattr(robot, "tip_radius", 0.0))
+    c = tip[[0, 2]]
+    n1, n2 = n_before[[0, 2]], n_after[[0, 2]]
+    N = np.vstack((n1, n2))
+    if abs(np.linalg.det(N)) < 1e-9:
+        return c - r * n1
+    return np.linalg.solve(N, np.array([n1 @ c - r, n2 @ c - r]))
+
+
+def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
+             substeps: int = 1, delta_window: float | None = None, **options) -> LocalizationResult:
+    """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
+
+    ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
+    over (q, qdot) (default from the scenario's measured joints).  Other options go to :func:`optimize`.
+    """
+    from .measurement import make_reference
+
+    if reference is None:
+        reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
+                                   measured_joints=scenario.measurement.measured_joints)
+    problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights)
+    K = problem.K
+    tau0 = check_times(tau0, problem.grid[0], problem.grid[-1], K)
+    if delta0 is None:
+        dt = float(np.median(np.diff(reference.samples.t)))
+        delta0 = initial_delta(reference, tau0, delta_window or 5 * dt)
+    delta0 = np.asarray(delta0, float).reshape(K, problem.m) if np.size(delta0) == K * problem.m else \
+        np.asarray(delta0, float)
+    start = time.perf_counter()
+    p, info = optimize(problem, tau0, delta0, **options)
+    elapsed = time.perf_counter() - start
+    return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+
+
+def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elapsed) -> LocalizationResult:
+    K, m = problem.K, problem.m
+    tau, delta = problem.split(p)
+    traj, res = info["trajectory"], info["adjoint"]
+    n_meas = int(np.count_nonzero(problem.weights)) * problem.grid.size
+    dof = max(n_meas - p.size, 1)
+    cost = traj.cost if traj is not None else np.nan
+    s2 = 2.0 * cost / dof
+    std = np.full(p.size, np.nan)
+    H = res.hess if res is not None else None
+    if H is not None and np.all(np.isfinite(H)):
+        lam = np.linalg.eigvalsh(0.5 * (H + H.T))
+        if lam[0] > 0:
+            std = np.sqrt(np.maximum(np.diag(np.linalg.inv(H)) * s2, 0.0))
+    robot = scenario.robot
+    feats = []
+    modes = problem.system.modes
+    for k in range(K):
+        if traj is None:
+            break
+        xm = traj.x_minus[k]
+        q = xm[:robot.nv].copy()
+        tip = robot.tip_position(q)
+        v_tip = robot.tip_jacobian(q) @ traj.x_plus[k][robot.nv:]
+        pos = _corner(robot, tip, modes[k].normal, modes[k + 1].normal)
+        feats.append(Feature(k, float(tau[k]), float(std[k]), pos, np.abs(v_tip[[0, 2]]) * std[k], tip, q,
+                             problem.sequence[k], problem.sequence[k + 1]))
+    gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
+    return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
+                              int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
+                              feats, std[:K], std[K:].reshape(K, m), float(s2), H, elapsed, traj)

@@ -1,0 +1,812 @@
+"""The TOML scenario file: robot, controller, surface modes, features and defaults (see docs/scenario.md).
+
+A scenario is the contract every ``featloc`` command reads.  It is parsed into immutable descriptions
+(frozen dataclasses, read-only arrays, a read-only mode mapping); nothing here holds mutable simulation
+state (model/data split).  Every problem raises :class:`ScenarioError` whose message names the file and the
+key, e.g. ``ledge.toml: [controller] kp: expected 3 numbers (one per free joint: joint1, joint2, joint3),
+got 2``.
+
+Example::
+
+    name = "ledge-finger3r"
+    [robot]
+    urdf = "finger3r"
+    [controller]
+    kp = [0.3, 0.2, 0.1]
+    kd = [0.01, 0.008, 0.005]
+    desired = "qd.csv"
+    [modes.flat]
+    angle_deg = 0.0
+    friction = 0.3
+    [modes.slope]
+    angle_deg = 36.9
+    friction = 0.3
+    [features]
+    sequence = ["flat", "slope", "flat"]
+    default = "flat"
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import math
+import numbers
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from types import MappingProxyType
+
+import numpy as np
+from scipy.interpolate import CubicSpline
+
+from .measurement import _parse_csv, _warn_degrees
+from .robot import Robot, RobotError, load_robot
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "ScenarioError",
+    "Mode",
+    "DesiredTrajectory",
+    "ControllerSpec",
+    "ContactSpec",
+    "MeasurementSpec",
+    "SimulationSpec",
+    "Scenario",
+    "load_scenario",
+    "scenario_from_dict",
+    "CONTROLLER_KINDS",
+]
+
+CONTROLLER_KINDS = ("joint_pd",)
+
+
+class ScenarioError(ValueError):
+    """An invalid scenario; the message names the file and the key."""
+
+
+def _label(section: str | None, key: str | None = None) -> str:
+    if section is None:
+        return key or "<top level>"
+    return f"[{section}]" if key is None else f"[{section}] {key}"
+
+
+def _suggest(name: str, choices: Iterable[str]) -> str:
+    close = difflib.get_close_matches(name, list(choices), n=1)
+    return f" (did you mean {close[0]!r}?)" if close else ""
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, numbers.Real) and not isinstance(v, bool)
+
+
+def _ro(a, dtype=float) -> np.ndarray:
+    a = np.array(a, dtype=dtype, copy=True)
+    a.flags.writeable = False
+    return a
+
+
+def _fmt_names(names: Sequence[str]) -> str:
+    return ", ".join(names)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Descriptions
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Mode:
+    """A surface-segment type: the tip slides along a straight line at ``angle_deg`` in the world x–z plane.
+
+    The angle is measured from +x towards +z; ``tangent = (cos a, 0, sin a)``, ``normal = (-sin a, 0, cos a)``
+    (the tangent rotated by +90° in the x–z plane, pointing away from the surface for a finger above it).
+    ``friction`` is the Coulomb coefficient.
+    """
+
+    name: str
+    angle_deg: float
+    friction: float = 0.0
+
+    def __post_init__(self):
+        sec = f"modes.{self.name}"
+        if not isinstance(self.name, str) or not self.name:
+            raise ScenarioError(f"[modes]: mode names must be non-empty strings, got {self.name!r}")
+        if not _is_number(self.angle_deg) or not math.isfinite(self.angle_deg):
+            raise ScenarioError(f"{_label(sec, 'angle_deg')}: expected a finite number (degrees), "
+                                f"got {self.angle_deg!r}")
+        if not _is_number(self.friction) or not math.isfinite(self.friction) or self.friction < 0:
+            raise ScenarioError(f"{_label(sec, 'friction')}: expected a finite number >= 0 (Coulomb "
+                                f"coefficient), got {self.friction!r}")
+        object.__setattr__(self, "angle_deg", float(self.angle_deg))
+        object.__setattr__(self, "friction", float(self.friction))
+
+    @property
+    def angle(self) -> float:
+        """Angle in radians."""
+        return math.radians(self.angle_deg)
+
+    @property
+    def tangent(self) -> np.ndarray:
+        a = self.angle
+        return np.array([math.cos(a), 0.0, math.sin(a)])
+
+    @property
+    def normal(self) -> np.ndarray:
+        a = self.angle
+        return np.array([-math.sin(a), 0.0, math.cos(a)])
+
+
+class DesiredTrajectory:
+    """The desired joint trajectory ``q_d(t)`` of the controller: a cubic spline through samples.
+
+    ``scipy.interpolate.CubicSpline`` with not-a-knot ends (a straight line for 2 samples, a parabola for 3).
+    Outside ``[t0, tf]`` the trajectory is *clamped*: ``q`` holds the end value and ``qdot``/``qddot`` are
+    zero (so ``qdot`` jumps at the ends unless the samples end at rest).  Values are model joint coordinates
+    (radians), one column per free joint.  Immutable.
+    """
+
+    __slots__ = ("_t", "_q", "_names", "_spline", "_d1", "_d2", "_t0", "_tf", "_source")
+
+    def __init__(self, t, q, joint_names: Sequence[str] | None = None, source: str | None = None):
+        where = source or "desired trajectory"
+        try:
+            t = np.array(t, dtype=float)
+            q = np.array(q, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(f"{where}: t and q must be numeric arrays ({exc})") from None
+        if q.ndim == 1:
+            q = q[:, None]
+        if t.ndim != 1 or q.ndim != 2 or q.shape[0] != t.shape[0]:
+            raise ScenarioError(f"{where}: expected t (N,) and q (N, n), got {t.shape} and {q.shape}")
+        if t.shape[0] < 2:
+            raise ScenarioError(f"{where}: at least 2 samples are needed, got {t.shape[0]}")
+        names = tuple(joint_names) if joint_names is not None else tuple(
+            f"q{i}" for i in range(1, q.shape[1] + 1))
+        if len(names) != q.shape[1]:
+            raise ScenarioError(f"{where}: {len(names)} joint names for {q.shape[1]} columns")
+        if not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0):
+            raise ScenarioError(f"{where}: times must be finite and strictly increasing")
+        bad = np.argwhere(~np.isfinite(q))
+        if bad.size:
+            i, j = (int(v) for v in bad[0])
+            raise ScenarioError(f"{where}: row {i + 1}, column {names[j]!r}: non-finite value")
+        self._init(t, q, names, source)
+
+    def _init(self, t, q, names, source):
+        s = object.__setattr__
+        s(self, "_t", _ro(t))
+        s(self, "_q", _ro(q))
+        s(self, "_names", tuple(names))
+        s(self, "_spline", CubicSpline(self._t, self._q, axis=0, bc_type="not-a-knot", extrapolate=True))
+        s(self, "_d1", self._spline.derivative(1))
+        s(self, "_d2", self._spline.derivative(2))
+        s(self, "_t0", float(t[0]))
+        s(self, "_tf", float(t[-1]))
+        s(self, "_source", source)
+
+    def __setattr__(self, name, value):
+        raise AttributeError("DesiredTrajectory is immutable")
+
+    @classmethod
+    def from_arrays(cls, t, q, joint_names: Sequence[str] | None = None) -> DesiredTrajectory:
+        return cls(t, q, joint_names)
+
+    @classmethod
+    def from_csv(cls, path: str | Path, joint_names: Sequence[str]) -> DesiredTrajectory:
+        """Read ``t,q1..qn`` or ``t,<joint names>`` (any order); columns returned in ``joint_names`` order."""
+        path = Path(path)
+        t, q, names = _parse_csv(path, ScenarioError, str(path), tuple(joint_names), 2)
+        _warn_degrees(q, str(path))
+        return cls(t, q, names, str(path))
+
+    # -- properties --------------------------------------------------------------------------------------
+    t0 = property(lambda self: self._t0)
+    tf = property(lambda self: self._tf)
+    n = property(lambda self: int(self._q.shape[1]), doc="number of joints")
+    joint_names = property(lambda self: self._names)
+    t_samples = property(lambda self: self._t, doc="sample times (read-only)")
+    q_samples = property(lambda self: self._q, doc="sample values (N, n) (read-only)")
+    source = property(lambda self: self._source)
+
+    # -- evaluation --------------------------------------------------------------------------------------
+    def q(self, t) -> np.ndarray:
+        """``q_d(t)``: (n,) for scalar ``t``, (N, n) for an array of N times."""
+        return self._spline(np.clip(t, self._t0, self._tf))
+
+    def _inside(self, spl, t):
+        ta = np.asarray(t, dtype=float)
+        if ta.ndim == 0:
+            tv = float(ta)
+            if self._t0 <= tv <= self._tf:
+                return spl(tv)
+            return np.zeros(self.n)
+        out = spl(np.clip(ta, self._t0, self._tf))
+        out[(ta < self._t0) | (ta > self._tf)] = 0.0
+        return out
+
+    def qdot(self, t) -> np.ndarray:
+        """``dq_d/dt``; zero outside ``[t0, tf]``."""
+        return self._inside(self._d1, t)
+
+    def qddot(self, t) -> np.ndarray:
+        """``d²q_d/dt²``; zero outside ``[t0, tf]``."""
+        return self._inside(self._d2, t)
+
+    def __repr__(self) -> str:
+        return (f"DesiredTrajectory(n={self.n}, t=[{self._t0:g}, {self._tf:g}], samples={self._t.shape[0]}, "
+                f"source={self._source!r})")
+
+
+@dataclass(frozen=True, eq=False)
+class ControllerSpec:
+    """``tau = kp (q_d(t) - q) - kd qdot (+ g(q) when gravity_compensation)``; gains per free joint."""
+
+    kind: str
+    kp: np.ndarray
+    kd: np.ndarray
+    gravity_compensation: bool
+    desired: DesiredTrajectory
+
+    def __post_init__(self):
+        if self.kind not in CONTROLLER_KINDS:
+            raise ScenarioError(f"[controller] kind: unknown controller kind {self.kind!r}"
+                                f"{_suggest(str(self.kind), CONTROLLER_KINDS)}; supported: "
+                                f"{_fmt_names(CONTROLLER_KINDS)}")
+        for key in ("kp", "kd"):
+            a = np.array(getattr(self, key), dtype=float)
+            if a.ndim != 1 or not np.all(np.isfinite(a)):
+                raise ScenarioError(f"[controller] {key}: expected a list of finite numbers, got {a!r}")
+            neg = np.flatnonzero(a < 0)
+            if neg.size:
+                raise ScenarioError(f"[controller] {key}: gains must be >= 0, got {a[neg[0]]:g} for joint "
+                                    f"{neg[0] + 1}")
+            object.__setattr__(self, key, _ro(a))
+        if not isinstance(self.gravity_compensation, (bool, np.bool_)):
+            raise ScenarioError(f"[controller] gravity_compensation: expected true or false, "
+                                f"got {self.gravity_compensation!r}")
+        object.__setattr__(self, "gravity_compensation", bool(self.gravity_compensation))
+        if not isinstance(self.desired, DesiredTrajectory):
+            raise ScenarioError("[controller] desired: expected a DesiredTrajectory")
+
+
+@dataclass(frozen=True)
+class ContactSpec:
+    """Contact model parameters shared by all modes."""
+
+    friction_smoothing: float = 0.01  # m/s: Coulomb friction mu*lambda*tanh(v_t/eps)
+    baumgarte: float = 20.0  # 1/s: normal-velocity stabilisation
+
+    def __post_init__(self):
+        eps, beta = self.friction_smoothing, self.baumgarte
+        if not _is_number(eps) or not math.isfinite(eps) or eps <= 0:
+            raise ScenarioError(f"[contact] friction_smoothing: expected a finite number > 0 (m/s), "
+                                f"got {eps!r}")
+        if not _is_number(beta) or not math.isfinite(beta) or beta < 0:
+            raise ScenarioError(f"[contact] baumgarte: expected a finite number >= 0 (1/s), got {beta!r}")
+        object.__setattr__(self, "friction_smoothing", float(eps))
+        object.__setattr__(self, "baumgarte", float(beta))
+
+
+@dataclass(frozen=True)
+class MeasurementSpec:
+    """How measured traces become the reference (see :func:`featloc.measurement.make_reference`)."""
+
+    smoothing_sigma: float = 0.0  # Gaussian filter sigma in samples (0 = none)
+    measured_joints: tuple[str, ...] = ()  # empty = all joints measured
+
+    def __post_init__(self):
+        s = self.smoothing_sigma
+        if not _is_number(s) or not math.isfinite(s) or s < 0:
+            raise ScenarioError(f"[measurement] smoothing_sigma: expected a finite number >= 0 (samples), "
+                                f"got {s!r}")
+        if isinstance(self.measured_joints, str):
+            raise ScenarioError("[measurement] measured_joints: expected a list of joint names, not a string")
+        names = tuple(self.measured_joints)
+        for n in names:
+            if not isinstance(n, str) or not n:
+                raise ScenarioError(f"[measurement] measured_joints: expected joint names, got {n!r}")
+        dup = sorted({n for n in names if names.count(n) > 1})
+        if dup:
+            raise ScenarioError(f"[measurement] measured_joints: duplicate joint(s) {_fmt_names(dup)}")
+        object.__setattr__(self, "smoothing_sigma", float(s))
+        object.__setattr__(self, "measured_joints", names)
+
+
+@dataclass(frozen=True, eq=False)
+class SimulationSpec:
+    """Defaults for ``featloc simulate``: horizon, step, true impulse times, initial state, noise."""
+
+    t0: float = 0.0
+    tf: float | None = None  # None = end of the desired trajectory
+    dt: float = 0.001
+    tau: tuple[float, ...] = ()
+    q0: np.ndarray | None = None  # None = q_d(t0)
+    noise: float = 0.0
+    seed: int = 0
+
+    def __post_init__(self):
+        def finite(key, v):
+            if not _is_number(v) or not math.isfinite(v):
+                raise ScenarioError(f"[simulation] {key}: expected a finite number, got {v!r}")
+            return float(v)
+
+        t0 = finite("t0", self.t0)
+        tf = None if self.tf is None else finite("tf", self.tf)
+        dt = finite("dt", self.dt)
+        if dt <= 0:
+            raise ScenarioError(f"[simulation] dt: must be > 0 (s), got {dt:g}")
+        if tf is not None and tf <= t0:
+            raise ScenarioError(f"[simulation] tf: must be greater than t0 = {t0:g}, got {tf:g}")
+        tau = tuple(finite("tau", v) for v in self.tau)
+        _check_tau(tau, t0, tf)
+        q0 = None
+        if self.q0 is not None:
+            q0 = np.array(self.q0, dtype=float)
+            if q0.ndim != 1 or not np.all(np.isfinite(q0)):
+                raise ScenarioError(f"[simulation] q0: expected a list of finite numbers, got {self.q0!r}")
+            q0 = None if q0.size == 0 else _ro(q0)
+        noise = finite("noise", self.noise)
+        if noise < 0:
+            raise ScenarioError(f"[simulation] noise: must be >= 0 (rad), got {noise:g}")
+        if not isinstance(self.seed, numbers.Integral) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ScenarioError(f"[simulation] seed: expected an integer >= 0, got {self.seed!r}")
+        for key, v in (("t0", t0), ("tf", tf), ("dt", dt), ("tau", tau), ("q0", q0), ("noise", noise),
+                       ("seed", int(self.seed))):
+            object.__setattr__(self, key, v)
+
+
+def _check_tau(tau: tuple[float, ...], t0: float, tf: float | None) -> None:
+    for i, v in enumerate(tau):
+        if v <= t0 or (tf is not None and v >= tf):
+            hi = "tf" if tf is None else f"{tf:g}"
+            raise ScenarioError(f"[simulation] tau: impulse time {v:g} (entry {i + 1}) is outside the open "
+                                f"interval (t0, tf) = ({t0:g}, {hi})")
+        if i and v <= tau[i - 1]:
+            raise ScenarioError(f"[simulation] tau: impulse times must be strictly increasing, got {v:g} "
+                                f"after {tau[i - 1]:g} (entry {i + 1})")
+
+
+@dataclass(frozen=True, eq=False)
+class Scenario:
+    """A complete, validated scenario (immutable).  ``modes`` is a read-only mapping in file order."""
+
+    name: str
+    path: Path | None
+    robot: Robot
+    controller: ControllerSpec
+    modes: Mapping[str, Mode]
+    sequence: tuple[str, ...] | None
+    default: str
+    contact: ContactSpec = ContactSpec()
+    measurement: MeasurementSpec = MeasurementSpec()
+    simulation: SimulationSpec = SimulationSpec()
+    source: str | None = None  # where the scenario came from, for messages (defaults to path)
+
+    def __post_init__(self):
+        src = self._src()
+        try:
+            self._validate()
+        except ScenarioError as exc:
+            raise ScenarioError(f"{src}: {exc}") from None
+
+    def _src(self) -> str:
+        if self.source is not None:
+            return str(self.source)
+        return str(self.path) if self.path is not None else f"<scenario {self.name!r}>"
+
+    def _validate(self) -> None:
+        s = object.__setattr__
+        if not isinstance(self.name, str) or not self.name.strip():
+            raise ScenarioError(f"name: expected a non-empty string, got {self.name!r}")
+        if self.path is not None:
+            s(self, "path", Path(self.path))
+        # modes
+        modes = dict(self.modes)
+        if not modes:
+            raise ScenarioError("[modes]: at least one mode is required, e.g. [modes.flat] angle_deg = 0.0")
+        for key, mode in modes.items():
+            if not isinstance(mode, Mode):
+                raise ScenarioError(f"[modes.{key}]: expected a Mode, got {type(mode).__name__}")
+            if mode.name != key:
+                raise ScenarioError(f"[modes.{key}]: the mode is named {mode.name!r}")
+        s(self, "modes", MappingProxyType(modes))
+        # features
+        if not isinstance(self.default, str) or self.default not in modes:
+            raise ScenarioError(f"[features] default: {self.default!r} is not a mode"
+                                f"{_suggest(str(self.default), modes)}; modes: {_fmt_names(list(modes))}")
+        if self.sequence is not None:
+            seq = self.sequence
+            if isinstance(seq, str):
+                raise ScenarioError("[features] sequence: expected a list of mode names, not a string")
+            seq = tuple(m.name if isinstance(m, Mode) else m for m in seq)
+            _check_sequence(seq, modes)
+            s(self, "sequence", seq)
+        # robot-dependent sizes
+        robot = self.robot
+        joints = tuple(robot.joint_names)
+        nv = int(robot.nv)
+        ctrl = self.controller
+        if not isinstance(ctrl, ControllerSpec):
+            raise ScenarioError("[controller]: expected a ControllerSpec")
+        for key in ("kp", "kd"):
+            a = getattr(ctrl, key)
+            if a.shape != (nv,):
+                raise ScenarioError(f"[controller] {key}: expected {nv} numbers (one per free joint: "
+                                    f"{_fmt_names(joints)}), got {a.size}")
+        if ctrl.desired.n != nv:
+            raise ScenarioError(f"[controller] desired: {ctrl.desired.n} joint column(s), expected {nv} "
+                                f"(one per free joint: {_fmt_names(joints)})")
+        for key, typ in (("contact", ContactSpec), ("measurement", MeasurementSpec),
+                         ("simulation", SimulationSpec)):
+            if not isinstance(getattr(self, key), typ):
+                raise ScenarioError(f"[{key}]: expected a {typ.__name__}")
+        for name in self.measurement.measured_joints:
+            if name not in joints:
+                raise ScenarioError(f"[measurement] measured_joints: unknown joint {name!r}"
+                                    f"{_suggest(name, joints)}; free joints: {_fmt_names(joints)}")
+        sim = self.simulation
+        if sim.q0 is not None and sim.q0.shape != (nv,):
+            raise ScenarioError(f"[simulation] q0: expected {nv} numbers (one per free joint: "
+                                f"{_fmt_names(joints)}) or [] for q_d(t0), got {sim.q0.size}")
+        if sim.tf is None:
+            tf = ctrl.desired.tf
+            if tf <= sim.t0:
+                raise ScenarioError(f"[simulation] t0: {sim.t0:g} is not before the end of the desired "
+                                    f"trajectory ({tf:g}); set [simulation] tf")
+            _check_tau(sim.tau, sim.t0, tf)
+
+    # -- helpers ---------------------------------------------------------------------------------------
+    @property
+    def simulation_tf(self) -> float:
+        """``[simulation] tf``, or the end of the desired trajectory when it is not set."""
+        tf = self.simulation.tf
+        return float(self.controller.desired.tf if tf is None else tf)
+
+    @property
+    def simulation_q0(self) -> np.ndarray:
+        """``[simulation] q0``, or ``q_d(t0)`` when it is not set."""
+        q0 = self.simulation.q0
+        return np.array(self.controller.desired.q(self.simulation.t0) if q0 is None else q0, dtype=float)
+
+    def mode_sequence(self) -> tuple[Mode, ...]:
+        """The modes of ``[features] sequence``, in order; :class:`ScenarioError` if no sequence is set."""
+        if self.sequence is None:
+            raise ScenarioError(f"{self._src()}: [features] sequence: not set; give the mode sequence in the "
+                                "scenario or estimate it first (feature type estimation)")
+        return tuple(self.modes[m] for m in self.sequence)
+
+    def with_sequence(self, seq: Sequence[str | Mode] | None) -> Scenario:
+        """A copy with another mode sequence (validated like the file's)."""
+        if seq is not None and not isinstance(seq, str):
+            seq = tuple(m.name if isinstance(m, Mode) else m for m in seq)
+        return dataclasses.replace(self, sequence=seq)
+
+    def replace(self, **changes) -> Scenario:
+        """``dataclasses.replace`` (the copy is validated again)."""
+        return dataclasses.replace(self, **changes)
+
+    def __repr__(self) -> str:
+        robot = getattr(self.robot, "name", "?")
+        return (f"Scenario(name={self.name!r}, path={self.path!r}, robot={robot!r}, "
+                f"modes={list(self.modes)}, sequence={self.sequence}, default={self.default!r})")
+
+
+def _check_sequence(seq: tuple, modes: Mapping[str, Mode]) -> None:
+    if not seq:
+        raise ScenarioError("[features] sequence: must name at least one mode (omit the key when unknown)")
+    for i, m in enumerate(seq):
+        if not isinstance(m, str) or m not in modes:
+            raise ScenarioError(f"[features] sequence: entry {i + 1} {m!r} is not a mode"
+                                f"{_suggest(str(m), modes)}; modes: {_fmt_names(list(modes))}")
+        if i and m == seq[i - 1]:
+            raise ScenarioError(f"[features] sequence: entries {i} and {i + 1} are both {m!r}; consecutive "
+                                "segments must be different modes (no transition otherwise)")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Loading
+# --------------------------------------------------------------------------------------------------------
+
+_ALLOWED: dict[str | None, tuple[str, ...]] = {
+    None: ("name", "robot", "controller", "modes", "features", "contact", "measurement", "simulation"),
+    "robot": ("urdf", "tip_frame", "tip_radius", "locked_joints", "damping", "measured_relative_to"),
+    "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
+    "mode": ("angle_deg", "friction"),
+    "features": ("sequence", "default"),
+    "contact": ("friction_smoothing", "baumgarte"),
+    "measurement": ("smoothing_sigma", "measured_joints"),
+    "simulation": ("t0", "tf", "dt", "tau", "q0", "noise", "seed"),
+}
+
+_MISSING = object()
+
+
+class _Reader:
+    """Typed access to the parsed TOML with file + key in every message."""
+
+    def __init__(self, source: str):
+        self.source = source
+
+    def error(self, section: str | None, key: str | None, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {_label(section, key)}: {msg}")
+
+    def keys(self, d: Mapping, section: str | None, allowed_for: str | None = None) -> None:
+        allowed = _ALLOWED[section if allowed_for is None else allowed_for]
+        for k in d:
+            if k not in allowed:
+                where = "top level" if section is None else f"[{section}]"
+                raise self.error(section, str(k), f"unknown key{_suggest(str(k), allowed)}; allowed keys "
+                                 f"in {where}: {_fmt_names(allowed)}")
+
+    def table(self, d: Mapping, key: str, required: bool = False) -> dict:
+        v = d.get(key, _MISSING)
+        if v is _MISSING:
+            if required:
+                raise self.error(key, None, "missing required table")
+            return {}
+        if not isinstance(v, Mapping):
+            raise self.error(key, None, f"expected a table, got {type(v).__name__} {v!r}")
+        return dict(v)
+
+    def _get(self, d, section, key, default):
+        v = d.get(key, _MISSING)
+        if v is _MISSING:
+            if default is _MISSING:
+                raise self.error(section, key, "missing required key")
+            return default, False
+        return v, True
+
+    def number(self, d, section, key, default=_MISSING, unit=""):
+        v, given = self._get(d, section, key, default)
+        if not given:
+            return v
+        if not _is_number(v) or not math.isfinite(v):
+            raise self.error(section, key, f"expected a finite number{unit}, got {v!r}")
+        return float(v)
+
+    def integer(self, d, section, key, default=_MISSING):
+        v, given = self._get(d, section, key, default)
+        if given and (not isinstance(v, int) or isinstance(v, bool)):
+            raise self.error(section, key, f"expected an integer, got {v!r}")
+        return v
+
+    def string(self, d, section, key, default=_MISSING):
+        v, given = self._get(d, section, key, default)
+        if given and (not isinstance(v, str) or not v.strip()):
+            raise self.error(section, key, f"expected a non-empty string, got {v!r}")
+        return v
+
+    def boolean(self, d, section, key, default=_MISSING):
+        v, given = self._get(d, section, key, default)
+        if given and not isinstance(v, bool):
+            raise self.error(section, key, f"expected true or false, got {v!r}")
+        return v
+
+    def numbers(self, d, section, key, default=_MISSING, what="numbers"):
+        v, given = self._get(d, section, key, default)
+        if not given:
+            return v
+        if not isinstance(v, list):
+            raise self.error(section, key, f"expected a list of {what}, got {type(v).__name__} {v!r}")
+        for i, x in enumerate(v):
+            if not _is_number(x) or not math.isfinite(x):
+                raise self.error(section, key, f"entry {i + 1}: expected a finite number, got {x!r}")
+        return [float(x) for x in v]
+
+    def strings(self, d, section, key, default=_MISSING):
+        v, given = self._get(d, section, key, default)
+        if not given:
+            return v
+        if not isinstance(v, list):
+            raise self.error(section, key, f"expected a list of strings, got {type(v).__name__} {v!r}")
+        for i, x in enumerate(v):
+            if not isinstance(x, str) or not x:
+                raise self.error(section, key, f"entry {i + 1}: expected a non-empty string, got {x!r}")
+        return list(v)
+
+    def mapping(self, d, section, key, value_kind: str):
+        v, given = self._get(d, section, key, {})
+        if not given:
+            return {}
+        if not isinstance(v, Mapping):
+            raise self.error(section, key, f"expected a table of joint name -> {value_kind}, got {v!r}")
+        out = {}
+        for k, x in v.items():
+            if value_kind == "number":
+                if not _is_number(x) or not math.isfinite(x):
+                    raise self.error(section, key, f"{k}: expected a finite number (rad), got {x!r}")
+                out[k] = float(x)
+            else:
+                if not isinstance(x, str) or not x:
+                    raise self.error(section, key, f"{k}: expected a joint name, got {x!r}")
+                out[k] = x
+        return out
+
+    def wrap(self, exc: ScenarioError) -> ScenarioError:
+        return ScenarioError(f"{self.source}: {exc}")
+
+
+_ROBOT_ERROR_KEYS = (
+    ("tip frame", "tip_frame"),
+    ("tip_radius", "tip_radius"),
+    ("locked joint", "locked_joints"),
+    ("after locking", "locked_joints"),
+    ("measured_relative_to", "measured_relative_to"),
+    ("damping", "damping"),
+)
+
+
+def _robot_key(message: str) -> str:
+    """The [robot] key a RobotError message is about (``urdf`` for problems with the file itself)."""
+    low = message.lower()
+    for needle, key in _ROBOT_ERROR_KEYS:
+        if needle in low:
+            return key
+    return "urdf"
+
+
+def _load_robot(r: _Reader, d: dict, base_dir: Path) -> Robot:
+    sec = "robot"
+    r.keys(d, sec)
+    urdf = r.string(d, sec, "urdf")
+    kw = dict(
+        tip_frame=r.string(d, sec, "tip_frame", "tip"),
+        tip_radius=r.number(d, sec, "tip_radius", 0.0, " (m)"),
+        locked_joints=r.mapping(d, sec, "locked_joints", "number"),
+        measured_relative_to=r.mapping(d, sec, "measured_relative_to", "joint name"),
+    )
+    if kw["tip_radius"] < 0:
+        raise r.error(sec, "tip_radius", f"must be >= 0 (m), got {kw['tip_radius']:g}")
+    damping = r.numbers(d, sec, "damping", None)
+
+    def load(damp):
+        try:
+            return load_robot(urdf, damping=damp, base_dir=base_dir, **kw)
+        except RobotError as exc:
+            raise r.error(sec, _robot_key(str(exc)), f"{exc} (urdf = {urdf!r})") from exc
+
+    robot = load(None)
+    if damping is not None:
+        joints = tuple(robot.joint_names)
+        if len(damping) != robot.nv:
+            raise r.error(sec, "damping", f"expected {robot.nv} numbers (one per free joint: "
+                          f"{_fmt_names(joints)}), got {len(damping)}")
+        neg = [i for i, x in enumerate(damping) if x < 0]
+        if neg:
+            raise r.error(sec, "damping", f"must be >= 0 (N·m·s/rad), got {damping[neg[0]]:g} for joint "
+                          f"{joints[neg[0]]}")
+        if dataclasses.is_dataclass(robot):  # cheaper than parsing the URDF again
+            try:
+                robot = dataclasses.replace(robot, damping=np.array(damping))
+            except RobotError as exc:
+                raise r.error(sec, "damping", str(exc)) from exc
+        else:  # pragma: no cover - Robot is a dataclass
+            robot = load(damping)
+    return robot
+
+
+def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
+                       path: str | Path | None = None) -> Scenario:
+    """Build a :class:`Scenario` from a parsed TOML document (same validation as :func:`load_scenario`).
+
+    Relative paths (``robot.urdf``, ``controller.desired``) are resolved against ``base_dir``.
+    """
+    r = _Reader(source)
+    base_dir = Path(base_dir)
+    if not isinstance(d, Mapping):
+        raise ScenarioError(f"{source}: expected a table at the top level, got {type(d).__name__}")
+    r.keys(d, None)
+    name = r.string(d, None, "name")
+
+    robot = _load_robot(r, r.table(d, "robot", required=True), base_dir)
+    joints = tuple(robot.joint_names)
+
+    # [controller]
+    sec = "controller"
+    c = r.table(d, sec, required=True)
+    r.keys(c, sec)
+    kind = r.string(c, sec, "kind", "joint_pd")
+    if kind not in CONTROLLER_KINDS:
+        raise r.error(sec, "kind", f"unknown controller kind {kind!r}{_suggest(kind, CONTROLLER_KINDS)}; "
+                      f"supported: {_fmt_names(CONTROLLER_KINDS)}")
+    kp = r.numbers(c, sec, "kp", what=f"gains (one per free joint: {_fmt_names(joints)})")
+    kd = r.numbers(c, sec, "kd", what=f"gains (one per free joint: {_fmt_names(joints)})")
+    for key, gains in (("kp", kp), ("kd", kd)):
+        if len(gains) != robot.nv:
+            raise r.error(sec, key, f"expected {robot.nv} numbers (one per free joint: "
+                          f"{_fmt_names(joints)}), got {len(gains)}")
+    grav = r.boolean(c, sec, "gravity_compensation", False)
+    desired_rel = r.string(c, sec, "desired")
+    desired_path = Path(desired_rel)
+    if not desired_path.is_absolute():
+        desired_path = base_dir / desired_path
+    try:
+        desired = DesiredTrajectory.from_csv(desired_path, joints)
+    except ScenarioError as exc:
+        raise r.error(sec, "desired", str(exc)) from None
+
+    # [modes]
+    m = r.table(d, "modes", required=True)
+    modes: dict[str, Mode] = {}
+    for mode_name, md in m.items():
+        sec = f"modes.{mode_name}"
+        if not isinstance(md, Mapping):
+            raise r.error(sec, None, f"expected a table with angle_deg and friction, got {md!r}")
+        r.keys(md, sec, allowed_for="mode")
+        angle = r.number(md, sec, "angle_deg", unit=" (degrees)")
+        friction = r.number(md, sec, "friction", 0.0)
+        if friction < 0:
+            raise r.error(sec, "friction", f"must be >= 0 (Coulomb coefficient), got {friction:g}")
+        modes[mode_name] = Mode(mode_name, angle, friction)
+    if not modes:
+        raise r.error("modes", None, "at least one mode is required, e.g. [modes.flat] angle_deg = 0.0")
+
+    # [features]
+    sec = "features"
+    f = r.table(d, sec, required=True)
+    r.keys(f, sec)
+    sequence = r.strings(f, sec, "sequence", None)
+    default = r.string(f, sec, "default")
+
+    # optional tables
+    try:
+        sec = "contact"
+        ct = r.table(d, sec)
+        r.keys(ct, sec)
+        contact = ContactSpec(r.number(ct, sec, "friction_smoothing", 0.01, " (m/s)"),
+                              r.number(ct, sec, "baumgarte", 20.0, " (1/s)"))
+        sec = "measurement"
+        ms = r.table(d, sec)
+        r.keys(ms, sec)
+        measurement = MeasurementSpec(r.number(ms, sec, "smoothing_sigma", 0.0, " (samples)"),
+                                      tuple(r.strings(ms, sec, "measured_joints", [])))
+        sec = "simulation"
+        sm = r.table(d, sec)
+        r.keys(sm, sec)
+        tf = r.number(sm, sec, "tf", None, " (s)")
+        tau = tuple(r.numbers(sm, sec, "tau", [], what="impulse times (s)"))
+        simulation = SimulationSpec(
+            t0=r.number(sm, sec, "t0", 0.0, " (s)"),
+            tf=tf,
+            dt=r.number(sm, sec, "dt", 0.001, " (s)"),
+            tau=tau,
+            q0=r.numbers(sm, sec, "q0", [], what="joint angles (rad)") or None,
+            noise=r.number(sm, sec, "noise", 0.0, " (rad)"),
+            seed=r.integer(sm, sec, "seed", 0),
+        )
+        controller = ControllerSpec(kind, np.array(kp), np.array(kd), grav, desired)
+    except ScenarioError as exc:
+        raise r.wrap(exc) from None
+
+    if sequence is not None and tau and len(tau) != len(sequence) - 1:
+        raise r.error("simulation", "tau", f"{len(tau)} impulse time(s) for a sequence of {len(sequence)} "
+                      f"modes ({_fmt_names(sequence)}); expected {len(sequence) - 1} (one per transition)")
+
+    return Scenario(name=name, path=None if path is None else Path(path), robot=robot, controller=controller,
+                    modes=modes, sequence=None if sequence is None else tuple(sequence), default=default,
+                    contact=contact, measurement=measurement, simulation=simulation, source=source)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read and validate a TOML scenario file; relative paths in it are relative to the file."""
+    path = Path(path)
+    src = str(path)
+    try:
+        with open(path, "rb") as fh:
+            doc = tomllib.load(fh)
+    except FileNotFoundError:
+        raise ScenarioError(f"{src}: scenario file not found") from None
+    except IsADirectoryError:
+        raise ScenarioError(f"{src}: is a directory, not a scenario file") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{src}: TOML syntax error: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(f"{src}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
+    except OSError as exc:
+        raise ScenarioError(f"{src}: cannot read scenario file: {exc.strerror or exc}") from None
+    return scenario_from_dict(doc, path.parent, source=src, path=path)

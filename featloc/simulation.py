@@ -1,0 +1,110 @@
+"""Simulated traces with known truth: the hybrid model with plastic impacts, plus measurement noise.
+
+This is how featloc makes realistic test data (paper Section III): a scenario, impulse times ``tau`` and the
+mode sequence define the surface implicitly (the corners are where the tip is at ``tau``); the velocity jumps
+are plastic impacts onto each new segment unless given.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import JointPD, ModeDynamics
+from .hybrid import HybridSystem, ImpulseMap, simulate
+
+
+@dataclass(frozen=True)
+class Truth:
+    """Ground truth of a simulated trace."""
+
+    sequence: tuple[str, ...]
+    tau: np.ndarray
+    delta: np.ndarray  # (K, n)
+    positions: np.ndarray  # (K, 2) tip x, z at each tau (the corners)
+    x0: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"sequence": list(self.sequence), "tau": self.tau.tolist(), "delta": self.delta.tolist(),
+                "positions": self.positions.tolist(), "x0": self.x0.tolist()}
+
+
+def hybrid_system(scenario, sequence) -> HybridSystem:
+    """The scenario's modes along ``sequence`` (names), sharing one controller description."""
+    ctrl = JointPD.from_spec(scenario.controller)
+    cache: dict[str, ModeDynamics] = {}
+    for name in sequence:
+        if name not in scenario.modes:
+            raise ValueError(f"sequence names an unknown mode {name!r}; modes: {list(scenario.modes)}")
+        if name not in cache:
+            cache[name] = ModeDynamics.from_mode(scenario.robot, scenario.modes[name], ctrl, scenario.contact)
+    return HybridSystem(tuple(cache[s] for s in sequence), ImpulseMap.velocity(scenario.robot.nv))
+
+
+def consistent_state(mode: ModeDynamics, q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """``(q, v+)`` with ``v`` projected onto the mode's sliding constraint (mass-matrix metric)."""
+    from .hybrid import plastic_impulse
+
+    x = np.concatenate((q, v))
+    x[len(q):] += plastic_impulse(mode, x)
+    return x
+
+
+def simulate_trace(scenario, tau, delta=None, *, sequence=None, t0: float | None = None,
+                   tf: float | None = None, dt: float | None = None, q0=None, noise: float = 0.0,
+                   seed: int = 0, substeps: int = 4):
+    """Simulate a trace of the scenario's hybrid system.  Returns ``(Trace, Truth)``.
+
+    The initial state is ``q0`` (default: the scenario's ``[simulation] q0``, else ``q_d(t0)``) with the desired
+    velocity ``qdot_d(t0)`` projected onto the first segment.  The truth is integrated with ``substeps`` RK4
+    steps per sample, finer than the estimator's, so the estimator is not fitted to its own discretization.
+    """
+    from .localization import refine_grid
+    from .measurement import Trace, add_noise
+
+    sim = scenario.simulation
+    seq = tuple(sequence if sequence is not None else scenario.sequence)
+    t0 = sim.t0 if t0 is None else t0
+    tf = scenario.simulation_tf if tf is None else tf
+    dt = sim.dt if dt is None else dt
+    n_samples = int(round((tf - t0) / dt)) + 1
+    t = t0 + dt * np.arange(n_samples)
+    system = hybrid_system(scenario, seq)
+    desired = scenario.controller.desired
+    if q0 is None:
+        q0 = scenario.simulation_q0
+    q0 = np.asarray(q0, float)
+    x0 = consistent_state(system.modes[0], q0, np.asarray(desired.qdot(t0), float))
+    grid = refine_grid(t, substeps)
+    traj = simulate(system, x0, tau, delta, grid)
+    robot = scenario.robot
+    nv = robot.nv
+    X = traj.states(t)
+    q_meas = robot.model_to_measured(X[:, :nv])
+    trace = Trace(t, q_meas, tuple(robot.joint_names), source="featloc simulate")
+    if noise > 0:
+        trace = add_noise(trace, noise, seed)
+    positions = np.array([robot.tip_position(x[:nv])[[0, 2]] for x in traj.x_minus]).reshape(-1, 2)
+    truth = Truth(seq, np.asarray(traj.tau, float), np.asarray(traj.delta, float), positions, x0)
+    return trace, truth
+
+
+def ik_tip_path(robot, tip_xz: np.ndarray, q_init: np.ndarray, *, posture: np.ndarray | None = None,
+                posture_gain: float = 0.2, iterations: int = 100, tol: float = 1e-10) -> np.ndarray:
+    """Joint angles placing the tip at each (x, z) of ``tip_xz`` (N, 2): Gauss-Newton on the tip task with a
+    null-space pull towards ``posture`` for redundant robots, warm-started along the path."""
+    q = np.asarray(q_init, float).copy()
+    posture = q.copy() if posture is None else np.asarray(posture, float)
+    out = np.empty((len(tip_xz), robot.nv))
+    eye = np.eye(robot.nv)
+    for i, target in enumerate(np.asarray(tip_xz, float)):
+        for _ in range(iterations):
+            err = target - robot.tip_position(q)[[0, 2]]
+            J = robot.tip_jacobian(q)[[0, 2]]
+            Jp = np.linalg.pinv(J, rcond=1e-6)
+            q = q + Jp @ err + (eye - Jp @ J) @ (posture_gain * (posture - q))
+            if np.linalg.norm(err) < tol:
+                break
+        out[i] = q
+    return out
