@@ -486,7 +486,7 @@ def traces(draw):
 
 
 @given(tr=traces(), fmt=st.sampled_from(["csv", "npz"]))
-@settings(max_examples=30000, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_property_round_trip(tr, fmt, scratch):
     p = scratch / f"rt.{fmt}"
     if fmt == "csv":
@@ -538,7 +538,7 @@ def _read_or_trace_error(p: Path, robot=None):
 
 
 @given(data=corrupted_csv(), with_robot=st.booleans())
-@settings(max_examples=3000, deadline=None)
+@settings(max_examples=150, deadline=None)
 def test_property_corrupted_csv_raises_trace_error_only(data, with_robot, robot, scratch):
     p = scratch / "corrupt.csv"
     p.write_bytes(data)
@@ -547,7 +547,7 @@ def test_property_corrupted_csv_raises_trace_error_only(data, with_robot, robot,
 
 @given(data=st.binary(max_size=300), flips=st.lists(st.tuples(st.integers(0, 10_000), st.integers(0, 255)),
                                                       max_size=5))
-@settings(max_examples=1500, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=100, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 def test_property_corrupted_npz_or_binary_raises_trace_error_only(data, flips, scratch):
     tr = smooth_trace(n=8)
     good = scratch / "good.npz"

@@ -1,0 +1,100 @@
+"""Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) against central finite differences of J.
+
+The adjoints are the paper's continuous ones, integrated with RK4 on the same nodes as the state, so they
+agree with the finite differences of the computed J up to the integration error, O(h^4); the tests use four
+RK4 steps per 1 ms sample (substeps=4), where that error is below the 1e-5 the issue asks for.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from conftest import fd_jacobian
+from featloc.adjoints import sensitivities
+from featloc.localization import build_problem
+from featloc.measurement import add_noise, make_reference
+
+CASES = {
+    1: (("flat", "slope"), [0.25]),
+    2: (("flat", "slope", "flat"), [0.25, 0.333]),
+    4: (("flat", "slope", "flat", "slope", "flat"), [0.1, 0.2, 0.26, 0.333]),
+}
+
+
+def _problem(ledge, ledge_trace, K, noisy=False, partial=False, substeps=4):
+    trace, truth = ledge_trace
+    sigma = 0.0
+    if noisy:
+        trace = add_noise(trace, 0.02, seed=11)
+        sigma = 5.0
+    ref = make_reference(trace, ledge.robot, smoothing_sigma=sigma)
+    n = ledge.robot.nv
+    weights = None
+    if partial:  # only the base joint measured (paper Section IV-A)
+        weights = np.zeros(2 * n)
+        weights[[0, n]] = 1.0
+    seq, tau = CASES[K]
+    pb = build_problem(ledge, ref, seq, substeps=substeps, weights=weights)
+    rng = np.random.default_rng(K)
+    delta = 0.3 * rng.standard_normal((K, n))
+    return pb, np.concatenate((tau, delta.ravel()))
+
+
+def _steps(K, m):
+    return np.concatenate((np.full(K, 1e-7), np.full(K * m, 1e-6)))
+
+
+@pytest.mark.parametrize("K,noisy,partial", [(1, False, False), (2, False, False), (2, True, False),
+                                             (2, False, True), (4, True, False)])
+def test_gradient_matches_finite_differences(ledge, ledge_trace, K, noisy, partial):
+    pb, p = _problem(ledge, ledge_trace, K, noisy, partial)
+    _, res = pb.derivatives(p, hessian=False)
+    g_fd = fd_jacobian(lambda y: np.array([pb.cost(y)]), p, _steps(K, pb.m))[0]
+    err = np.max(np.abs(res.grad - g_fd)) / np.max(np.abs(g_fd))
+    assert err < 1e-5, err
+
+
+@pytest.mark.parametrize("K,noisy,partial", [(1, False, False), (2, True, False), (2, False, True),
+                                             (4, False, False)])
+def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, noisy, partial):
+    """Every Hessian entry against central differences of the adjoint gradient.
+
+    Entries mixing different parameters agree to 1e-5 of the Hessian's scale; the time-time diagonal carries
+    the O(h^3) effect of the RK4 step that ends at tau moving with it, measured here below 1e-3."""
+    pb, p = _problem(ledge, ledge_trace, K, noisy, partial)
+    traj = pb.trajectory(p)
+    res = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True, accurate=True)
+    H_fd = fd_jacobian(lambda y: pb.derivatives(y, hessian=False)[1].grad, p, _steps(K, pb.m))
+    H_fd = 0.5 * (H_fd + H_fd.T)
+    scale = np.max(np.abs(H_fd))
+    err = np.abs(res.hess - H_fd) / scale
+    diag_tt = np.zeros_like(err, dtype=bool)
+    diag_tt[np.arange(K), np.arange(K)] = True
+    assert np.max(err[~diag_tt]) < 1e-5, np.max(err[~diag_tt])
+    assert np.max(err[diag_tt]) < 1e-3, np.max(err[diag_tt])
+    assert np.allclose(res.hess, res.hess.T)
+    # the fast default (forward differences for D1^2 f, midpoint averages) stays close to it
+    fast = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True).hess
+    assert np.max(np.abs(fast - res.hess)) < 3e-2 * scale
+
+
+def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):
+    """Section II-C: one backward sweep whatever K; the count of D1f evaluations is the same for K=1 and K=4."""
+    counts = {}
+    for K in (1, 4):
+        pb, p = _problem(ledge, ledge_trace, K, substeps=1)
+        traj = pb.trajectory(p)
+        calls = {"n": 0}
+        for md in set(pb.system.modes):
+            orig = md.derivatives
+
+            def counted(*a, _orig=orig, **k):
+                calls["n"] += 1
+                return _orig(*a, **k)
+
+            object.__setattr__(md, "derivatives", counted)
+        sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=False)
+        counts[K] = calls["n"]
+    # nodes grow by one per extra impulse (tau is an extra node); nothing else
+    assert counts[4] - counts[1] <= 2 * 3 + 3
