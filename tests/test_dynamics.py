@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 import pytest
-
 from conftest import fd_jacobian
+
 from featloc.dynamics import JointPD, ModeDynamics
 from featloc.hybrid import plastic_impulse
 from featloc.simulation import hybrid_system
@@ -34,7 +34,7 @@ def test_first_derivatives_match_finite_differences(ledge, gravity):
             t = 0.13
             f, A, ft = md.derivatives(x, t, ws)
             assert np.allclose(f, md.f(x, t, ws), rtol=0, atol=1e-12)
-            A_fd = fd_jacobian(lambda y: md.f(y, t, ws), x, 1e-6)
+            A_fd = fd_jacobian(lambda y, md=md, t=t, ws=ws: md.f(y, t, ws), x, 1e-6)
             assert np.max(np.abs(A - A_fd)) < 1e-6 * np.max(np.abs(A))
             ft_fd = (md.f(x, t + 1e-6, ws) - md.f(x, t - 1e-6, ws)) / 2e-6
             assert np.max(np.abs(ft - ft_fd)) < 1e-6 * max(np.max(np.abs(ft)), 1.0)

@@ -1,0 +1,200 @@
+"""Command line: ``featloc simulate | localize | demo``.
+
+Every command reads the scenario TOML; outputs are written atomically, inputs are never modified.  Errors in
+the inputs are reported in one line naming the file and key, with exit status 2; a localization that does
+not converge exits with status 1 after writing its JSON.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from ._io import atomic_write_text
+
+
+def _floats(text: str, what: str) -> list[float]:
+    try:
+        return [float(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{what}: expected comma-separated numbers, got {text!r}") from None
+
+
+def _delta(text: str) -> list[list[float]]:
+    """``a,b,c;d,e,f``: one impulse per ';'-separated group."""
+    return [_floats(group, "--delta") for group in text.split(";") if group.strip()]
+
+
+def _json(obj) -> str:
+    def default(o):
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+        raise TypeError(type(o).__name__)
+
+    return json.dumps(obj, indent=2, default=default)
+
+
+def cmd_simulate(args) -> int:
+    from .measurement import write_trace
+    from .scenario import load_scenario
+    from .simulation import simulate_trace
+
+    sc = load_scenario(args.scenario)
+    tau = args.tau if args.tau is not None else list(sc.simulation.tau)
+    if not tau and sc.sequence and len(sc.sequence) > 1:
+        raise ValueError(f"{args.scenario}: give --tau or [simulation] tau (impulse times)")
+    sim = sc.simulation
+    noise = sim.noise if args.noise is None else args.noise
+    seed = sim.seed if args.seed is None else args.seed
+    trace, truth = simulate_trace(sc, tau, args.delta, t0=args.t0, tf=args.tf, dt=args.dt, noise=noise, seed=seed)
+    write_trace(args.out, trace)
+    print(f"wrote {args.out}: {trace.n_samples} samples of {trace.n_joints} joints, t = {trace.t0:g} .. "
+          f"{trace.tf:g} s, noise sigma = {noise:g} rad")
+    if args.truth:
+        atomic_write_text(args.truth, _json(truth.to_dict()))
+        print(f"wrote {args.truth}")
+    for k, (t, pos) in enumerate(zip(truth.tau, truth.positions, strict=True)):
+        print(f"  corner {k + 1}: tau = {t:.4f} s at x = {pos[0] * 1e3:8.3f} mm, z = {pos[1] * 1e3:8.3f} mm")
+    return 0
+
+
+def print_features(result, truth=None, file=sys.stdout) -> None:
+    """A readable table of the features (with the truth when known)."""
+    head = f"{'feature':>8} {'from->to':>16} {'tau [s]':>9} {'+-':>8} {'x [mm]':>9} {'z [mm]':>9}"
+    if truth is not None:
+        head += f" {'true tau':>9} {'err [ms]':>9} {'pos err [mm]':>12}"
+    print(head, file=file)
+    for f in result.features:
+        line = (f"{f.index + 1:>8} {f.from_mode + '->' + f.to_mode:>16} {f.time:9.4f} {f.time_std:8.1e} "
+                f"{f.position[0] * 1e3:9.3f} {f.position[1] * 1e3:9.3f}")
+        if truth is not None:
+            err = np.linalg.norm(f.position - truth.positions[f.index]) * 1e3
+            line += f" {truth.tau[f.index]:9.4f} {(f.time - truth.tau[f.index]) * 1e3:9.3f} {err:12.3f}"
+        print(line, file=file)
+
+
+def _write_result(result, path) -> None:
+    atomic_write_text(path, _json(result.to_dict()))
+
+
+def cmd_localize(args) -> int:
+    from .localization import localize
+    from .measurement import read_trace
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    trace = read_trace(args.trace, sc.robot)
+    res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
+                   max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations)
+    print(f"{'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
+          f"({res.elapsed_s:.2f} s): J = {res.cost:.6g}, |DJ| = {res.grad_norm:.3g}")
+    print_features(res)
+    if args.json:
+        _write_result(res, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        from .visualization import plot_localization
+
+        plot_localization(res, args.plot, trace=trace, robot=sc.robot)
+        print(f"wrote {args.plot}")
+    if not res.converged:
+        print(f"featloc localize: not converged: {res.reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def cmd_demo(args) -> int:
+    """Simulate the Section III ledge with noise, localize its two corners, print and save the result."""
+    from .localization import localize
+    from .measurement import write_trace
+    from .scenario import MeasurementSpec, load_scenario
+    from .simulation import simulate_trace
+
+    scenario = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "ledge_finger3r.toml"
+    sc = load_scenario(scenario)
+    out = Path(args.out)
+    print(f"featloc demo: {sc.name} ({scenario.name}), noise sigma = {args.noise:g} rad, seed {args.seed}")
+    trace, truth = simulate_trace(sc, sc.simulation.tau, noise=args.noise, seed=args.seed)
+    if args.noise > 0:
+        sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    write_trace(out / "trace.csv", trace)
+    atomic_write_text(out / "truth.json", _json(truth.to_dict()))
+    tau0 = [0.27, 0.35]
+    res = localize(sc, trace, tau0, substeps=args.substeps)
+    print(f"initial guess tau0 = {tau0}; {'converged' if res.converged else 'NOT converged'} after "
+          f"{res.iterations} iterations ({res.elapsed_s:.1f} s): |DJ| = {res.grad_norm:.2g}")
+    print_features(res, truth)
+    _write_result(res, out / "result.json")
+    written = ["trace.csv", "truth.json", "result.json"]
+    try:
+        from .visualization import plot_localization
+
+        plot_localization(res, out / "localization.png", truth=truth, trace=trace, robot=sc.robot)
+        written.append("localization.png")
+    except ImportError:  # matplotlib is a dependency; keep the demo's numbers even if plotting is broken
+        pass
+    print(f"wrote {', '.join(written)} to {out}/")
+    if not res.converged:
+        print(f"featloc demo: not converged: {res.reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="featloc", description=__doc__.splitlines()[0])
+    sub = p.add_subparsers(dest="command", required=True)
+
+    s = sub.add_parser("simulate", help="simulate a trace with known truth (plastic impacts unless --delta)")
+    s.add_argument("scenario")
+    s.add_argument("--tau", type=lambda v: _floats(v, "--tau"), default=None, help="impulse times, e.g. 0.247,0.329")
+    s.add_argument("--delta", type=_delta, default=None, help="velocity impulses 'a,b,c;d,e,f' (default: plastic)")
+    s.add_argument("--t0", type=float, default=None)
+    s.add_argument("--tf", type=float, default=None)
+    s.add_argument("--dt", type=float, default=None)
+    s.add_argument("--noise", type=float, default=None, help="Gaussian noise sigma on the joint angles, rad")
+    s.add_argument("--seed", type=int, default=None)
+    s.add_argument("--out", required=True, help="trace CSV to write")
+    s.add_argument("--truth", default=None, help="truth JSON to write")
+    s.set_defaults(func=cmd_simulate)
+
+    loc = sub.add_parser("localize", help="localize features from initial impulse times (Section II-B)")
+    loc.add_argument("scenario")
+    loc.add_argument("trace")
+    loc.add_argument("--tau0", type=lambda v: _floats(v, "--tau0"), required=True)
+    loc.add_argument("--delta0", type=_delta, default=None)
+    loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
+    loc.add_argument("--tol", type=float, default=1e-5, help="stop when |DJ| < tol")
+    loc.add_argument("--max-iter", type=int, default=60)
+    loc.add_argument("--sd-iterations", type=int, default=None,
+                     help="fixed number of steepest-descent iterations before Newton (default: automatic)")
+    loc.add_argument("--json", default=None)
+    loc.add_argument("--plot", default=None)
+    loc.set_defaults(func=cmd_localize)
+
+    d = sub.add_parser("demo", help="simulate the Section III ledge with noise and localize it")
+    d.add_argument("--out", default="featloc-demo")
+    d.add_argument("--noise", type=float, default=0.005)
+    d.add_argument("--seed", type=int, default=1)
+    d.add_argument("--substeps", type=int, default=2)
+    d.set_defaults(func=cmd_demo)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, FileNotFoundError) as exc:  # every input error of featloc is a ValueError subclass
+        print(f"featloc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,119 @@
+"""The optimizer against known truth on simulated data, its honesty about failure, and the CLI."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import LEDGE
+
+from featloc.cli import main
+from featloc.localization import LocalizationError, localize, modified_hessian
+from featloc.measurement import read_trace
+
+
+@pytest.fixture(scope="module")
+def noise_free_result(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    return localize(ledge, trace, [0.27, 0.35], delta0, substeps=2), truth
+
+
+def test_noise_free_converges_to_truth(noise_free_result):
+    """Section III: from tau0 = (0.270, 0.350) to the truth (0.247, 0.329), ending in Newton steps."""
+    res, truth = noise_free_result
+    assert res.converged, res.reason
+    assert res.grad_norm < 1e-5
+    assert res.iterations <= 20
+    assert abs(res.tau[0] - truth.tau[0]) < 1e-4
+    # the second (convex) corner carries a ~20x weaker impulse; its estimate is less sharp
+    assert abs(res.tau[1] - truth.tau[1]) < 5e-4
+    assert res.history["method"][-2] == "newton"
+    # quadratic convergence in the Newton phase: the last steps square the gradient norm (roughly)
+    g = np.asarray(res.history["grad_norm"])
+    assert g[-1] < 1e-3 * g[-3]
+    for f, pos in zip(res.features, truth.positions, strict=True):
+        assert np.linalg.norm(f.position - pos) < 1e-3  # within 1 mm
+    assert [(f.from_mode, f.to_mode) for f in res.features] == [("flat", "slope"), ("slope", "flat")]
+
+
+def test_noisy_trace_converges(ledge, ledge_trace):
+    """sigma = 0.005 rad, smoothed (sigma_G = 5 samples) and splined: converges, within 10 ms of the truth
+    (seed 4 gives 7 ms on the first corner: the noisy accuracy is worse than the paper's, see issue 3)."""
+    from featloc.measurement import add_noise
+    from featloc.scenario import MeasurementSpec
+
+    trace, truth = ledge_trace
+    noisy = add_noise(trace, 0.005, seed=4)
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    res = localize(sc, noisy, [0.27, 0.35], substeps=2)
+    assert res.converged, res.reason
+    assert np.all(np.abs(res.tau - truth.tau) < 1e-2)
+    assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)
+
+
+def test_non_convergence_is_reported(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    res = localize(ledge, trace, [0.27, 0.35], max_iter=2)
+    assert not res.converged
+    assert "maximum number of iterations" in res.reason
+    assert np.all(np.isfinite(res.tau)) and 0 < res.tau[0] < res.tau[1] < 0.38
+
+
+@pytest.mark.parametrize("tau0,msg", [([0.35, 0.27], "strictly increasing"), ([0.27, 0.27], "strictly increasing"),
+                                      ([0.27, 0.5], "inside the horizon"), ([0.27], "expected 2 impulse times")])
+def test_bad_initial_times(ledge, ledge_trace, tau0, msg):
+    with pytest.raises(ValueError, match=msg):
+        localize(ledge, ledge_trace[0], tau0)
+
+
+def test_bad_delta0_shape(ledge, ledge_trace):
+    with pytest.raises(LocalizationError, match="delta0 must have shape"):
+        localize(ledge, ledge_trace[0], [0.27, 0.35], np.zeros((2, 2)))
+
+
+def test_modified_hessian_replaces_non_positive_eigenvalues():
+    H = np.diag([4.0, -2.0, 1e-20])
+    Hs, pd = modified_hessian(H)
+    assert not pd
+    assert np.allclose(np.linalg.eigvalsh(Hs), [1.0, 1.0, 4.0])
+    assert modified_hessian(np.diag([3.0, 2.0]))[1]
+
+
+def test_cli_simulate_and_localize(tmp_path, capsys):
+    trace_csv, truth_json, out_json = tmp_path / "t.csv", tmp_path / "truth.json", tmp_path / "r.json"
+    assert main(["simulate", str(LEDGE), "--tau", "0.247,0.329", "--out", str(trace_csv),
+                 "--truth", str(truth_json)]) == 0
+    truth = json.loads(truth_json.read_text())
+    assert truth["tau"] == [0.247, 0.329]
+    before = trace_csv.read_bytes()
+    code = main(["localize", str(LEDGE), str(trace_csv), "--tau0", "0.27,0.35", "--json", str(out_json)])
+    assert code == 0
+    assert trace_csv.read_bytes() == before  # inputs are never modified
+    res = json.loads(out_json.read_text())
+    for key in ("sequence", "tau", "delta", "tau_std", "features", "cost", "grad_norm", "iterations",
+                "converged", "history", "elapsed_s"):
+        assert key in res
+    assert res["converged"] is True
+    assert abs(res["features"][0]["time"] - 0.247) < 1e-3
+    assert set(res["features"][0]) >= {"time", "position", "from", "to"}
+    assert len(read_trace(trace_csv).t) == 381
+
+
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    assert main(["localize", str(LEDGE), str(tmp_path / "missing.csv"), "--tau0", "0.27,0.35"]) == 2
+    err = capsys.readouterr().err
+    assert "missing.csv" in err and "Traceback" not in err
+    code = main(["localize", str(LEDGE), str(tmp_path / "missing.csv"), "--tau0", "0.27,0.35", "--max-iter", "1"])
+    assert code == 2
+
+
+def test_cli_non_convergence_exit_status(tmp_path, capsys):
+    trace_csv, out_json = tmp_path / "t.csv", tmp_path / "r.json"
+    main(["simulate", str(LEDGE), "--out", str(trace_csv)])
+    code = main(["localize", str(LEDGE), str(trace_csv), "--tau0", "0.27,0.35", "--max-iter", "1",
+                 "--json", str(out_json)])
+    assert code == 1
+    assert "not converged" in capsys.readouterr().err
+    assert json.loads(out_json.read_text())["converged"] is False
