@@ -1,0 +1,58 @@
+"""Impulsive hybrid trajectories: the impulse map, exact stepping to tau, smoothness of J in tau, RK4 order."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from featloc.localization import build_problem, refine_grid
+from featloc.measurement import make_reference
+from featloc.simulation import hybrid_system
+
+
+def test_impulse_map_and_continuity(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    system = hybrid_system(ledge, ledge.sequence)
+    from featloc.hybrid import simulate
+
+    delta = np.array([[0.1, -0.5, 2.0], [0.0, 0.2, -0.3]])
+    tau = np.array([0.2473, 0.3311])  # off the 1 ms grid
+    traj = simulate(system, truth.x0, tau, delta, trace.t)
+    n = 3
+    for k in range(2):
+        assert traj.segments[k].t[-1] == tau[k] and traj.segments[k + 1].t[0] == tau[k]
+        assert np.array_equal(traj.x_minus[k][:n], traj.x_plus[k][:n])  # q continuous
+        assert np.allclose(traj.x_plus[k][n:] - traj.x_minus[k][n:], delta[k], atol=1e-15)  # jump = delta
+
+
+def test_cost_is_smooth_in_tau_across_grid_points(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    ref = make_reference(trace, ledge.robot)
+    pb = build_problem(ledge, ref, substeps=1)
+    base = np.concatenate((truth.tau, truth.delta.ravel()))
+    taus = 0.247 + np.linspace(-2.5e-3, 2.5e-3, 41)  # crosses several sample instants
+    J = []
+    for t in taus:
+        p = base.copy()
+        p[0] = t
+        J.append(pb.cost(p))
+    J = np.array(J)
+    # second differences stay small and regular: no jumps where tau crosses a node
+    d2 = np.diff(J, 2)
+    assert np.max(np.abs(d2)) < 20 * np.median(np.abs(d2)) + 1e-12
+
+
+def test_rk4_converges_at_fourth_order(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    system = hybrid_system(ledge, ledge.sequence)
+    from featloc.hybrid import simulate
+
+    t = trace.t[:101]
+    ends = []
+    for sub in (1, 2, 4, 16):
+        traj = simulate(hybrid_system(ledge, ("flat",)), truth.x0, [], None, refine_grid(t, sub))
+        ends.append(traj.segments[-1].x[-1])
+    e1 = np.linalg.norm(ends[0] - ends[-1])
+    e2 = np.linalg.norm(ends[1] - ends[-1])
+    e4 = np.linalg.norm(ends[2] - ends[-1])
+    assert e1 / e2 > 10 and e2 / e4 > 10  # ~16 for a 4th-order method
+    assert system.n_impulses == 2
