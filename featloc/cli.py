@@ -8,6 +8,7 @@ not converge exits with status 1 after writing its JSON.
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import sys
 from pathlib import Path
@@ -15,6 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from ._io import atomic_write_text
+
+# Modules that add their own subcommands with ``register_cli(subparsers)`` (each sets ``func`` to a
+# ``f(args) -> int``), so that features live in the module of their concept, not in one big CLI file.
+PLUGIN_MODULES: tuple[str, ...] = ()
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -183,6 +188,8 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--seed", type=int, default=1)
     d.add_argument("--substeps", type=int, default=2)
     d.set_defaults(func=cmd_demo)
+    for module in PLUGIN_MODULES:
+        importlib.import_module(module).register_cli(sub)
     return p
 
 
