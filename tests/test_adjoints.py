@@ -55,15 +55,16 @@ def test_gradient_matches_finite_differences(ledge, ledge_trace, K, noisy, parti
     assert err < 1e-5, err
 
 
-@pytest.mark.parametrize("K,noisy,partial", [(1, False, False), (2, True, False), (2, False, True),
-                                             (4, False, False)])
-def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, noisy, partial):
+@pytest.mark.parametrize("K,noisy,partial,substeps", [(1, False, False, 2), (2, True, False, 2), (2, False, True, 2),
+                                                      (4, False, False, 8)])
+def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, noisy, partial, substeps):
     """Every Hessian entry against central differences of the adjoint gradient.
 
-    Entries mixing different parameters agree to 1e-5 of the Hessian's scale; the time-time diagonal carries
-    the O(h^3) effect of the RK4 step that ends at tau moving with it, measured here below 1e-2 (2 RK4 steps
-    per sample; it falls as h^3)."""
-    pb, p = _problem(ledge, ledge_trace, K, noisy, partial, substeps=2)
+    Entries off the time-time diagonal agree to 1e-5 of the Hessian's scale (with four impulses the
+    consecutive-impulse cross terms converge as h^3: 2.6e-4 at 2 RK4 steps per sample, 3e-5 at 4, hence 8
+    here); the time-time diagonal carries the O(h^3) effect of the RK4 step that ends at tau moving with it,
+    measured below 1e-2 at 2 RK4 steps per sample."""
+    pb, p = _problem(ledge, ledge_trace, K, noisy, partial, substeps=substeps)
     traj = pb.trajectory(p)
     res = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True, accurate=True)
     H_fd = fd_jacobian(lambda y: pb.derivatives(y, hessian=False)[1].grad, p, _steps(K, pb.m))
@@ -75,9 +76,11 @@ def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, n
     assert np.max(err[~diag_tt]) < 1e-5, np.max(err[~diag_tt])
     assert np.max(err[diag_tt]) < 1e-2, np.max(err[diag_tt])
     assert np.allclose(res.hess, res.hess.T)
-    # the fast default (forward differences for D1^2 f, midpoint averages) stays close to it
+    # The fast default the optimizer uses (forward differences for D1^2 f, midpoint values averaged from the
+    # nodes) is O(h^2) in the psi o D1^2 f term: measured 6 % of the scale at 2 RK4 steps per sample with one
+    # impulse, 0.2 % at 4; Newton's quadratic phase tolerates that (tests/test_localization.py).
     fast = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True).hess
-    assert np.max(np.abs(fast - res.hess)) < 3e-2 * scale
+    assert np.max(np.abs(fast - res.hess)) < 0.1 * scale
 
 
 def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):

@@ -1,0 +1,225 @@
+"""Benchmark of feature localization (featloc.localization), measured in one run.
+
+(a) ours (``localize``: steepest descent then Newton on the adjoint gradient and Hessian) vs
+    ``scipy.optimize.minimize(method="BFGS")`` with finite-difference gradients of ``pb.cost`` -- same problem
+    (substeps=2), same initial guess, BFGS capped at maxiter=200 and a wall-time guard;
+(b) real-time factor = wall time of our localization / trace duration (0.38 s);
+(c) time of one gradient+Hessian evaluation ``pb.derivatives(p, hessian=True)`` vs the sample step dt
+    (substeps=1), with the exponent of a log-log fit;
+(d) the same time vs the number of impulses K = 1..6 on the 0.38 s trace (sequences alternating flat/slope);
+(e) one gradient+Hessian evaluation / one forward simulation ``pb.trajectory(p)`` (the paper counts
+    n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x).
+
+Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SECONDS]
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+import scipy
+from scipy.optimize import minimize
+
+from featloc.localization import build_problem, localize
+from featloc.measurement import make_reference
+from featloc.scenario import load_scenario
+from featloc.simulation import simulate_trace
+
+ROOT = Path(__file__).resolve().parents[1]
+DEFAULT_SCENARIO = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"
+TAU0 = [0.27, 0.35]
+DTS = (2e-3, 1e-3, 5e-4, 2.5e-4)
+KS = (1, 2, 3, 4, 5, 6)
+
+
+class _WallTime(Exception):
+    pass
+
+
+def timed(fn, repeat: int) -> tuple[float, object]:
+    """(median seconds over ``repeat`` calls, last return value)."""
+    ts, out = [], None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn()
+        ts.append(time.perf_counter() - t0)
+    return statistics.median(ts), out
+
+
+def loglog_slope(x, y) -> float:
+    return float(np.polyfit(np.log(x), np.log(y), 1)[0])
+
+
+def run_bfgs(pb, p0, maxiter: int, wall: float):
+    """BFGS with scipy's 2-point finite-difference gradient of pb.cost; stops at ``wall`` seconds."""
+    state = {"nfev": 0, "best": (np.inf, p0.copy()), "nit": 0, "bad": 0}
+    start = time.perf_counter()
+
+    def fun(p):
+        if time.perf_counter() - start > wall:
+            raise _WallTime
+        state["nfev"] += 1
+        try:
+            c = float(pb.cost(p))
+        except (ValueError, FloatingPointError):  # impulse times out of order / outside horizon, divergence
+            state["bad"] += 1
+            return 1e6
+        if not np.isfinite(c):
+            state["bad"] += 1
+            return 1e6
+        if c < state["best"][0]:
+            state["best"] = (c, np.array(p, float))
+        return c
+
+    def cb(xk):
+        state["nit"] += 1
+
+    reason = ""
+    res = None
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            res = minimize(fun, p0, method="BFGS", callback=cb, options={"maxiter": maxiter, "gtol": 1e-5})
+            reason = res.message
+            p = res.x
+        except _WallTime:
+            reason = f"wall-time guard ({wall:.0f} s) hit"
+            p = state["best"][1]
+    elapsed = time.perf_counter() - start
+    try:
+        cost = float(pb.cost(p))
+    except (ValueError, FloatingPointError):
+        cost = state["best"][0]
+    return {"p": p, "cost": cost, "nit": state["nit"], "nfev": state["nfev"], "elapsed": elapsed,
+            "reason": str(reason), "bad": state["bad"], "success": bool(res is not None and res.success)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repeats, shorter BFGS guard")
+    ap.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
+    ap.add_argument("--bfgs-wall", type=float, default=None, help="BFGS wall-time guard, s (60; quick 15)")
+    args = ap.parse_args(argv)
+    repeat = 1 if args.quick else 3
+    wall = args.bfgs_wall if args.bfgs_wall is not None else (15.0 if args.quick else 60.0)
+    t_start = time.perf_counter()
+
+    sc = load_scenario(args.scenario)
+    trace, truth = simulate_trace(sc, sc.simulation.tau, noise=0.0)
+    duration = float(trace.t[-1] - trace.t[0])
+    ref = make_reference(trace, sc.robot)
+    K0 = len(truth.tau)
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    tau0 = np.asarray(TAU0, float)
+    p0 = np.concatenate((tau0, delta0.ravel()))
+    pb2 = build_problem(sc, ref, substeps=2)
+    print(f"featloc localization benchmark  (scenario {Path(args.scenario).name}, trace {duration:.2f} s at "
+          f"dt={sc.simulation.dt:g}, K={K0}, true tau={truth.tau.tolist()}, repeats={repeat}"
+          f"{', quick' if args.quick else ''})")
+    print(f"numpy {np.__version__}, scipy {scipy.__version__}")
+
+    # (a) + (b) ---------------------------------------------------------------------------------------------
+    print("\n(a) ours vs scipy BFGS (FD gradients), substeps=2, tau0=%s, delta0 = truth.delta + 0.05 sign"
+          % TAU0)
+    ours = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=2)
+    ours_cost_check = pb2.cost(np.concatenate((ours.tau, ours.delta.ravel())))
+    n_der = len(ours.history["cost"])
+    print(f"  ours : cost {ours.cost:.6e} (re-evaluated {ours_cost_check:.6e}), iterations {ours.iterations}, "
+          f"converged {ours.converged} ({ours.reason}), wall {ours.elapsed_s:.2f} s, "
+          f"tau {np.round(ours.tau, 5).tolist()}, |tau-tau*|max {np.max(np.abs(ours.tau - truth.tau)):.2e}")
+    print(f"         methods: {' '.join(m[0] for m in ours.history['method'])}  "
+          f"(s=steepest, n=newton); {n_der} gradient+Hessian evaluations")
+    bf = run_bfgs(pb2, p0, 200, wall)
+    bf_tau = bf["p"][:K0]
+    print(f"  BFGS : cost {bf['cost']:.6e}, iterations {bf['nit']}, cost evaluations {bf['nfev']} "
+          f"({bf['bad']} infeasible), wall {bf['elapsed']:.2f} s, stop: {bf['reason']}; "
+          f"tau {np.round(bf_tau, 5).tolist()}, |tau-tau*|max {np.max(np.abs(bf_tau - truth.tau)):.2e}")
+    cost_true = pb2.cost(np.concatenate((truth.tau, truth.delta.ravel())))
+    p_cost0 = pb2.cost(p0)
+    print(f"  initial cost {p_cost0:.6e}; cost at the true (tau, delta) {cost_true:.6e}")
+    r_time = bf["elapsed"] / ours.elapsed_s
+    r_cost = bf["cost"] / ours.cost
+    print(f"  ratio BFGS/ours: wall {r_time:.2f}x, final cost {r_cost:.3g}x, iterations "
+          f"{bf['nit']}/{ours.iterations}")
+    rtf = ours.elapsed_s / duration
+    per_it = ours.elapsed_s / max(ours.iterations, 1)
+    print(f"\n(b) real-time factor = {ours.elapsed_s:.2f} s / {duration:.2f} s = {rtf:.1f} "
+          f"({per_it:.2f} s per iteration incl. line search)")
+
+    # (c) ---------------------------------------------------------------------------------------------------
+    print("\n(c) gradient+Hessian time vs dt (substeps=1, evaluated at the true tau, delta)")
+    rows_c = []
+    for dt in DTS:
+        tr, th = simulate_trace(sc, sc.simulation.tau, dt=dt)
+        pb = build_problem(sc, make_reference(tr, sc.robot), substeps=1)
+        p = np.concatenate((th.tau, th.delta.ravel()))
+        t_d, _ = timed(lambda: pb.derivatives(p, hessian=True), repeat)
+        t_f, _ = timed(lambda: pb.trajectory(p), repeat)
+        rows_c.append((dt, pb.grid.size, t_d, t_f))
+        print(f"  dt={dt:<8g} N={pb.grid.size:5d}  derivatives {t_d:7.3f} s  trajectory {t_f:6.3f} s  "
+              f"({t_d / pb.grid.size * 1e3:.2f} ms per grid point)")
+    exp_c = loglog_slope([1 / r[0] for r in rows_c], [r[2] for r in rows_c])
+    exp_cf = loglog_slope([1 / r[0] for r in rows_c], [r[3] for r in rows_c])
+    print(f"  log-log fit: derivatives time ~ (1/dt)^{exp_c:.2f}; trajectory ~ (1/dt)^{exp_cf:.2f}")
+
+    # (d) ---------------------------------------------------------------------------------------------------
+    print(f"\n(d) gradient+Hessian time vs number of impulses K (same {duration:.2f} s trace, substeps=1)")
+    ref1 = ref
+    rows_d = []
+    for K in KS:
+        seq = tuple("flat" if i % 2 == 0 else "slope" for i in range(K + 1))
+        pb = build_problem(sc, ref1, seq, substeps=1)
+        tau = np.linspace(0.05, 0.35, K + 2)[1:-1]
+        p = np.concatenate((tau, np.zeros(K * pb.m)))
+        t_d, _ = timed(lambda: pb.derivatives(p, hessian=True), repeat)
+        rows_d.append((K, p.size, t_d))
+        print(f"  K={K}  params={p.size:2d}  derivatives {t_d:6.3f} s  ({t_d / rows_d[0][2]:.2f}x K=1)"
+              f"  seq={','.join(seq)}")
+    exp_d = loglog_slope([r[0] for r in rows_d], [r[2] for r in rows_d])
+    print(f"  log-log fit: time ~ K^{exp_d:.2f}")
+
+    # (e) ---------------------------------------------------------------------------------------------------
+    print("\n(e) one gradient+Hessian evaluation / one forward simulation (substeps=2 problem of (a))")
+    p_true = np.concatenate((truth.tau, truth.delta.ravel()))
+    t_de, _ = timed(lambda: pb2.derivatives(p_true, hessian=True), repeat)
+    t_ge, _ = timed(lambda: pb2.derivatives(p_true, hessian=False), repeat)
+    t_fe, _ = timed(lambda: pb2.trajectory(p_true), repeat)
+    nx = 2 * sc.robot.nv
+    n_paper = 42  # the paper's integration count for gradient + Hessian (as stated in the issue), vs nx = 6
+    paper = n_paper / nx
+    print(f"  trajectory {t_fe:.3f} s, gradient only {t_ge:.3f} s, gradient+Hessian {t_de:.3f} s")
+    print(f"  gradient+Hessian / trajectory = {t_de / t_fe:.1f}x  (paper's count n(2n+1)/n = "
+          f"{n_paper}/{nx} = {paper:.0f}x); gradient / trajectory = {t_ge / t_fe:.1f}x")
+
+    total = time.perf_counter() - t_start
+    # summary -----------------------------------------------------------------------------------------------
+    print("\n## Summary (markdown)\n")
+    print(f"Scenario `{Path(args.scenario).name}`, {duration:.2f} s trace, K={K0}, numpy {np.__version__}, "
+          f"scipy {scipy.__version__}{', quick mode' if args.quick else ''}.\n")
+    print("| item | ours | baseline | ratio |")
+    print("|---|---:|---:|---:|")
+    print(f"| (a) final cost (substeps=2) | {ours.cost:.4e} | BFGS+FD {bf['cost']:.4e} | {r_cost:.3g}× |")
+    print(f"| (a) iterations | {ours.iterations} | {bf['nit']} ({bf['nfev']} cost evals) | – |")
+    print(f"| (a) wall time | {ours.elapsed_s:.1f} s | {bf['elapsed']:.1f} s"
+          f"{' (guard)' if 'guard' in bf['reason'] else ''} | {r_time:.2f}×{' (lower bound)' if 'guard' in bf['reason'] else ''} |")
+    print(f"| (a) max abs tau error | {np.max(np.abs(ours.tau - truth.tau)):.1e} s | "
+          f"{np.max(np.abs(bf_tau - truth.tau)):.1e} s | – |")
+    print(f"| (b) real-time factor | {rtf:.1f} | – | – |")
+    for dt, N, t_d, _t_f in rows_c:
+        print(f"| (c) grad+Hess, dt={dt:g} (N={N}) | {t_d:.2f} s | – | – |")
+    print(f"| (c) exponent, time ∝ (1/dt)^p | p = {exp_c:.2f} | – | – |")
+    for K, npar, t_d in rows_d:
+        print(f"| (d) grad+Hess, K={K} ({npar} params) | {t_d:.2f} s | – | {t_d / rows_d[0][2]:.2f}× K=1 |")
+    print(f"| (d) exponent, time ∝ K^p | p = {exp_d:.2f} | – | – |")
+    print(f"| (e) grad+Hess / forward simulation | {t_de / t_fe:.1f}× | paper count {paper:.0f}× | – |")
+    print(f"\n(total benchmark time {total:.0f} s)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
