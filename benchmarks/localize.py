@@ -37,7 +37,7 @@ DTS = (2e-3, 1e-3, 5e-4, 2.5e-4)
 KS = (1, 2, 3, 4, 5, 6)
 
 
-class _WallTime(Exception):
+class _WallTimeError(Exception):
     pass
 
 
@@ -62,7 +62,7 @@ def run_bfgs(pb, p0, maxiter: int, wall: float):
 
     def fun(p):
         if time.perf_counter() - start > wall:
-            raise _WallTime
+            raise _WallTimeError
         state["nfev"] += 1
         try:
             c = float(pb.cost(p))
@@ -87,7 +87,7 @@ def run_bfgs(pb, p0, maxiter: int, wall: float):
             res = minimize(fun, p0, method="BFGS", callback=cb, options={"maxiter": maxiter, "gtol": 1e-5})
             reason = res.message
             p = res.x
-        except _WallTime:
+        except _WallTimeError:
             reason = f"wall-time guard ({wall:.0f} s) hit"
             p = state["best"][1]
     elapsed = time.perf_counter() - start
@@ -124,8 +124,7 @@ def main(argv=None) -> int:
     print(f"numpy {np.__version__}, scipy {scipy.__version__}")
 
     # (a) + (b) ---------------------------------------------------------------------------------------------
-    print("\n(a) ours vs scipy BFGS (FD gradients), substeps=2, tau0=%s, delta0 = truth.delta + 0.05 sign"
-          % TAU0)
+    print(f"\n(a) ours vs scipy BFGS (FD gradients), substeps=2, tau0={TAU0}, delta0 = truth.delta + 0.05 sign")
     ours = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=2)
     ours_cost_check = pb2.cost(np.concatenate((ours.tau, ours.delta.ravel())))
     n_der = len(ours.history["cost"])
@@ -205,8 +204,9 @@ def main(argv=None) -> int:
     print("|---|---:|---:|---:|")
     print(f"| (a) final cost (substeps=2) | {ours.cost:.4e} | BFGS+FD {bf['cost']:.4e} | {r_cost:.3g}× |")
     print(f"| (a) iterations | {ours.iterations} | {bf['nit']} ({bf['nfev']} cost evals) | – |")
-    print(f"| (a) wall time | {ours.elapsed_s:.1f} s | {bf['elapsed']:.1f} s"
-          f"{' (guard)' if 'guard' in bf['reason'] else ''} | {r_time:.2f}×{' (lower bound)' if 'guard' in bf['reason'] else ''} |")
+    guard = "guard" in bf["reason"]
+    print(f"| (a) wall time | {ours.elapsed_s:.1f} s | {bf['elapsed']:.1f} s{' (guard)' if guard else ''} | "
+          f"{r_time:.2f}×{' (lower bound)' if guard else ''} |")
     print(f"| (a) max abs tau error | {np.max(np.abs(ours.tau - truth.tau)):.1e} s | "
           f"{np.max(np.abs(bf_tau - truth.tau)):.1e} s | – |")
     print(f"| (b) real-time factor | {rtf:.1f} | – | – |")

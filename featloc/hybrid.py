@@ -179,6 +179,15 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     x_plus = np.empty((K, nx))
     deltas = np.empty((K, system.impulse.m)) if plastic else delta
     J = 0.0
+    with np.errstate(over="ignore", invalid="ignore"):  # divergence is detected and reported below
+        J = _integrate(system, x, bounds, grid, reference, Q, plastic, deltas, x_minus, x_plus, segments, ws)
+    return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
+
+
+def _integrate(system, x, bounds, grid, reference, Q, plastic, deltas, x_minus, x_plus, segments, ws) -> float:
+    """RK4 through every segment (fills ``segments``, ``x_minus``, ``x_plus``); returns J."""
+    nx = system.nx
+    J = 0.0
     for i, mode in enumerate(system.modes):
         if i > 0:
             x_minus[i - 1] = x
@@ -214,8 +223,8 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
             F[k] = k1
             x = x + hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
             X[k + 1] = x
-        F[m - 1] = mode.f(x, nodes[-1], ws)
-        if not np.all(np.isfinite(X)):
+        if not (np.all(np.isfinite(X)) and np.isfinite(J)):
             raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
+        F[m - 1] = mode.f(x, nodes[-1], ws)
         segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
-    return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
+    return J

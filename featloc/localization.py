@@ -145,14 +145,18 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq)
 
 
-def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float = 1.0):
+def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float | str = 1.0):
     """Section II-B-2: eigenvalues close to zero or negative are replaced, ``H = P lambda* P^T``.
 
+    ``replacement`` is the new value (the paper's 1) or ``"abs"`` for ``max(|lambda|, threshold * max|lambda|)``.
     Returns (H*, positive_definite) where the flag says no eigenvalue needed replacing."""
     lam, P = np.linalg.eigh(0.5 * (H + H.T))
     scale = max(np.max(np.abs(lam)), 1e-300)
     bad = lam <= threshold * scale
-    lam_star = np.where(bad, replacement, lam)
+    if replacement == "abs":
+        lam_star = np.where(bad, np.maximum(np.abs(lam), threshold * scale), lam)
+    else:
+        lam_star = np.where(bad, float(replacement), lam)
     return (P * lam_star) @ P.T, not bool(np.any(bad))
 
 
@@ -180,14 +184,18 @@ def initial_delta(reference, tau0: np.ndarray, window: float) -> np.ndarray:
 
 def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, max_iter: int = 60,
              steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
-             eig_threshold: float = 1e-12, eig_replacement: float = 1.0, max_backtracks: int = 40,
+             eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
              max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
              callback=None) -> tuple[np.ndarray, dict]:
     """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
 
-    ``steepest_descent_iterations=None`` switches automatically: Newton is used from the first iteration at
-    which the Hessian is positive definite and its step passes the Armijo test at full length; before that,
-    steepest descent.  An integer reproduces the paper's fixed count (10 in Section III).
+    ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
+    Hessian with non-positive eigenvalues replaced (Newton where the Hessian is positive definite, the paper's
+    quasi-Newton otherwise) when its Armijo line search succeeds, else a steepest-descent step; where the
+    Hessian is indefinite both are tried and the lower cost wins.  An integer reproduces the paper's fixed
+    count (10 in Section III).  ``eig_replacement``: the value for replaced eigenvalues, a number (the paper
+    uses 1) or ``"abs"`` (default: their magnitude, floored at ``eig_threshold`` times the largest, which
+    keeps the step's scale right when tau and delta curvatures differ by orders of magnitude).
     Returns ``(p, info)`` with the history and the last adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
@@ -206,7 +214,6 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     if max_tau_step is None:
         max_tau_step = 0.02 * (tf - t0)
     hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": []}
-    phase_newton = False
     sd_alpha = np.inf
     converged, reason = False, f"maximum number of iterations ({max_iter}) reached"
     traj, res = None, None
@@ -235,11 +242,10 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 break
             Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
             z_newton = -np.linalg.solve(Hs, g)
-            if steepest_descent_iterations is not None:
-                use_newton = it >= steepest_descent_iterations
-            else:
-                use_newton = phase_newton or pd
+            # automatic: the (modified) Newton step first, steepest descent when its line search fails
+            use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
             accepted = False
+            best = None  # (J_new, alpha, z, method)
             for method in (("newton", "steepest") if use_newton else ("steepest",)):
                 z = z_newton if method == "newton" else -g
                 slope = float(g @ z)
@@ -260,18 +266,20 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                     except FloatingPointError:
                         Jn = np.inf
                     if np.isfinite(Jn) and Jn <= J + armijo_c * alpha * slope:
-                        accepted = True
+                        if method == "steepest":
+                            sd_alpha = alpha * 4.0
+                        if best is None or Jn < best[0]:
+                            best = (Jn, alpha, z, method if (method == "steepest" or pd) else "quasi-newton")
                         break
                     alpha *= 0.5
-                if accepted:
-                    if method == "newton":
-                        phase_newton = phase_newton or alpha == 1.0 or steepest_descent_iterations is not None
-                    else:
-                        sd_alpha = alpha * 4.0
-                    break
+                if best is not None and (pd or not use_newton):
+                    break  # a positive-definite Newton step is taken as is
+            if best is not None:
+                accepted = True
+                _, alpha, z, method = best
             if not accepted:
                 reason = (f"line search found no decrease at |DJ| = {gn:.3g} (the adjoint gradient's accuracy "
-                          "is limited by the integration step; try substeps=2)")
+                          "is limited by the integration step: more substeps make it finer)")
                 hist["step"].append(0.0)
                 hist["method"].append("failed")
                 break
@@ -298,7 +306,7 @@ def _corner(robot, tip: np.ndarray, n_before: np.ndarray, n_after: np.ndarray) -
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
-             substeps: int = 1, delta_window: float | None = None, **options) -> LocalizationResult:
+             substeps: int = 2, delta_window: float | None = None, **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
