@@ -108,10 +108,14 @@ class ModeDynamics:
         pin.forwardKinematics(model, data, q, v, ws.zero)
         vel = pin.getFrameVelocity(model, data, fid, LWA).linear
         gamma = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
-        M = pin.crba(model, data, q)
-        M = np.triu(M) + np.triu(M, 1).T
-        h = pin.rnea(model, data, q, v, ws.zero)  # Coriolis, centrifugal and gravity terms
-        tau = ctrl.kp * (ctrl.desired.q(t) - q) - ctrl.kd * v - self.robot.damping * v
+        # M^-1 from Pinocchio (upper triangle filled): the KKT system is then solved by its Schur complement
+        Minv = pin.computeMinverse(model, data, q)
+        il = ws.lower
+        Minv[il] = Minv.T[il]
+        Minv = Minv.copy()
+        h = pin.nonLinearEffects(model, data, q, v)  # Coriolis, centrifugal and gravity terms
+        qd, _ = ws.desired(ctrl.desired, t)
+        tau = ctrl.kp * (qd - q) - (ctrl.kd + self.robot.damping) * v
         if ctrl.gravity_compensation:
             tau = tau + pin.computeGeneralizedGravity(model, data, q)
         vt = self.tangent @ vel
@@ -119,12 +123,13 @@ class ModeDynamics:
         w = self.normal - self.friction * s * self.tangent
         Jn = self.normal @ J
         Jw = w @ J
-        sol = np.linalg.solve(M, np.column_stack((tau - h, Jw)))
-        a0, b = sol[:, 0], sol[:, 1]
+        a0 = Minv @ (tau - h)
+        b = Minv @ Jw
         denom = Jn @ b
         lam = -(self.normal @ gamma + self.baumgarte * (self.normal @ vel) + Jn @ a0) / denom
         a = a0 + lam * b
-        ws.J, ws.M, ws.w, ws.s, ws.lam, ws.Jn, ws.Jw = J, M, w, s, lam, Jn, Jw
+        ws.Minv, ws.b, ws.denom = Minv, b, denom
+        ws.J, ws.w, ws.s, ws.lam, ws.Jn, ws.Jw = J, w, s, lam, Jn, Jw
         return a, lam
 
     def f(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> np.ndarray:
@@ -146,14 +151,15 @@ class ModeDynamics:
         ctrl = self.controller
         n = self.nv
         a, lam = self._solve(ws, q, v, t)
-        J, M, w, s = ws.J, ws.M, ws.w, ws.s
+        J, w = ws.J, ws.w
+        s = ws.s
         # d(M a + h)/dx at fixed a
         pin.computeRNEADerivatives(model, data, q, v, a)
         dR_dq = data.dtau_dq.copy()
         dR_dv = data.dtau_dv.copy()
         # controller and damping
-        dR_dv += np.diag(ctrl.kd + self.robot.damping)
-        dR_dq += np.diag(ctrl.kp)
+        dR_dv[ws.diag] += ctrl.kd + self.robot.damping
+        dR_dq[ws.diag] += ctrl.kp
         if ctrl.gravity_compensation:
             dR_dq -= pin.computeGeneralizedGravityDerivatives(model, data, q)
         # point classical acceleration and velocity derivatives of the tip
@@ -180,20 +186,19 @@ class ModeDynamics:
         # constraint row c = n.(J a + gamma) + beta n.(J v)
         dc_dq = self.normal @ (a_dq + self.baumgarte * v_dq)
         dc_dv = self.normal @ (a_dv + self.baumgarte * J)
-        K = ws.K
-        K[:n, :n] = M
-        K[:n, n] = -ws.Jw
-        K[n, :n] = ws.Jn
-        K[n, n] = 0.0
-        rhs = ws.rhs
-        rhs[:n, :n] = dR_dq
-        rhs[:n, n:2 * n] = dR_dv
-        rhs[n, :n] = dc_dq
-        rhs[n, n:2 * n] = dc_dv
-        rhs[:n, 2 * n] = -ctrl.kp * ctrl.desired.qdot(t)  # d tau_c / dt enters R with a minus sign
-        rhs[n, 2 * n] = 0.0
-        sol = -np.linalg.solve(K, rhs)
-        return a, sol[:n, :n], sol[:n, n:2 * n], sol[:n, 2 * n]
+        # implicit differentiation of [[M, -Jw], [Jn, 0]] [a; lam] = ...: with R the residual derivatives
+        # (columns q, v, t), da = -M^-1 R + b (Jn M^-1 R - dc) / (Jn b) (Schur complement on lambda)
+        R = ws.rhs
+        R[:, :n] = dR_dq
+        R[:, n:2 * n] = dR_dv
+        R[:, 2 * n] = -ctrl.kp * ws.desired(ctrl.desired, t)[1]  # d tau_c / dt enters R with a minus sign
+        dc = ws.dc
+        dc[:n] = dc_dq
+        dc[n:2 * n] = dc_dv
+        dc[2 * n] = 0.0
+        MinvR = ws.Minv @ R
+        sol = -MinvR + np.outer(ws.b, (ws.Jn @ MinvR - dc) / ws.denom)
+        return a, sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n]
 
     def derivatives(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None):
         """``(f, D1f, D2f)``: the vector field, its Jacobian in x (nx, nx) and its partial in t (nx,)."""
@@ -248,8 +253,10 @@ class DynamicsWorkspace:
     robot: object
     data: pin.Data = field(init=False)
     zero: np.ndarray = field(init=False)
-    K: np.ndarray = field(init=False)
     rhs: np.ndarray = field(init=False)
+    dc: np.ndarray = field(init=False)
+    lower: tuple = field(init=False)
+    diag: tuple = field(init=False)
     eye: np.ndarray = field(init=False)
     dJTw: np.ndarray = field(init=False)
 
@@ -257,7 +264,18 @@ class DynamicsWorkspace:
         n = self.robot.model.nv
         self.data = self.robot.model.createData()
         self.zero = np.zeros(n)
-        self.K = np.zeros((n + 1, n + 1))
-        self.rhs = np.zeros((n + 1, 2 * n + 1))
+        self.rhs = np.zeros((n, 2 * n + 1))
+        self.dc = np.zeros(2 * n + 1)
+        self.lower = np.tril_indices(n, -1)
+        self.diag = np.diag_indices(n)
+        self._t = None
+        self._qd = None
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
+
+    def desired(self, desired, t: float):
+        """(q_d(t), qdot_d(t)), cached for the last t (RK4 stages and derivative calls repeat times)."""
+        if t != self._t or self._qd is None or self._qd[2] is not desired:
+            self._qd = (np.asarray(desired.q(t), float), np.asarray(desired.qdot(t), float), desired)
+            self._t = t
+        return self._qd[0], self._qd[1]

@@ -47,7 +47,8 @@ def test_noisy_trace_converges(ledge, ledge_trace):
     trace, truth = ledge_trace
     noisy = add_noise(trace, 0.005, seed=4)
     sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
-    res = localize(sc, noisy, [0.27, 0.35], substeps=2)
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)  # as in the paper; see test_default_delta0 below
+    res = localize(sc, noisy, [0.27, 0.35], delta0, substeps=2)
     assert res.converged, res.reason
     assert np.all(np.abs(res.tau - truth.tau) < 1e-2)
     assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)

@@ -1,0 +1,87 @@
+"""Monte Carlo study of measurement noise (paper Section III, Fig. 9).
+
+For each noise SD sigma in 0 ... 0.1 rad, ``--trials`` noisy traces of the Section III ledge are smoothed
+(sigma_G = 5 samples), splined and localized from tau0 = (0.270, 0.350).  Prints, per sigma: the convergence
+count, the bias and SD of each tau estimate, and the mean standard error the Hessian predicts; fits the SD
+against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
+
+    python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+import featloc
+from featloc._io import atomic_write_text
+from featloc.report import progress
+from featloc.scenario import MeasurementSpec
+from featloc.visualization import plot_noise_study
+
+SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
+
+
+def trial(job):
+    sigma, seed = job
+    sc = featloc.load_scenario(SCENARIO)
+    trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=sigma, seed=seed)
+    if sigma > 0:
+        sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    res = featloc.localize(sc, trace, [0.270, 0.350], delta0)
+    return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
+            "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
+            "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=30)
+    ap.add_argument("--sigmas", default="0,0.02,0.04,0.06,0.08,0.1")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--out", default="noise_study")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args()
+    sigmas = [float(s) for s in args.sigmas.split(",")]
+    jobs = [(s, 1000 + k) for s in sigmas for k in range(args.trials if s > 0 else 1)]
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        rows = list(progress(pool.map(trial, jobs), total=len(jobs), desc="noise study", quiet=args.quiet))
+    sd_mc, se_h = [], []
+    print(f"{'sigma':>6} {'conv':>6} {'iter':>5} | " + " | ".join(
+        f"tau{k + 1}: bias [ms]  SD [ms]  Hessian SE [ms]" for k in range(2)))
+    for s in sigmas:
+        sel = [r for r in rows if r["sigma"] == s]
+        ok = [r for r in sel if r["converged"]]
+        tau = np.array([r["tau"] for r in ok]).reshape(-1, 2)
+        se = np.array([r["tau_std"] for r in ok]).reshape(-1, 2)
+        truth = np.array(sel[0]["truth"])
+        bias = tau.mean(axis=0) - truth if len(ok) else np.full(2, np.nan)
+        sd = tau.std(axis=0, ddof=1) if len(ok) > 1 else np.zeros(2) if len(ok) == 1 and s == 0 else np.full(2, np.nan)
+        sd_mc.append(sd)
+        se_h.append(np.nanmean(se, axis=0) if len(ok) else np.full(2, np.nan))
+        it = np.mean([r["iterations"] for r in ok]) if ok else np.nan
+        cells = " | ".join(f"{bias[k] * 1e3:14.3f} {sd[k] * 1e3:8.3f} {se_h[-1][k] * 1e3:16.3f}" for k in range(2))
+        print(f"{s:6.3f} {len(ok):>3}/{len(sel):<2} {it:5.1f} | {cells}")
+    sd_mc, se_h = np.array(sd_mc), np.array(se_h)
+    s = np.array(sigmas)
+    for k in range(2):
+        ok = np.isfinite(sd_mc[:, k])
+        slope = float(s[ok] @ sd_mc[ok, k] / (s[ok] @ s[ok]))
+        resid = sd_mc[ok, k] - slope * s[ok]
+        r2 = 1 - resid @ resid / max(((sd_mc[ok, k] - sd_mc[ok, k].mean()) ** 2).sum(), 1e-300)
+        print(f"tau{k + 1}: SD = {slope * 1e3:.3f} ms per rad of noise (line through the origin, R^2 = {r2:.3f})")
+    out = Path(args.out)
+    plot_noise_study(s, sd_mc, se_h, out / "fig9_noise_study.png")
+    atomic_write_text(out / "noise_study.json", json.dumps({"trials": rows, "sigmas": sigmas,
+                                                            "tau_sd": sd_mc.tolist(),
+                                                            "tau_se_hessian": se_h.tolist()}, indent=2))
+    print(f"wrote {out}/fig9_noise_study.png and noise_study.json")
+
+
+if __name__ == "__main__":
+    main()
