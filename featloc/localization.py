@@ -64,6 +64,7 @@ class LocalizationResult:
     hessian: np.ndarray | None
     elapsed_s: float
     trajectory: HybridTrajectory | None = field(default=None, repr=False)
+    residual_correlation_time: float = 1.0  # integrated autocorrelation time of the residuals, in samples
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trajectory itself is left out)."""
@@ -73,7 +74,9 @@ class LocalizationResult:
             "tau_std": self.tau_std.tolist(), "delta_std": self.delta_std.tolist(),
             "features": [f.to_dict() for f in self.features], "cost": self.cost, "grad_norm": self.grad_norm,
             "iterations": self.iterations, "converged": self.converged, "reason": self.reason,
-            "residual_variance": self.residual_variance, "history": self.history, "elapsed_s": self.elapsed_s,
+            "residual_variance": self.residual_variance,
+            "residual_correlation_time": self.residual_correlation_time,
+            "history": self.history, "elapsed_s": self.elapsed_s,
         }
 
 
@@ -331,20 +334,41 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
 
 
+def _integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationProblem, t: np.ndarray) -> float:
+    """Mean integrated autocorrelation time ``1 + 2 sum_k rho_k`` of the weighted residuals at the samples,
+    summed up to the first non-positive autocorrelation (a standard truncation for positive correlation)."""
+    r = (traj.states(t) - np.asarray(problem.reference(t))) * np.sqrt(problem.weights)
+    r = r[:, problem.weights > 0]
+    r = r - r.mean(axis=0)
+    times = []
+    for col in r.T:
+        var = col @ col
+        if var <= 0:
+            continue
+        acf = np.correlate(col, col, mode="full")[col.size - 1:] / var
+        cut = np.argmax(acf[1:] <= 0) + 1 if np.any(acf[1:] <= 0) else acf.size
+        times.append(1.0 + 2.0 * acf[1:cut].sum())
+    return float(np.mean(times)) if times else 1.0
+
+
 def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elapsed) -> LocalizationResult:
     K, m = problem.K, problem.m
     tau, delta = problem.split(p)
     traj, res = info["trajectory"], info["adjoint"]
-    n_meas = int(np.count_nonzero(problem.weights)) * problem.grid.size
+    t_samples = np.asarray(problem.reference.samples.t, float)
+    n_meas = int(np.count_nonzero(problem.weights)) * t_samples.size
     dof = max(n_meas - p.size, 1)
     cost = traj.cost if traj is not None else np.nan
     s2 = 2.0 * cost / dof
+    # Residuals of a smoothed trace are correlated over several samples: scale the variance by their
+    # integrated autocorrelation time (1 for white residuals), the usual correction for correlated errors.
+    tau_int = _integrated_autocorrelation(traj, problem, t_samples) if traj is not None else 1.0
     std = np.full(p.size, np.nan)
     H = res.hess if res is not None else None
     if H is not None and np.all(np.isfinite(H)):
         lam = np.linalg.eigvalsh(0.5 * (H + H.T))
         if lam[0] > 0:
-            std = np.sqrt(np.maximum(np.diag(np.linalg.inv(H)) * s2, 0.0))
+            std = np.sqrt(np.maximum(np.diag(np.linalg.inv(H)) * s2 * tau_int, 0.0))
     robot = scenario.robot
     feats = []
     modes = problem.system.modes
@@ -361,4 +385,5 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
     return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                               int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                              feats, std[:K], std[K:].reshape(K, m), float(s2), H, elapsed, traj)
+                              feats, std[:K], std[K:].reshape(K, m), float(s2), H, elapsed, traj,
+                              residual_correlation_time=float(tau_int))
