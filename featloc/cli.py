@@ -189,8 +189,18 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--substeps", type=int, default=2)
     d.set_defaults(func=cmd_demo)
     for module in PLUGIN_MODULES:
-        importlib.import_module(module).register_cli(sub)
+        try:
+            importlib.import_module(module).register_cli(sub)
+        except ImportError as exc:  # keep the other commands usable; say why this one is missing when asked
+            name = module.rsplit(".", 1)[-1]
+            stub = sub.add_parser(name, help=f"(unavailable: {exc})")
+            stub.set_defaults(func=lambda args, _exc=exc, _m=module: _unavailable(_m, _exc))
     return p
+
+
+def _unavailable(module: str, exc: Exception) -> int:
+    print(f"featloc: {module} could not be imported: {exc}", file=sys.stderr)
+    return 2
 
 
 def main(argv: list[str] | None = None) -> int:

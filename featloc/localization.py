@@ -365,7 +365,7 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
     tau_int = _integrated_autocorrelation(traj, problem, t_samples) if traj is not None else 1.0
     std = np.full(p.size, np.nan)
     H = res.hess if res is not None else None
-    if H is not None and np.all(np.isfinite(H)):
+    if H is not None and H.size and np.all(np.isfinite(H)):
         lam = np.linalg.eigvalsh(0.5 * (H + H.T))
         if lam[0] > 0:
             std = np.sqrt(np.maximum(np.diag(np.linalg.inv(H)) * s2 * tau_int, 0.0))

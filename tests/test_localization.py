@@ -118,3 +118,13 @@ def test_cli_non_convergence_exit_status(tmp_path, capsys):
     assert code == 1
     assert "not converged" in capsys.readouterr().err
     assert json.loads(out_json.read_text())["converged"] is False
+
+
+def test_no_impulse_hypothesis(ledge):
+    """A flat-only trace with the one-mode sequence: nothing to optimize, a converged result, no feature."""
+    from featloc.simulation import simulate_trace
+
+    trace, _ = simulate_trace(ledge, [], sequence=("flat",))
+    res = localize(ledge, trace, [], sequence=("flat",))
+    assert res.converged and res.features == [] and res.tau.size == 0
+    assert res.cost < 1e-3

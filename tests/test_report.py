@@ -105,6 +105,7 @@ def test_report_uses_detection_when_available(files, tmp_path, monkeypatch, caps
 
     fake = types.ModuleType("featloc.detection")
     fake.detect = detect
+    fake.register_cli = lambda subparsers: None
     monkeypatch.setitem(sys.modules, "featloc.detection", fake)
     out = tmp_path / "rep"
     rc = main(["report", str(LEDGE), str(d / "trace.csv"), "--out", str(out), "--substeps", "1",

@@ -1,0 +1,444 @@
+"""Feature detection (paper Section II-A): from relaxed controls to a hybrid hypothesis, then localization.
+
+1. :func:`featloc.relaxation.relax` solves the relaxed problem (eqs. 1-2) over the scenario's mode library.
+2. The mode sequence is where each mode weight dominates (Fig. 4): the weights are averaged over
+   ``smoothing_window`` seconds, the argmax taken per control interval, stretches where the modes cannot be
+   told apart (their fields closer than ``ambiguity`` times the median separation) filled from their
+   neighbours, and runs shorter than ``min_segment`` seconds merged into their neighbours.  A scenario that
+   gives ``[features] sequence`` keeps it.
+3. Impulse times are the spikes of the (R_v-scaled) impulse input |v|: local maxima above ``threshold`` (1/2,
+   Fig. 5) of the maximum, matched to the mode changes within ``match_window`` seconds; a mode change with no
+   spike above the threshold keeps its switch time (a convex corner's impulse is ~10x weaker than a concave
+   one's and its spike drowns in noise).  With a given sequence of K impulses the K largest well-separated
+   spikes are used when the detected sequence differs from it.
+   ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
+4. :func:`featloc.localization.localize` from those guesses.
+
+:func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
+fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.signal import find_peaks
+
+from .localization import LocalizationResult, localize
+from .relaxation import RelaxationResult, relax
+
+
+class DetectionError(ValueError):
+    """Bad detection input."""
+
+
+@dataclass
+class DetectionResult:
+    """Outcome of :func:`detect`: the hypothesis, the relaxed signals and the final localization."""
+
+    sequence: tuple[str, ...]
+    tau0: np.ndarray
+    delta0: np.ndarray  # (K, n)
+    t: np.ndarray  # (K_grid,) start of each control interval
+    u: np.ndarray  # (K_grid, N) mode weights, columns in the order of ``modes``
+    v: np.ndarray  # (K_grid, n) velocity inputs
+    modes: tuple[str, ...]
+    switch_times: np.ndarray
+    spikes: np.ndarray  # times of the spikes of |v| above the threshold
+    relaxation: RelaxationResult = field(repr=False)
+    localization: LocalizationResult | None = field(repr=False, default=None)
+    sequence_given: bool = False
+    elapsed_s: float = 0.0
+
+    @property
+    def converged(self) -> bool:
+        return self.localization is not None and self.localization.converged
+
+    def to_dict(self) -> dict:
+        out = {"sequence": list(self.sequence), "tau0": self.tau0.tolist(), "delta0": self.delta0.tolist(),
+               "sequence_given": self.sequence_given, "switch_times": self.switch_times.tolist(),
+               "spikes": self.spikes.tolist(), "detection_elapsed_s": self.elapsed_s,
+               "relaxation": {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")}}
+        if self.localization is not None:
+            loc = self.localization.to_dict()
+            loc.pop("sequence")
+            loc.pop("tau0")
+            loc.pop("delta0")
+            out.update(loc)
+        return out
+
+
+def mode_segments(t: np.ndarray, weights: np.ndarray, modes, *, smoothing_window: float = 0.01,
+                  min_segment: float = 0.015, separation: np.ndarray | None = None, ambiguity: float = 0.35,
+                  impulse_signal: np.ndarray | None = None) -> tuple[tuple[str, ...], np.ndarray]:
+    """Dominant mode per control interval -> (sequence of mode names, switch times (K,)).
+
+    Intervals where the modes' fields are closer than ``ambiguity`` times their median ``separation`` carry no
+    information on the mode (the weights there only follow the pull of u_d towards the default): such a
+    stretch takes its neighbours' mode (the majority over ``min_segment`` on each side) when both agree, and
+    otherwise switches at the largest ``impulse_signal`` spike inside it (its midpoint without one), since a
+    mode change comes with an impulse.
+    """
+    t = np.asarray(t, float)
+    W = np.asarray(weights, float)
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    m = max(int(round(smoothing_window / dt)), 1)
+    if m > 1:
+        kernel = np.ones(m) / m
+        W = np.column_stack([np.convolve(np.pad(w, (m // 2, m - 1 - m // 2), mode="edge"), kernel, "valid")
+                             for w in W.T])
+    lab = np.argmax(W, axis=1)
+    if separation is not None and np.all(np.isfinite(separation)):
+        amb = np.asarray(separation) < ambiguity * np.median(separation)
+        if np.all(amb):
+            amb[:] = False
+        starts = np.flatnonzero(np.diff(amb.astype(int), prepend=0) == 1)
+        ends = np.flatnonzero(np.diff(amb.astype(int), append=0) == -1) + 1
+        ctx = max(int(round(min_segment / dt)), 1)  # the neighbours' mode: majority over min_segment
+
+        def majority(x):
+            return int(np.bincount(x).argmax()) if x.size else None
+
+        for a, b in zip(starts, ends, strict=True):
+            left = majority(lab[max(a - ctx, 0):a])
+            right = majority(lab[b:b + ctx])
+            if left is None or right is None or left == right:
+                lab[a:b] = right if left is None else left
+                continue
+            if impulse_signal is not None:
+                cut = a + int(np.argmax(impulse_signal[a:b]))
+            else:
+                cut = (a + b) // 2
+            lab[a:cut] = left
+            lab[cut:b] = right
+    min_len = max(int(round(min_segment / dt)), 1)
+    while True:  # merge the shortest too-short run into its longer neighbour until none is left
+        starts = np.flatnonzero(np.diff(lab, prepend=-1))
+        lengths = np.diff(np.append(starts, lab.size))
+        if starts.size <= 1 or lengths.min() >= min_len:
+            break
+        j = int(np.argmin(lengths))
+        a, b = starts[j], starts[j] + lengths[j]
+        left = lab[a - 1] if a > 0 else None
+        right = lab[b] if b < lab.size else None
+        if left is None or (right is not None and lengths[j + 1] > lengths[j - 1]):
+            lab[a:b] = right
+        else:
+            lab[a:b] = left
+    starts = np.flatnonzero(np.diff(lab, prepend=-1))
+    seq = tuple(modes[i] for i in lab[starts])
+    return seq, t[starts[1:]]
+
+
+EDGE = 0.01  # s: spikes this close to the ends are the initial-state mismatch, not impulses
+
+
+def _impulse_signal(relaxation: RelaxationResult, edge: float = EDGE) -> np.ndarray:
+    """|sqrt(R_v) v| per control interval, zero within ``edge`` seconds of the ends (there v absorbs the
+    mismatch between x_r(t0) and the model's initial transient; localization needs tau inside the horizon)."""
+    Rv = np.diag(relaxation.R)[len(relaxation.modes) - 1:]
+    s = np.linalg.norm(relaxation.v * np.sqrt(Rv), axis=1)
+    t = relaxation.t_controls
+    s[(t < t[0] + edge) | (t > relaxation.t[-1] - edge)] = 0.0
+    return s
+
+
+def impulse_guesses(relaxation: RelaxationResult, switch_times, *, threshold: float = 0.5,
+                    match_window: float = 0.01, n_impulses: int | None = None,
+                    min_separation: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Impulse times matched to ``switch_times`` (or the ``n_impulses`` largest spikes when
+    ``switch_times`` is None) and the spikes above the threshold."""
+    t = relaxation.t_controls
+    s = _impulse_signal(relaxation)
+    dt = float(np.median(np.diff(t)))
+    peaks, _ = find_peaks(s, distance=max(int(round(min_separation / dt)), 1))
+    high = peaks[s[peaks] >= threshold * s.max()] if s.max() > 0 else peaks[:0]
+    if switch_times is None:
+        best = peaks[np.argsort(s[peaks])[::-1][:n_impulses]]
+        if best.size < n_impulses:
+            raise DetectionError(f"the relaxed impulse input has only {best.size} spikes for {n_impulses} impulses")
+        return np.sort(t[best]), t[high]
+    tau = []
+    for ts in switch_times:
+        cand = high[np.abs(t[high] - ts) <= match_window]
+        if cand.size:
+            tau.append(float(t[cand[np.argmax(s[cand])]]))
+        else:
+            tau.append(float(ts))
+    tau = np.asarray(tau)
+    # keep the times strictly increasing and inside the horizon
+    for k in range(1, tau.size):
+        if tau[k] <= tau[k - 1]:
+            tau[k] = tau[k - 1] + dt
+    return tau, t[high]
+
+
+def impulse_magnitudes(relaxation: RelaxationResult, tau, window: float = 0.005) -> np.ndarray:
+    """delta0_k = integral of v over [tau_k - window, tau_k + window] (K, n)."""
+    t = relaxation.t
+    h = np.diff(t)[:, None]
+    out = []
+    for tk in np.atleast_1d(tau):
+        sel = (t[:-1] >= tk - window) & (t[:-1] <= tk + window)
+        out.append(np.sum(h[sel] * relaxation.v[sel], axis=0))
+    return np.asarray(out).reshape(-1, relaxation.v.shape[1])
+
+
+def _reference(scenario, trace):
+    from .measurement import make_reference
+
+    return make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
+                          measured_joints=scenario.measurement.measured_joints)
+
+
+_RELAX_KEYS = ("modes", "Q", "R", "max_passes", "inner_max_iter", "tol", "inner_tol", "q_weight", "r_mode",
+               "r_impulse", "impulse_time", "position_weight")
+
+
+def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float = 0.5,
+           match_window: float = 0.01, impulse_window: float = 0.005, smoothing_window: float = 0.01,
+           min_segment: float = 0.015, ambiguity: float = 0.35, substeps: int = 2, reference=None,
+           localize_options: dict | None = None,
+           **options) -> DetectionResult:
+    """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
+
+    ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
+    Relaxation options (``Q``, ``R``, ``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``,
+    ``position_weight``, ``max_passes``, ...) go to :func:`featloc.relaxation.relax`; ``localize_options`` to
+    :func:`featloc.localization.localize`.
+    """
+    start = time.perf_counter()
+    unknown = set(options) - set(_RELAX_KEYS)
+    if unknown:
+        raise DetectionError(f"unknown detection option(s) {sorted(unknown)}")
+    if reference is None:
+        reference = _reference(scenario, trace)
+    rel = relax(scenario, reference=reference, **options)
+    t = rel.t_controls
+    detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
+                                       min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
+                                       impulse_signal=_impulse_signal(rel))
+    given = tuple(sequence) if sequence is not None else scenario.sequence
+    if given is not None:
+        seq = tuple(given)
+        K = len(seq) - 1
+        if detected == seq:
+            tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
+        elif K:
+            tau0, spikes = impulse_guesses(rel, None, threshold=threshold, n_impulses=K)
+        else:
+            tau0, spikes = np.zeros(0), impulse_guesses(rel, [], threshold=threshold)[1]
+    else:
+        seq = detected
+        tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
+    delta0 = impulse_magnitudes(rel, tau0, impulse_window)
+    result = DetectionResult(seq, tau0, delta0, t, rel.weights, rel.v, rel.modes, switches, spikes, rel,
+                             sequence_given=given is not None)
+    if localize_result:
+        opts = dict(localize_options or {})
+        result.localization = _localize(scenario, trace, tau0, delta0, seq, reference, substeps, **opts)
+    result.elapsed_s = time.perf_counter() - start
+    return result
+
+
+def _localize(scenario, trace, tau0, delta0, seq, reference, substeps, **options) -> LocalizationResult:
+    """:func:`featloc.localization.localize`, plus the no-feature hypothesis (nothing to optimize: the cost
+    of the single-mode trajectory; ``localize`` itself does not support K = 0 yet)."""
+    if len(seq) > 1:
+        return localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
+                        **options)
+    from .localization import build_problem
+
+    start = time.perf_counter()
+    problem = build_problem(scenario, reference, seq, substeps=substeps)
+    traj = problem.trajectory(np.zeros(0))
+    n_meas = int(np.count_nonzero(problem.weights)) * problem.grid.size
+    m = problem.m
+    empty = np.zeros(0)
+    return LocalizationResult(tuple(seq), empty, np.zeros((0, m)), empty, np.zeros((0, m)), float(traj.cost), 0.0,
+                              0, True, "no impulse times to optimize (single-mode hypothesis)",
+                              {"cost": [traj.cost], "grad_norm": [0.0]}, [], empty, np.zeros((0, m)),
+                              2.0 * traj.cost / max(n_meas, 1), None, time.perf_counter() - start, traj)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Model-order selection
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One fitted hypothesis of :func:`select_model_order`."""
+
+    sequence: tuple[str, ...]
+    K: int
+    cost: float
+    rss: float
+    n_params: int
+    bic: float
+    converged: bool
+    tau: np.ndarray
+
+    def to_dict(self) -> dict:
+        return {"sequence": list(self.sequence), "K": self.K, "cost": self.cost, "rss": self.rss,
+                "n_params": self.n_params, "bic": self.bic, "converged": self.converged, "tau": self.tau.tolist()}
+
+
+@dataclass
+class ModelOrderResult:
+    table: list[Candidate]
+    choice: Candidate
+    n_eff: float
+
+    def to_dict(self) -> dict:
+        return {"table": [c.to_dict() for c in self.table], "choice": self.choice.to_dict(), "n_eff": self.n_eff}
+
+
+def candidate_sequences(modes, first: str, max_impulses: int) -> list[tuple[str, ...]]:
+    """Sequences starting with ``first``, consecutive modes distinct, 0..max_impulses changes."""
+    out = []
+    for K in range(max_impulses + 1):
+        for rest in itertools.product(modes, repeat=K):
+            seq = (first, *rest)
+            if all(a != b for a, b in itertools.pairwise(seq)):
+                out.append(seq)
+    return out
+
+
+def _spread_guess(t0: float, tf: float, K: int) -> np.ndarray:
+    return t0 + (tf - t0) * np.arange(1, K + 1) / (K + 1)
+
+
+def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, *, detection=None,
+                       substeps: int = 1, tol: float = 1e-4, max_iter: int = 25, **detect_options) -> ModelOrderResult:
+    """Fit every candidate hypothesis with the localization and choose the one of least BIC.
+
+    ``BIC = n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` the residual sum of squares of the
+    fit, ``n_obs`` the number of measured scalar residuals, ``p = K (1 + m)`` free parameters (times and
+    impulses) and ``n_eff = n_obs / (2 sqrt(pi) sigma_G)`` the effective number of independent residuals after a
+    Gaussian smoothing of ``sigma_G`` samples (1 when unsmoothed).  Gaussian residuals of unknown variance
+    (profiled out by its maximum-likelihood estimate RSS/n): Schwarz (1978).
+
+    ``candidates``: sequences to compare (default: :func:`candidate_sequences` starting with the mode that
+    the relaxation finds at t0, up to ``max_impulses`` changes).  Initial times come from the relaxation's
+    hypothesis when it has the same number of impulses, else from its largest impulse spikes, else spread
+    evenly.  ``detection``: a :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed
+    without localization.
+    """
+    reference = _reference(scenario, trace)
+    if detection is None:
+        detection = detect(scenario.with_sequence(None), trace, reference=reference, localize_result=False,
+                           **detect_options)
+    if candidates is None:
+        candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
+    t_grid = np.asarray(reference.samples.t, float)
+    dt = float(np.median(np.diff(t_grid)))
+    n_meas = int(np.count_nonzero(reference.weights))
+    n_obs = n_meas * t_grid.size
+    sigma = float(scenario.measurement.smoothing_sigma)
+    n_eff = n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * sigma)
+    m = reference.n
+    table = []
+    for seq in candidates:
+        seq = tuple(seq)
+        K = len(seq) - 1
+        if K == len(detection.tau0):
+            tau0 = detection.tau0
+        else:
+            try:
+                tau0 = impulse_guesses(detection.relaxation, None, n_impulses=K)[0] if K else np.zeros(0)
+            except DetectionError:
+                tau0 = _spread_guess(t_grid[0], t_grid[-1], K)
+        delta0 = impulse_magnitudes(detection.relaxation, tau0)
+        res = _localize(scenario, trace, tau0, delta0, seq, reference, substeps, tol=tol, max_iter=max_iter)
+        rss = 2.0 * res.cost / dt
+        p = K * (1 + m)
+        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff)
+        table.append(Candidate(seq, K, float(res.cost), float(rss), p, float(bic), bool(res.converged),
+                               np.asarray(res.tau)))
+    choice = min(table, key=lambda c: c.bic)
+    return ModelOrderResult(table, choice, float(n_eff))
+
+
+# --------------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------------
+
+
+def cmd_detect(args) -> int:
+    from .cli import _write_result, print_features
+    from .measurement import read_trace
+    from .scenario import load_scenario
+
+    sc = load_scenario(args.scenario)
+    trace = read_trace(args.trace, sc.robot)
+    res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
+    rel = res.relaxation
+    print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "
+          f"{rel.message}")
+    print(f"hypothesis: sequence {' -> '.join(res.sequence)}{' (given)' if res.sequence_given else ''}, "
+          f"tau0 = {[round(float(x), 4) for x in res.tau0]}")
+    loc = res.localization
+    print(f"localization: {'converged' if loc.converged else 'NOT converged'} after {loc.iterations} iterations "
+          f"({loc.elapsed_s:.2f} s): J = {loc.cost:.6g}, |DJ| = {loc.grad_norm:.3g}")
+    print_features(loc)
+    if args.json:
+        _write_result(res, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot_detection(res, args.plot)
+        print(f"wrote {args.plot}")
+    if not loc.converged:
+        print(f"featloc detect: localization not converged: {loc.reason}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def plot_detection(result: DetectionResult, path):
+    """Figs. 4-5: the relaxed mode weights and impulse inputs, with tau0 and the localized tau."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ._io import atomic_write_bytes
+
+    fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
+    for j, name in enumerate(result.modes):
+        a1.plot(result.t, result.u[:, j], label=name)
+    a1.set_ylabel("mode weight")
+    a1.legend(loc="best")
+    for j in range(result.v.shape[1]):
+        a2.plot(result.t, result.v[:, j], label=f"v{j + 1}")
+    a2.set_ylabel("v [rad/s$^2$]")
+    a2.set_xlabel("t [s]")
+    for ax in (a1, a2):
+        for tk in result.tau0:
+            ax.axvline(tk, color="k", ls=":", lw=0.8)
+        if result.localization is not None:
+            for tk in result.localization.tau:
+                ax.axvline(tk, color="r", ls="--", lw=0.8)
+    a2.legend(loc="best")
+    fig.tight_layout()
+    import io
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=120)
+    plt.close(fig)
+    return atomic_write_bytes(path, buf.getvalue())
+
+
+def register_cli(subparsers) -> None:
+    d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
+    d.add_argument("scenario")
+    d.add_argument("trace")
+    d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    d.add_argument("--max-passes", type=int, default=2, help="linearization passes of the relaxation")
+    d.add_argument("--json", default=None)
+    d.add_argument("--plot", default=None)
+    d.set_defaults(func=cmd_detect)

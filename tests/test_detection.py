@@ -1,0 +1,128 @@
+"""Detection (Sec. II-A): relaxed controls -> hypothesis -> localization, on simulated traces with known truth;
+model-order selection by BIC; the ``featloc detect`` command."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+from conftest import LEDGE
+
+from featloc.cli import main
+from featloc.detection import detect, mode_segments, select_model_order
+from featloc.measurement import add_noise, write_trace
+from featloc.scenario import MeasurementSpec
+from featloc.simulation import simulate_trace
+
+TRUE_SEQ = ("flat", "slope", "flat")
+
+
+@pytest.fixture(scope="module")
+def open_ledge(ledge):
+    """The ledge scenario without a [features] sequence: detection must find it."""
+    return ledge.with_sequence(None)
+
+
+@pytest.fixture(scope="module")
+def clean(open_ledge, ledge_trace):
+    trace, truth = ledge_trace
+    return detect(open_ledge, trace), trace, truth
+
+
+@pytest.fixture(scope="module")
+def flat_only(open_ledge):
+    trace, _ = simulate_trace(open_ledge, [], sequence=("flat",))
+    return detect(open_ledge, trace), trace
+
+
+def test_noise_free_ledge(clean):
+    res, _, truth = clean
+    assert res.sequence == TRUE_SEQ and not res.sequence_given
+    assert np.all(np.abs(res.tau0 - truth.tau) < 0.01), res.tau0
+    assert res.delta0.shape == (2, 3)
+    assert res.t.shape == (380,) and res.u.shape == (380, 2) and res.v.shape == (380, 3)
+    loc = res.localization
+    assert loc.converged, loc.reason
+    assert np.all(np.abs(loc.tau - truth.tau) < 1e-3), loc.tau
+    assert [(f.from_mode, f.to_mode) for f in loc.features] == [("flat", "slope"), ("slope", "flat")]
+    assert res.relaxation.elapsed_s < 30.0  # seconds, not minutes (typically 2-5 s on 2 cores)
+
+
+def test_noisy_ledge(open_ledge, ledge_trace):
+    """sigma = 0.005 rad, Gaussian smoothing of 5 samples (paper Sec. III)."""
+    trace, truth = ledge_trace
+    noisy = add_noise(trace, 0.005, seed=1)
+    sc = open_ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    res = detect(sc, noisy)
+    assert res.sequence == TRUE_SEQ
+    assert np.all(np.abs(res.tau0 - truth.tau) < 0.01), res.tau0
+    assert res.localization.converged, res.localization.reason
+    assert np.all(np.abs(res.localization.tau - truth.tau) < 0.01), res.localization.tau
+
+
+def test_flat_only_trace_has_no_feature(flat_only):
+    res, _ = flat_only
+    assert res.sequence == ("flat",)
+    assert res.tau0.size == 0 and res.localization.converged and res.localization.features == []
+
+
+def test_given_sequence_is_kept(ledge, clean):
+    """With the scenario's sequence, detection keeps it and only estimates the impulse times."""
+    _, trace, truth = clean
+    res = detect(ledge, trace, localize_result=False)
+    assert res.sequence_given and res.sequence == TRUE_SEQ
+    assert np.all(np.abs(res.tau0 - truth.tau) < 0.01)
+    assert res.localization is None
+
+
+def test_mode_segments_fills_ambiguous_stretches_and_merges_short_runs():
+    t = np.arange(100) * 1e-3
+    w = np.zeros((100, 2))
+    w[:, 1] = 1.0  # mode "b" (column 1) everywhere ...
+    w[40:80] = [1.0, 0.0]  # ... "a" on [40, 80) ms
+    w[55:60] = [0.0, 1.0]  # a 5 ms blip of "b" inside: merged away
+    seq, sw = mode_segments(t, w, ("a", "b"), smoothing_window=0.001, min_segment=0.01)
+    assert seq == ("b", "a", "b") and np.allclose(sw, [0.040, 0.080])
+    # an uninformative stretch (modes indistinguishable) inside "a" where the weights fell back to "b"
+    w2 = w.copy()
+    w2[52:67] = [0.0, 1.0]
+    sep = np.ones(100)
+    sep[50:69] = 0.01
+    seq = mode_segments(t, w2, ("a", "b"), smoothing_window=0.001, min_segment=0.01)[0]
+    assert seq == ("b", "a", "b", "a", "b")
+    seq, sw = mode_segments(t, w2, ("a", "b"), smoothing_window=0.001, min_segment=0.01, separation=sep)
+    assert seq == ("b", "a", "b") and np.allclose(sw, [0.040, 0.080])
+
+
+def test_bic_selects_the_number_of_features(open_ledge, clean, flat_only):
+    det_flat, flat_trace = flat_only
+    det_ledge, ledge_trace, _ = clean
+    flat = select_model_order(open_ledge, flat_trace, detection=det_flat, max_iter=4)
+    ledge = select_model_order(open_ledge, ledge_trace, detection=det_ledge, max_iter=4)
+    assert [c.K for c in flat.table] == [0, 1, 2] and [c.K for c in ledge.table] == [0, 1, 2]
+    assert flat.choice.K == 0 and flat.choice.sequence == ("flat",)
+    assert ledge.choice.K == 2 and ledge.choice.sequence == TRUE_SEQ
+    assert all(np.isfinite(c.bic) for c in flat.table + ledge.table)
+    # the ledge's two-impulse fit is far better than the single-mode one; the flat trace's single mode is exact
+    assert ledge.table[2].rss < 1e-2 * ledge.table[0].rss and flat.table[0].rss < 1.0
+
+
+def test_cli_detect(tmp_path, flat_only):
+    """``featloc detect`` on a scenario without [features] sequence: JSON with the hypothesis and the fit."""
+    _, trace = flat_only
+    src = LEDGE.read_text()
+    assert 'sequence = ["flat", "slope", "flat"]' in src
+    (tmp_path / "ledge.toml").write_text(src.replace('sequence = ["flat", "slope", "flat"]\n', ""))
+    shutil.copy(LEDGE.parent / "qd.csv", tmp_path / "qd.csv")
+    write_trace(tmp_path / "flat.csv", trace)
+    out = tmp_path / "out.json"
+    code = main(["detect", str(tmp_path / "ledge.toml"), str(tmp_path / "flat.csv"), "--json", str(out),
+                 "--plot", str(tmp_path / "relax.png")])
+    assert code == 0
+    data = json.loads(out.read_text())
+    assert data["sequence"] == ["flat"] and data["tau0"] == [] and data["converged"] is True
+    for key in ("tau", "delta", "tau_std", "features", "cost"):
+        assert key in data
+    assert (tmp_path / "relax.png").stat().st_size > 0
