@@ -115,8 +115,9 @@ def cmd_localize(args) -> int:
 
 
 def cmd_demo(args) -> int:
-    """Simulate the Section III ledge with noise, localize its two corners, print and save the result."""
-    from .localization import localize
+    """Simulate the Section III ledge with noise; detect its features from the trace alone (relaxation, Sec.
+    II-A: mode sequence and first guesses), localize them (Sec. II-B), print and save the result."""
+    from .detection import detect
     from .measurement import write_trace
     from .scenario import MeasurementSpec, load_scenario
     from .simulation import simulate_trace
@@ -130,20 +131,23 @@ def cmd_demo(args) -> int:
         sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     write_trace(out / "trace.csv", trace)
     atomic_write_text(out / "truth.json", _json(truth.to_dict()))
-    tau0 = [0.27, 0.35]
-    res = localize(sc, trace, tau0, substeps=args.substeps)
-    print(f"initial guess tau0 = {tau0}; {'converged' if res.converged else 'NOT converged'} after "
-          f"{res.iterations} iterations ({res.elapsed_s:.1f} s): |DJ| = {res.grad_norm:.2g}")
-    print_features(res, truth)
-    _write_result(res, out / "result.json")
+    # the user gives no sequence and no initial guess: both come from the relaxation
+    det = detect(sc.with_sequence(None), trace, substeps=args.substeps)
+    res = det.localization
+    print(f"detected sequence {' -> '.join(det.sequence)} (true: {' -> '.join(truth.sequence)}); "
+          f"first guesses tau0 = {np.round(det.tau0, 3).tolist()} s ({det.elapsed_s - res.elapsed_s:.1f} s)")
+    print(f"localization {'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
+          f"({res.elapsed_s:.1f} s): |DJ| = {res.grad_norm:.2g}")
+    same = tuple(det.sequence) == tuple(truth.sequence)
+    print_features(res, truth if same else None)
+    doc = res.to_dict()
+    doc["detection"] = {"sequence": list(det.sequence), "tau0": det.tau0.tolist(), "delta0": det.delta0.tolist()}
+    atomic_write_text(out / "result.json", _json(doc))
     written = ["trace.csv", "truth.json", "result.json"]
-    try:
-        from .visualization import plot_localization
+    from .visualization import plot_localization
 
-        plot_localization(res, out / "localization.png", truth=truth, trace=trace, robot=sc.robot)
-        written.append("localization.png")
-    except ImportError:  # matplotlib is a dependency; keep the demo's numbers even if plotting is broken
-        pass
+    plot_localization(res, out / "localization.png", truth=truth, trace=trace, robot=sc.robot)
+    written.append("localization.png")
     print(f"wrote {', '.join(written)} to {out}/")
     if not res.converged:
         print(f"featloc demo: not converged: {res.reason}", file=sys.stderr)

@@ -128,3 +128,14 @@ def test_no_impulse_hypothesis(ledge):
     res = localize(ledge, trace, [], sequence=("flat",))
     assert res.converged and res.features == [] and res.tau.size == 0
     assert res.cost < 1e-3
+
+
+def test_demo_end_to_end(tmp_path, capsys):
+    """The README's main job: detection + localization of the noisy ledge, files written."""
+    assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
+    out = capsys.readouterr().out
+    assert "detected sequence flat -> slope -> flat" in out
+    res = json.loads((tmp_path / "demo" / "result.json").read_text())
+    truth = json.loads((tmp_path / "demo" / "truth.json").read_text())
+    assert res["converged"] and np.all(np.abs(np.array(res["tau"]) - truth["tau"]) < 5e-3)
+    assert (tmp_path / "demo" / "localization.png").stat().st_size > 10_000
