@@ -200,9 +200,13 @@ _RELAX_KEYS = ("modes", "Q", "R", "max_passes", "inner_max_iter", "tol", "inner_
                "r_impulse", "impulse_time", "position_weight")
 
 
-def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float = 0.5,
-           match_window: float = 0.01, impulse_window: float = 0.005, smoothing_window: float = 0.01,
-           min_segment: float = 0.015, ambiguity: float = 0.35, substeps: int = 2, reference=None,
+_HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0.015, "smoothing_window": 0.01,
+                        "ambiguity": 0.35}
+
+
+def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float | None = None,
+           match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
+           min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
            localize_options: dict | None = None,
            **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
@@ -213,6 +217,15 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     :func:`featloc.localization.localize`.
     """
     start = time.perf_counter()
+    # the scenario's [relaxation] table fills in what the call does not give
+    cfg = dict(getattr(scenario, "relaxation", {}) or {})
+    hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
+    threshold = hyp["threshold"] if threshold is None else threshold
+    match_window = hyp["match_window"] if match_window is None else match_window
+    min_segment = hyp["min_segment"] if min_segment is None else min_segment
+    smoothing_window = hyp["smoothing_window"] if smoothing_window is None else smoothing_window
+    ambiguity = hyp["ambiguity"] if ambiguity is None else ambiguity
+    options = {**cfg, **options}
     unknown = set(options) - set(_RELAX_KEYS)
     if unknown:
         raise DetectionError(f"unknown detection option(s) {sorted(unknown)}")

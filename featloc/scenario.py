@@ -386,6 +386,7 @@ class Scenario:
     measurement: MeasurementSpec = MeasurementSpec()
     simulation: SimulationSpec = SimulationSpec()
     source: str | None = None  # where the scenario came from, for messages (defaults to path)
+    relaxation: Mapping[str, object] = dataclasses.field(default_factory=lambda: MappingProxyType({}))  # detect()
 
     def __post_init__(self):
         src = self._src()
@@ -513,7 +514,10 @@ def _check_sequence(seq: tuple, modes: Mapping[str, Mode]) -> None:
 # --------------------------------------------------------------------------------------------------------
 
 _ALLOWED: dict[str | None, tuple[str, ...]] = {
-    None: ("name", "robot", "controller", "modes", "features", "contact", "measurement", "simulation"),
+    None: ("name", "robot", "controller", "modes", "features", "contact", "measurement", "simulation",
+           "relaxation"),
+    "relaxation": ("q_weight", "position_weight", "r_mode", "r_impulse", "impulse_time", "Q", "R", "max_passes",
+                   "inner_max_iter", "threshold", "match_window", "min_segment", "smoothing_window", "ambiguity"),
     "robot": ("urdf", "tip_frame", "tip_radius", "locked_joints", "damping", "measured_relative_to"),
     "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
     "mode": ("angle_deg", "friction"),
@@ -779,6 +783,19 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
             noise=r.number(sm, sec, "noise", 0.0, " (rad)"),
             seed=r.integer(sm, sec, "seed", 0),
         )
+        sec = "relaxation"
+        rx = r.table(d, sec)
+        r.keys(rx, sec)
+        relaxation = {}
+        for key in rx:
+            if key in ("Q", "R"):
+                relaxation[key] = tuple(r.numbers(rx, sec, key, what="diagonal weights"))
+            elif key in ("max_passes", "inner_max_iter"):
+                relaxation[key] = r.integer(rx, sec, key)
+            else:
+                relaxation[key] = r.number(rx, sec, key)
+            if np.any(np.asarray(relaxation[key], float) < 0):
+                raise r.error(sec, key, "must be >= 0")
         controller = ControllerSpec(kind, np.array(kp), np.array(kd), grav, desired)
     except ScenarioError as exc:
         raise r.wrap(exc) from None
@@ -789,7 +806,8 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
 
     return Scenario(name=name, path=None if path is None else Path(path), robot=robot, controller=controller,
                     modes=modes, sequence=None if sequence is None else tuple(sequence), default=default,
-                    contact=contact, measurement=measurement, simulation=simulation, source=source)
+                    contact=contact, measurement=measurement, simulation=simulation, source=source,
+                    relaxation=MappingProxyType(relaxation))
 
 
 def load_scenario(path: str | Path) -> Scenario:

@@ -669,3 +669,26 @@ def test_scenario_direct_construction_validates(folder):
     s = load_scenario(write_scenario(folder, base()))
     with pytest.raises(ScenarioError, match=r"<scenario 'x'>: \[modes\]: at least one mode"):
         Scenario("x", None, s.robot, s.controller, {}, None, "flat")
+
+
+def test_relaxation_table_is_parsed_and_checked(tmp_path):
+    """[relaxation] options reach detection; unknown keys and negative weights are rejected by name."""
+    import shutil
+
+    from featloc.scenario import ScenarioError, load_scenario
+
+    src = Path(__file__).resolve().parent.parent / "examples" / "scenarios"
+    shutil.copy(src / "qd.csv", tmp_path / "qd.csv")
+    text = (src / "ledge_finger3r.toml").read_text()
+    good = tmp_path / "good.toml"
+    good.write_text(text + "\n[relaxation]\nthreshold = 0.4\nQ = [1, 1, 1, 0.1, 0.1, 0.1]\nmax_passes = 2\n")
+    sc = load_scenario(good)
+    assert sc.relaxation["threshold"] == 0.4 and sc.relaxation["Q"] == (1, 1, 1, 0.1, 0.1, 0.1)
+    assert sc.relaxation["max_passes"] == 2
+    bad = tmp_path / "bad.toml"
+    bad.write_text(text + "\n[relaxation]\nthreshhold = 0.4\n")
+    with pytest.raises(ScenarioError, match=r"\[relaxation\] threshhold: unknown key"):
+        load_scenario(bad)
+    bad.write_text(text + "\n[relaxation]\nr_mode = -1\n")
+    with pytest.raises(ScenarioError, match=r"\[relaxation\] r_mode: must be >= 0"):
+        load_scenario(bad)
