@@ -73,8 +73,11 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
 
 def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | None = None,
                   hessian: bool = True, ws: DynamicsWorkspace | None = None,
-                  accurate: bool = False) -> AdjointResult:
+                  accurate: bool = False, initial_state: bool = False) -> AdjointResult:
     """Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) of J at the trajectory ``traj``.
+
+    ``initial_state`` appends ``x0`` to the parameters (beyond the paper): ``D_x0 J = psi(t0)`` and the
+    Hessian blocks ``Omega(t0)`` and ``row(tau_i) Phi(tau_i, t0)``, as for an impulse at ``t0`` with ``E = I``.
 
     ``accurate`` evaluates ``D1^2 f`` by central differences at every RK4 stage time (about twice the cost)."""
     ws = ws or system.modes[0].workspace()
@@ -132,9 +135,13 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
             if hessian:
                 Om = 0.5 * (Om + Om.T)
                 Om_at[s - 1] = Om
+    psi_t0, Om_t0 = psi, (0.5 * (Om + Om.T) if hessian else None)
 
     # ---- quantities at the impulse instants ---------------------------------------------------------
-    grad = np.zeros(K + K * mdim)
+    n_x0 = nx if initial_state else 0
+    grad = np.zeros(K + K * mdim + n_x0)
+    if initial_state:
+        grad[K + K * mdim:] = psi_t0
     X = np.zeros((K, nx))
     for k in range(K):
         before, after = segs[k], segs[k + 1]
@@ -147,8 +154,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         return AdjointResult(grad, None, psi_at, None, None)
 
     # ---- state transitions between consecutive impulses (forward RK4 on the same nodes) ------------
-    Phi = np.zeros((max(K - 1, 0), nx, nx))
-    for k in range(1, K):
+    def segment_transition(k: int) -> np.ndarray:
         A_nodes, A_mid = lin[k][0], lin[k][1]
         P = np.eye(nx)
         for j, hj in enumerate(segs[k].h):
@@ -157,7 +163,13 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
             k3 = A_mid[j] @ (P + 0.5 * hj * k2)
             k4 = A_nodes[j + 1] @ (P + hj * k3)
             P = P + hj / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        Phi[k - 1] = P
+        return P
+
+    Phi = np.zeros((max(K - 1, 0), nx, nx))
+    for k in range(1, K):
+        Phi[k - 1] = segment_transition(k)
+    # Phi(tau_1, t0), only needed for the initial-state blocks
+    Phi_first = segment_transition(0) if (initial_state and K > 0) else None
 
     def transition(i: int, j: int) -> np.ndarray:
         """Phi(tau_i, tau_j) for j <= i."""
@@ -168,6 +180,8 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
 
     hess = np.zeros((grad.size, grad.size))
     xr_dot = np.asarray(reference.dot(traj.tau)).reshape(K, nx)
+
+    ix0 = slice(K + K * mdim, K + K * mdim + n_x0)
 
     def it(k):
         return k
@@ -200,8 +214,15 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
             hess[it(i), idl(j)] = row_t @ eta_d
             hess[idl(i), it(j)] = E.T @ O @ eta_t
             hess[idl(i), idl(j)] = E.T @ O @ eta_d
+        if initial_state:  # x0 acts like an impulse at t0 with E = I, earlier than every tau_i
+            eta0 = transition(i, 0) @ Phi_first
+            hess[it(i), ix0] = row_t @ eta0
+            hess[idl(i), ix0] = E.T @ O @ eta0
     # fill the upper triangle from the lower one (the entries above were written for b no later than a)
     lower = np.zeros_like(hess, dtype=bool)
+    if initial_state:
+        hess[ix0, ix0] = Om_t0
+        lower[ix0, ix0] = True
     for i in range(K):
         lower[it(i), it(i)] = True
         lower[idl(i), idl(i)] = True
@@ -209,5 +230,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         for j in range(i):
             lower[it(i), it(j)] = lower[it(i), idl(j)] = True
             lower[idl(i), it(j)] = lower[idl(i), idl(j)] = True
+        if initial_state:
+            lower[it(i), ix0] = lower[idl(i), ix0] = True
     hess = np.where(lower, hess, hess.T)
     return AdjointResult(grad, hess, psi_at, Om_at, Phi)

@@ -19,7 +19,7 @@ from ._io import atomic_write_text
 
 # Modules that add their own subcommands with ``register_cli(subparsers)`` (each sets ``func`` to a
 # ``f(args) -> int``), so that features live in the module of their concept, not in one big CLI file.
-PLUGIN_MODULES: tuple[str, ...] = ("featloc.report", "featloc.view3d", "featloc.detection")
+PLUGIN_MODULES: tuple[str, ...] = ("featloc.report", "featloc.view3d", "featloc.detection", "featloc.batch")
 
 
 def _floats(text: str, what: str) -> list[float]:
@@ -94,7 +94,7 @@ def cmd_localize(args) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    trace = read_trace(args.trace, sc.robot)
+    trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
                    max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations)
     print(f"{'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
@@ -174,7 +174,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     loc = sub.add_parser("localize", help="localize features from initial impulse times (Section II-B)")
     loc.add_argument("scenario")
-    loc.add_argument("trace")
+    loc.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
+    loc.add_argument("--topic", default=None,
+                     help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
     loc.add_argument("--tau0", type=lambda v: _floats(v, "--tau0"), required=True)
     loc.add_argument("--delta0", type=_delta, default=None)
     loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")

@@ -147,10 +147,10 @@ def check_times(tau: np.ndarray, t0: float, tf: float, n_impulses: int) -> np.nd
         raise ValueError(f"expected {n_impulses} impulse times for this mode sequence, got {tau.size}")
     if not np.all(np.isfinite(tau)):
         raise ValueError(f"impulse times must be finite, got {tau.tolist()}")
-    if n_impulses and (tau[0] <= t0 or tau[-1] >= tf):
-        raise ValueError(f"impulse times must lie inside the horizon ({t0:g}, {tf:g}), got {tau.tolist()}")
     if np.any(np.diff(tau) <= 0):
         raise ValueError(f"impulse times must be strictly increasing, got {tau.tolist()}")
+    if n_impulses and (tau[0] <= t0 or tau[-1] >= tf):
+        raise ValueError(f"impulse times must lie inside the horizon ({t0:g}, {tf:g}), got {tau.tolist()}")
     return tau
 
 

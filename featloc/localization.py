@@ -65,6 +65,7 @@ class LocalizationResult:
     elapsed_s: float
     trajectory: HybridTrajectory | None = field(default=None, repr=False)
     residual_correlation_time: float = 1.0  # integrated autocorrelation time of the residuals, in samples
+    x0: np.ndarray | None = None  # the initial state used (estimated when estimate_x0)
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trajectory itself is left out)."""
@@ -75,6 +76,7 @@ class LocalizationResult:
             "features": [f.to_dict() for f in self.features], "cost": self.cost, "grad_norm": self.grad_norm,
             "iterations": self.iterations, "converged": self.converged, "reason": self.reason,
             "residual_variance": self.residual_variance,
+            "x0": None if self.x0 is None else self.x0.tolist(),
             "residual_correlation_time": self.residual_correlation_time,
             "history": self.history, "elapsed_s": self.elapsed_s,
         }
@@ -99,6 +101,7 @@ class LocalizationProblem:
     x0: np.ndarray
     weights: np.ndarray
     sequence: tuple[str, ...]
+    estimate_x0: bool = False  # append x0 to the parameters (beyond the paper, which takes x0 = x_r(t0))
 
     @property
     def K(self) -> int:
@@ -108,25 +111,40 @@ class LocalizationProblem:
     def m(self) -> int:
         return self.system.impulse.m
 
+    @property
+    def n_params(self) -> int:
+        return self.K * (1 + self.m) + (self.x0.size if self.estimate_x0 else 0)
+
+    def pack(self, tau, delta, x0=None) -> np.ndarray:
+        parts = [np.asarray(tau, float).ravel(), np.asarray(delta, float).ravel()]
+        if self.estimate_x0:
+            parts.append(np.asarray(self.x0 if x0 is None else x0, float).ravel())
+        return np.concatenate(parts)
+
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return p[:self.K], p[self.K:].reshape(self.K, self.m)
+        return p[:self.K], p[self.K:self.K * (1 + self.m)].reshape(self.K, self.m)
+
+    def initial_state(self, p: np.ndarray) -> np.ndarray:
+        return p[self.K * (1 + self.m):] if self.estimate_x0 else self.x0
 
     def trajectory(self, p: np.ndarray, ws=None) -> HybridTrajectory:
         tau, delta = self.split(p)
-        return simulate(self.system, self.x0, tau, delta, self.grid, self.reference, self.weights, ws)
+        return simulate(self.system, self.initial_state(p), tau, delta, self.grid, self.reference, self.weights,
+                        ws)
 
     def cost(self, p: np.ndarray, ws=None) -> float:
         return self.trajectory(p, ws).cost
 
     def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None) -> tuple[HybridTrajectory, AdjointResult]:
         traj = self.trajectory(p, ws)
-        return traj, sensitivities(self.system, traj, self.reference, self.weights, hessian, ws)
+        return traj, sensitivities(self.system, traj, self.reference, self.weights, hessian, ws,
+                                   initial_state=self.estimate_x0)
 
 
 def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
-                  weights: np.ndarray | None = None) -> LocalizationProblem:
+                  weights: np.ndarray | None = None, estimate_x0: bool = False) -> LocalizationProblem:
     """Assemble the hybrid system of ``scenario`` along ``sequence`` (default: the scenario's) on the
-    reference's sample grid; ``x0 = x_r(t0)``."""
+    reference's sample grid; ``x0 = x_r(t0)`` (the starting value when ``estimate_x0``)."""
     if sequence is None:
         if scenario.sequence is None:
             raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")
@@ -145,7 +163,7 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     if weights is None:
         weights = np.asarray(reference.weights, float)
     x0 = np.asarray(reference(grid[0]), float).ravel()
-    return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq)
+    return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0)
 
 
 def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float | str = 1.0):
@@ -211,7 +229,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     if not np.all(np.isfinite(delta0)):
         raise LocalizationError("delta0 contains non-finite values")
     ws = problem.system.modes[0].workspace()
-    p = np.concatenate((tau0, delta0.ravel()))
+    p = problem.pack(tau0, delta0)
     dt_grid = float(np.min(np.diff(problem.grid)))
     margin = min_gap if min_gap is not None else 2.0 * dt_grid
     if max_tau_step is None:
@@ -309,25 +327,38 @@ def _corner(robot, tip: np.ndarray, n_before: np.ndarray, n_after: np.ndarray) -
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
-             substeps: int = 2, delta_window: float | None = None, **options) -> LocalizationResult:
+             substeps: int = 2, delta_window: float | None = None, estimate_x0: bool = True,
+             **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
-    over (q, qdot) (default from the scenario's measured joints).  Other options go to :func:`optimize`.
+    over (q, qdot) (default from the scenario's measured joints).  ``estimate_x0`` (default) also fits the
+    initial state, starting from ``x_r(t0)``: the paper fixes ``x0 = x_r(t0)``, but a smoothed, splined noisy
+    trace gives a poor velocity at its first sample, and the impulse times then absorb that error
+    (``estimate_x0=False`` reproduces the paper).  Other options go to :func:`optimize`.
     """
     from .measurement import make_reference
 
     if reference is None:
         reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
                                    measured_joints=scenario.measurement.measured_joints)
-    problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights)
+    problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
+                            estimate_x0=estimate_x0)
     K = problem.K
-    tau0 = check_times(tau0, problem.grid[0], problem.grid[-1], K)
+    try:
+        tau0 = check_times(tau0, problem.grid[0], problem.grid[-1], K)
+    except ValueError as exc:
+        raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(problem.sequence)}, horizon of the trace "
+                                f"{problem.grid[0]:g} .. {problem.grid[-1]:g} s)") from None
     if delta0 is None:
         dt = float(np.median(np.diff(reference.samples.t)))
         delta0 = initial_delta(reference, tau0, delta_window or 5 * dt)
-    delta0 = np.asarray(delta0, float).reshape(K, problem.m) if np.size(delta0) == K * problem.m else \
-        np.asarray(delta0, float)
+    delta0 = np.asarray(delta0, float)
+    if delta0.ndim == 1 and K == 1 and delta0.size == problem.m:
+        delta0 = delta0.reshape(1, problem.m)  # one impulse may be given as a flat vector
+    if delta0.shape != (K, problem.m):
+        raise LocalizationError(f"delta0 must have shape ({K}, {problem.m}) (one impulse of {problem.m} "
+                                f"components per impulse time), got {delta0.shape}")
     start = time.perf_counter()
     p, info = optimize(problem, tau0, delta0, **options)
     elapsed = time.perf_counter() - start
@@ -385,5 +416,5 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
     return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                               int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                              feats, std[:K], std[K:].reshape(K, m), float(s2), H, elapsed, traj,
-                              residual_correlation_time=float(tau_int))
+                              feats, std[:K], std[K:K * (1 + m)].reshape(K, m), float(s2), H, elapsed, traj,
+                              residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)))

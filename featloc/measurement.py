@@ -391,15 +391,24 @@ def _warn_degrees(q: np.ndarray, where: str) -> None:
                       TraceWarning, stacklevel=3)
 
 
-def read_trace(path: str | Path, robot: Robot | None = None) -> Trace:
-    """Read a joint trace from a CSV or NPZ file (see the module docstring for the formats).
+def read_trace(path: str | Path, robot: Robot | None = None, *, topic: str | None = None) -> Trace:
+    """Read a joint trace from a CSV or NPZ file (see the module docstring for the formats), or from the
+    ``sensor_msgs/JointState`` messages of a ROS 1 / ROS 2 bag (:func:`featloc.rosbag.read_bag`; ``topic``
+    chooses the topic, default: the bag's only JointState topic).
 
     With ``robot``, the trace must have one column per free joint (``robot.joint_names``, in any order by
     name, or ``q1..qn`` in joint order) and is returned in ``robot.joint_names`` order.  Raises
     :class:`TraceError`; warns (:class:`TraceWarning`) when the angles look like degrees.
     """
+    from . import rosbag
+
     path = Path(path)
     where = str(path)
+    if rosbag.is_bag(path):
+        return rosbag.read_bag(path, robot, topic=topic)
+    if topic is not None:
+        raise TraceError(f"{where}: a topic ({topic!r}) can only be given for ROS bags (a '.bag' file or a "
+                         "ROS 2 bag folder with metadata.yaml), not for CSV/NPZ traces")
     expected = None
     if robot is not None:
         expected = tuple(robot.joint_names)

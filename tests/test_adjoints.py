@@ -83,6 +83,33 @@ def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, n
     assert np.max(np.abs(fast - res.hess)) < 0.1 * scale
 
 
+@pytest.mark.parametrize("K", [0, 2])
+def test_initial_state_derivatives(ledge, ledge_trace, K):
+    """With x0 among the parameters: D_x0 J = psi(t0) and the x0 blocks of the Hessian (Omega(t0),
+    row(tau_i) Phi(tau_i, t0)) against finite differences."""
+    import dataclasses
+
+    if K:
+        pb, p = _problem(ledge, ledge_trace, K, noisy=True, substeps=4)
+    else:
+        trace, _ = ledge_trace
+        ref = make_reference(add_noise(trace, 0.02, seed=3), ledge.robot, smoothing_sigma=5.0)
+        pb, p = build_problem(ledge, ref, ("flat",), substeps=4), np.zeros(0)
+    pb = dataclasses.replace(pb, estimate_x0=True)
+    p = np.concatenate((p, pb.x0 + 0.01))
+    steps = np.concatenate((_steps(K, pb.m), np.full(pb.x0.size, 1e-6)))
+    _, res = pb.derivatives(p, hessian=True)
+    g_fd = fd_jacobian(lambda y: np.array([pb.cost(y)]), p, steps)[0]
+    assert np.max(np.abs(res.grad - g_fd)) < 1e-5 * np.max(np.abs(g_fd))
+    H_fd = fd_jacobian(lambda y: pb.derivatives(y, hessian=False)[1].grad, p, steps)
+    H_fd = 0.5 * (H_fd + H_fd.T)
+    exact = sensitivities(pb.system, pb.trajectory(p), pb.reference, pb.weights, hessian=True, accurate=True,
+                          initial_state=True).hess
+    err = np.abs(exact - H_fd) / np.max(np.abs(H_fd))
+    err[np.arange(K), np.arange(K)] = 0.0  # the time-time diagonal is checked above
+    assert np.max(err) < 1e-4, np.max(err)
+
+
 def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):
     """Section II-C: one backward sweep whatever K; the count of D1f evaluations is the same for K=1 and K=4."""
     counts = {}

@@ -1,0 +1,401 @@
+"""``featloc batch``: detection and localization over many traces, resumable, on a process pool or Dask.
+
+::
+
+    featloc batch DIR_OR_MANIFEST --out DIR [--workers N] [--scheduler ADDRESS] [--substeps 2] [--quiet]
+
+The input is a folder (every ``DIR/*.csv`` but the scenario's desired trajectory, with ``DIR/scenario.toml``)
+or a manifest of (scenario, trace) pairs in TOML, JSON or CSV (see docs/batch.md).  Each trace runs
+:func:`featloc.detection.detect` (relaxation -> hypothesis -> localization) and its result is written
+atomically to ``OUT/<name>.json``; a result that already exists is skipped, so an interrupted batch resumes
+where it stopped.  Traces run on a local process
+pool (``--workers``, default: the number of CPUs) or, with ``--scheduler tcp://host:port``, on a Dask
+distributed cluster (workers need the same paths; results are written by the client).  A progress bar runs
+on stderr; at the end a summary table (converged, tau, features per trace) is printed and written to
+``OUT/summary.json`` and ``OUT/summary.csv``.
+
+Exit status: 0 when every trace converged, 1 when some did not converge or failed, 2 on a bad manifest.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import sys
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+try:  # Python >= 3.11
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+from ._io import atomic_write_text
+
+__all__ = ["BatchError", "Job", "discover", "run_job", "run_batch", "BatchSummary", "summary_table"]
+
+SCENARIO_IN_DIR = "scenario.toml"
+_SUMMARY_FILES = ("summary.json", "summary.csv")
+_ENTRY_KEYS = ("scenario", "trace", "name", "topic")
+DASK_CONNECT_TIMEOUT = "10s"  # how long to wait for the scheduler at --scheduler
+
+
+class BatchError(ValueError):
+    """A bad batch input (folder, manifest); the message names the file and the entry."""
+
+
+@dataclass(frozen=True)
+class Job:
+    """One trace of a batch: ``name`` is the stem of its result file ``OUT/<name>.json``."""
+
+    name: str
+    scenario: str
+    trace: str
+    topic: str | None = None
+
+
+# --------------------------------------------------------------------------------------------------------
+# Inputs
+# --------------------------------------------------------------------------------------------------------
+
+
+def _check_name(name: str, where: str) -> str:
+    if not name or name != name.strip() or any(c in name for c in "/\\\r\n") or name.startswith("."):
+        raise BatchError(f"{where}: name {name!r} cannot be a result file name (no slashes, line breaks, "
+                         "surrounding spaces or leading dot)")
+    if name + ".json" in _SUMMARY_FILES:
+        raise BatchError(f"{where}: name {name!r} is reserved for the batch summary")
+    return name
+
+
+def _scenario_inputs(scenario: Path) -> set[Path]:
+    """Files the scenario itself reads (its desired trajectory CSV): not traces of the batch."""
+    try:
+        doc = tomllib.loads(scenario.read_text(encoding="utf-8"))
+        desired = doc.get("controller", {}).get("desired")
+    except (OSError, ValueError, AttributeError):
+        return set()  # the scenario's own errors are reported when it is loaded
+    return {(scenario.parent / desired).resolve()} if isinstance(desired, str) else set()
+
+
+def _from_dir(folder: Path) -> list[Job]:
+    scenario = folder / SCENARIO_IN_DIR
+    if not scenario.is_file():
+        raise BatchError(f"{folder}: a batch folder needs {SCENARIO_IN_DIR} next to the traces (*.csv); "
+                         f"{scenario} not found")
+    exclude = _scenario_inputs(scenario)
+    traces = sorted(p for p in folder.glob("*.csv") if p.is_file() and p.resolve() not in exclude)
+    if not traces:
+        raise BatchError(f"{folder}: no traces (*.csv) in the folder")
+    return [Job(_check_name(p.stem, str(p)), str(scenario.absolute()), str(p.absolute())) for p in traces]
+
+
+def _entries_from_manifest(path: Path) -> tuple[list[tuple[str, dict]], dict]:
+    """``([(label, entry)], defaults)`` from a TOML, JSON or CSV manifest."""
+    try:
+        text = path.read_text(encoding="utf-8-sig")
+    except OSError as exc:
+        raise BatchError(f"{path}: cannot read manifest: {exc.strerror or exc}") from None
+    suffix = path.suffix.lower()
+    if suffix == ".toml":
+        try:
+            doc = tomllib.loads(text)
+        except tomllib.TOMLDecodeError as exc:
+            raise BatchError(f"{path}: TOML syntax error: {exc}") from None
+        runs = doc.get("run", None)
+        unknown = sorted(set(doc) - {"run", "scenario"})
+        if unknown:
+            raise BatchError(f"{path}: unknown key {unknown[0]!r}; a TOML manifest has [[run]] tables "
+                             "(scenario, trace, name, topic) and an optional top-level scenario")
+        if not isinstance(runs, list):
+            raise BatchError(f"{path}: expected [[run]] tables with scenario and trace, got "
+                             f"{'nothing' if runs is None else type(runs).__name__}")
+        defaults = {"scenario": doc["scenario"]} if "scenario" in doc else {}
+        return [(f"[[run]] {i + 1}", e) for i, e in enumerate(runs)], defaults
+    if suffix == ".json":
+        try:
+            doc = json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise BatchError(f"{path}: not a JSON file: {exc}") from None
+        defaults = {}
+        if isinstance(doc, dict):
+            unknown = sorted(set(doc) - {"runs", "scenario"})
+            if unknown or "runs" not in doc:
+                raise BatchError(f"{path}: a JSON manifest is a list of {{scenario, trace}} objects or "
+                                 f"{{\"runs\": [...], \"scenario\": ...}}; got keys {sorted(doc)}")
+            defaults = {"scenario": doc["scenario"]} if "scenario" in doc else {}
+            doc = doc["runs"]
+        if not isinstance(doc, list):
+            raise BatchError(f"{path}: expected a list of runs, got {type(doc).__name__}")
+        return [(f"entry {i + 1}", e) for i, e in enumerate(doc)], defaults
+    if suffix == ".csv":
+        rows = list(csv.reader(io.StringIO(text)))
+        rows = [(i + 1, r) for i, r in enumerate(rows) if r and not r[0].lstrip().startswith("#")]
+        if not rows:
+            raise BatchError(f"{path}: empty manifest")
+        head_no, header = rows[0]
+        header = [h.strip() for h in header]
+        for h in header:
+            if h not in _ENTRY_KEYS:
+                raise BatchError(f"{path}: line {head_no}: unknown column {h!r}; expected scenario, trace "
+                                 "(and optionally name, topic)")
+        out = []
+        for no, r in rows[1:]:
+            if len(r) != len(header):
+                raise BatchError(f"{path}: line {no}: expected {len(header)} values ({', '.join(header)}), "
+                                 f"got {len(r)}")
+            out.append((f"line {no}", {h: v.strip() for h, v in zip(header, r, strict=True) if v.strip()}))
+        return out, {}
+    raise BatchError(f"{path}: unknown manifest format {path.suffix!r}; expected a folder or a .toml, .json or "
+                     ".csv manifest")
+
+
+def discover(source: str | os.PathLike) -> list[Job]:
+    """The jobs of a batch folder or manifest (paths in a manifest are relative to its folder)."""
+    source = Path(source)
+    if not source.exists():
+        raise BatchError(f"{source}: not found (expected a folder of traces or a manifest)")
+    if source.is_dir():
+        return _from_dir(source)
+    entries, defaults = _entries_from_manifest(source)
+    if not entries:
+        raise BatchError(f"{source}: the manifest lists no runs")
+    base = source.parent
+    jobs: list[Job] = []
+    for label, entry in entries:
+        where = f"{source}: {label}"
+        if not isinstance(entry, dict):
+            raise BatchError(f"{where}: expected a table/object with scenario and trace, got {entry!r}")
+        unknown = sorted(set(entry) - set(_ENTRY_KEYS))
+        if unknown:
+            raise BatchError(f"{where}: unknown key {unknown[0]!r}; allowed: {', '.join(_ENTRY_KEYS)}")
+        e = {**defaults, **entry}
+        for key in ("scenario", "trace"):
+            if key not in e:
+                raise BatchError(f"{where}: missing {key}")
+        for key, v in e.items():
+            if not isinstance(v, str) or not v:
+                raise BatchError(f"{where}: {key}: expected a non-empty string, got {v!r}")
+        trace = base / e["trace"]
+        name = _check_name(e.get("name", Path(e["trace"]).stem), where)
+        jobs.append(Job(name, str((base / e["scenario"]).absolute()), str(trace.absolute()), e.get("topic")))
+    seen: dict[str, int] = {}
+    for i, job in enumerate(jobs):
+        if job.name in seen:
+            raise BatchError(f"{source}: {entries[i][0]}: result name {job.name!r} is used twice (also by "
+                             f"{entries[seen[job.name]][0]}); give each run a unique name")
+        seen[job.name] = i
+    return jobs
+
+
+# --------------------------------------------------------------------------------------------------------
+# One trace
+# --------------------------------------------------------------------------------------------------------
+
+
+def _json(obj) -> str:
+    from .cli import _json as to_json
+
+    return to_json(obj)
+
+
+def _row(job: Job, doc: dict | None, status: str, error: str | None = None, elapsed: float = 0.0) -> dict:
+    row = {"name": job.name, "status": status, "converged": None, "tau": [], "features": None,
+           "elapsed_s": elapsed, "scenario": job.scenario, "trace": job.trace, "error": error}
+    if doc is not None:
+        row["converged"] = bool(doc.get("converged"))
+        row["tau"] = [float(v) for v in doc.get("tau", [])]
+        row["features"] = len(doc.get("features", []))
+        row["elapsed_s"] = float(doc.get("batch", {}).get("elapsed_s", elapsed))
+    return row
+
+
+def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
+    """Detect and localize one trace; returns ``(summary row, result JSON text or None on error)``.
+
+    Input errors (bad scenario, trace) and diverging simulations are caught into the row (status
+    ``"error"``); this runs in the worker processes.
+    """
+    import warnings
+
+    from .detection import detect
+    from .measurement import read_trace
+    from .scenario import load_scenario
+
+    job = Job(**job) if isinstance(job, dict) else job
+    start = time.perf_counter()
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            sc = load_scenario(job.scenario)
+            trace = read_trace(job.trace, sc.robot, topic=job.topic)
+            det = detect(sc, trace, substeps=substeps)
+        loc = det.localization
+        doc = loc.to_dict()
+        doc["detection"] = {"sequence": list(det.sequence), "tau0": [float(v) for v in det.tau0],
+                            "sequence_given": bool(getattr(det, "sequence_given", False))}
+        doc["batch"] = {"name": job.name, "scenario": job.scenario, "trace": job.trace, "topic": job.topic,
+                        "elapsed_s": time.perf_counter() - start,
+                        "warnings": [str(w.message) for w in caught]}
+        return _row(job, doc, "ok"), _json(doc)
+    except (ValueError, FileNotFoundError, FloatingPointError) as exc:  # LinAlgError is a ValueError
+        return _row(job, None, "error", f"{type(exc).__name__}: {exc}", time.perf_counter() - start), None
+
+
+# --------------------------------------------------------------------------------------------------------
+# The batch
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BatchSummary:
+    rows: list[dict]  # one per job, in job order
+    out: Path
+    skipped: int
+    ran: int
+    elapsed_s: float
+
+    @property
+    def failed(self) -> list[dict]:
+        return [r for r in self.rows if r["status"] == "error"]
+
+    @property
+    def all_converged(self) -> bool:
+        return all(r["status"] != "error" and r["converged"] for r in self.rows)
+
+
+def _finished(path: Path) -> dict | None:
+    """The result document at ``path`` when it is a complete featloc result (else ``None``: run again)."""
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    return doc if isinstance(doc, dict) and "tau" in doc and "converged" in doc else None
+
+
+def _pool_results(jobs: list[Job], workers: int | None, substeps: int, task) -> Iterable[tuple[dict, str | None]]:
+    if workers == 1 or len(jobs) <= 1:
+        for job in jobs:
+            yield task(job, substeps)
+        return
+    from concurrent.futures import ProcessPoolExecutor, as_completed
+
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(task, job, substeps) for job in jobs]
+        try:
+            for fut in as_completed(futures):
+                yield fut.result()
+        finally:
+            for fut in futures:
+                fut.cancel()
+
+
+def _dask_results(jobs: list[Job], scheduler: str, substeps: int, task) -> Iterable[tuple[dict, str | None]]:
+    try:
+        from distributed import Client, as_completed
+    except ImportError as exc:
+        raise BatchError(f"--scheduler needs Dask distributed ({exc}); install it with "
+                         "pip install 'featloc[dask]'") from None
+    try:
+        client = Client(scheduler, timeout=DASK_CONNECT_TIMEOUT)
+    except (OSError, TimeoutError, ValueError) as exc:
+        raise BatchError(f"--scheduler {scheduler}: cannot connect to the Dask scheduler ({exc})") from None
+    try:
+        futures = [client.submit(task, asdict(job), substeps, pure=False) for job in jobs]
+        for fut in as_completed(futures):
+            yield fut.result()
+    finally:
+        client.close()
+
+
+def run_batch(source, out, *, workers: int | None = None, scheduler: str | None = None, substeps: int = 2,
+              quiet: bool = False, task: Callable | None = None) -> BatchSummary:
+    """Run every job of ``source`` (folder or manifest) not yet finished in ``out``; see the module doc.
+
+    ``task(job, substeps) -> (row, json_text)`` defaults to :func:`run_job` (tests substitute a cheap one;
+    it must be importable by the workers).
+    """
+    from .report import progress
+
+    start = time.perf_counter()
+    jobs = discover(source)
+    if workers is not None and workers < 1:
+        raise BatchError(f"--workers must be >= 1, got {workers}")
+    out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise BatchError(f"{out}: --out must be a folder")
+    task = task or run_job
+    rows: dict[str, dict] = {}
+    pending: list[Job] = []
+    for job in jobs:
+        doc = _finished(out / f"{job.name}.json")
+        if doc is not None:
+            rows[job.name] = {**_row(job, doc, "ok"), "status": "skipped"}
+        else:
+            pending.append(job)
+    if pending:  # the folder is created by the first write (a scheduler that cannot be reached leaves none)
+        results = (_dask_results(pending, scheduler, substeps, task) if scheduler
+                   else _pool_results(pending, workers, substeps, task))
+        with progress(total=len(pending), desc="featloc batch", quiet=quiet, unit="trace") as bar:
+            for row, text in results:
+                if text is not None:
+                    atomic_write_text(out / f"{row['name']}.json", text)
+                rows[row["name"]] = row
+                bar.update(1)
+    ordered = [rows[j.name] for j in jobs]
+    summary = BatchSummary(ordered, out, len(jobs) - len(pending), len(pending), time.perf_counter() - start)
+    _write_summary(summary)
+    return summary
+
+
+def _write_summary(summary: BatchSummary) -> None:
+    summary.out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(summary.out / "summary.json", json.dumps({"runs": summary.rows}, indent=2))
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["name", "status", "converged", "tau", "features", "elapsed_s", "scenario", "trace", "error"])
+    for r in summary.rows:
+        w.writerow([r["name"], r["status"], "" if r["converged"] is None else r["converged"],
+                    " ".join(f"{v:.6g}" for v in r["tau"]), "" if r["features"] is None else r["features"],
+                    f"{r['elapsed_s']:.3f}", r["scenario"], r["trace"], r["error"] or ""])
+    atomic_write_text(summary.out / "summary.csv", buf.getvalue())
+
+
+def summary_table(rows: list[dict]) -> str:
+    """A fixed-width table: trace, status, converged, tau, features."""
+    width = max([5, *(len(r["name"]) for r in rows)])
+    lines = [f"{'trace':<{width}} {'status':>8} {'converged':>9} {'features':>8}  tau [s]"]
+    for r in rows:
+        conv = "-" if r["converged"] is None else ("yes" if r["converged"] else "NO")
+        feats = "-" if r["features"] is None else str(r["features"])
+        tau = ", ".join(f"{v:.4f}" for v in r["tau"]) if r["tau"] else (r["error"] or "")
+        lines.append(f"{r['name']:<{width}} {r['status']:>8} {conv:>9} {feats:>8}  {tau}")
+    return "\n".join(lines)
+
+
+def cmd_batch(args) -> int:
+    summary = run_batch(args.source, args.out, workers=args.workers, scheduler=args.scheduler,
+                        substeps=args.substeps, quiet=args.quiet)
+    print(summary_table(summary.rows))
+    n_conv = sum(1 for r in summary.rows if r["converged"])
+    print(f"{len(summary.rows)} traces: {summary.ran} run, {summary.skipped} already done (skipped), "
+          f"{n_conv} converged, {len(summary.failed)} failed ({summary.elapsed_s:.1f} s); "
+          f"wrote {summary.out}/summary.json, summary.csv")
+    for r in summary.failed:
+        print(f"featloc batch: {r['name']}: {r['error']}", file=sys.stderr)
+    return 0 if summary.all_converged else 1
+
+
+def register_cli(subparsers) -> None:
+    b = subparsers.add_parser("batch", help="detect and localize many traces (process pool or Dask), resumable")
+    b.add_argument("source", help="folder of *.csv traces with scenario.toml, or a TOML/JSON/CSV manifest")
+    b.add_argument("--out", required=True, help="result folder: one <trace>.json per trace, summary.json/.csv")
+    b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
+    b.add_argument("--scheduler", default=None, help="Dask distributed scheduler address, e.g. tcp://host:8786")
+    b.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.set_defaults(func=cmd_batch)

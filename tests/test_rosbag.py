@@ -1,0 +1,175 @@
+"""ROS 1 / ROS 2 bags of ``sensor_msgs/JointState``: written with rosbags' own writers, read back by featloc."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("rosbags")
+
+from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
+from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from featloc.measurement import TraceError, TraceWarning, read_trace  # noqa: E402
+from featloc.rosbag import bag_topics, is_bag, read_bag  # noqa: E402
+
+JS = "sensor_msgs/msg/JointState"
+T_START_NS = 1_700_000_000 * 1_000_000_000  # a wall-clock stamp: results must be relative to the first
+
+
+def write_bag(path: Path, version: int, samples, *, topic="/joint_states", stamp_zero=False, extra_topics=()):
+    """``samples``: list of ``(t_seconds, names, positions)``; the bag time is the stamp + 1 ms."""
+    store = get_typestore(Stores.ROS1_NOETIC if version == 1 else Stores.ROS2_HUMBLE)
+    JointState = store.types[JS]
+    Header = store.types["std_msgs/msg/Header"]
+    Time = store.types["builtin_interfaces/msg/Time"]
+    writer = Writer1(path) if version == 1 else Writer2(path, version=9)
+    with writer:
+        conn = writer.add_connection(topic, JS, typestore=store)
+        others = [writer.add_connection(t, JS if ty is None else ty, typestore=store) for t, ty in extra_topics]
+        for t, names, pos in samples:
+            ns = T_START_NS + int(round(t * 1e9))
+            stamp = Time(sec=0, nanosec=0) if stamp_zero else Time(sec=ns // 10**9, nanosec=ns % 10**9)
+            hdr = Header(seq=0, stamp=stamp, frame_id="") if version == 1 else Header(stamp=stamp, frame_id="")
+            msg = JointState(header=hdr, name=list(names), position=np.asarray(pos, float),
+                             velocity=np.zeros(0), effort=np.zeros(0))
+            data = store.serialize_ros1(msg, JS) if version == 1 else store.serialize_cdr(msg, JS)
+            bag_ns = ns + 1_000_000 + (int(round(t * 7e9)) if stamp_zero else 0)  # distinct from the stamps
+            writer.write(conn, bag_ns, data)
+            for oc in others:
+                if oc.msgtype == JS:
+                    writer.write(oc, bag_ns, data)
+    return path
+
+
+@pytest.fixture(scope="module")
+def ledge_samples(ledge):
+    """A short ledge trace as messages: names shuffled per message and an extra (gripper) joint."""
+    from featloc.simulation import simulate_trace
+
+    trace, _ = simulate_trace(ledge, [0.03, 0.06], tf=0.1)
+    rng = np.random.default_rng(0)
+    samples = []
+    for t, q in zip(trace.t, trace.q, strict=True):
+        names = [*trace.joint_names, "gripper"]
+        pos = [*q, 0.5]
+        order = rng.permutation(len(names))
+        samples.append((float(t), [names[i] for i in order], [pos[i] for i in order]))
+    return trace, samples
+
+
+def _bag_path(tmp_path: Path, version: int) -> Path:
+    return tmp_path / ("run.bag" if version == 1 else "run_ros2")
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_round_trip_any_order_extra_joints(tmp_path, ledge, ledge_samples, version):
+    trace, samples = ledge_samples
+    bag = write_bag(_bag_path(tmp_path, version), version, samples)
+    assert is_bag(bag)
+    got = read_trace(bag, ledge.robot, topic="/joint_states")
+    assert got.joint_names == ledge.robot.joint_names
+    np.testing.assert_allclose(got.t, trace.t - trace.t[0], atol=1e-9)
+    np.testing.assert_array_equal(got.q, trace.q)
+    # the topic is optional when there is one JointState topic; without a robot all joints of the first message
+    free = read_trace(bag)
+    assert set(free.joint_names) == {*ledge.robot.joint_names, "gripper"}
+
+
+def test_ros2_storage_file_path(tmp_path, ledge, ledge_samples):
+    """The .db3 file inside a ROS 2 bag folder is accepted too."""
+    bag = write_bag(tmp_path / "r2", 2, ledge_samples[1])
+    db3 = next(bag.glob("*.db3"))
+    assert is_bag(db3)
+    assert read_trace(db3, ledge.robot).n_samples == len(ledge_samples[1])
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_missing_robot_joint_is_named(tmp_path, ledge, version):
+    samples = [(0.001 * i, ["joint1", "joint3"], [0.1, 0.2]) for i in range(6)]
+    bag = write_bag(_bag_path(tmp_path, version), version, samples)
+    with pytest.raises(TraceError) as info:
+        read_trace(bag, ledge.robot)
+    msg = str(info.value)
+    assert msg.startswith(f"{bag}: topic /joint_states: message 1: missing joint(s) joint2"), msg
+    assert "message has: joint1, joint3" in msg
+
+
+@pytest.mark.parametrize("version", [1, 2])
+def test_duplicate_timestamps(tmp_path, ledge, version):
+    names = ["joint1", "joint2", "joint3"]
+    times = [0.0, 0.001, 0.002, 0.002, 0.003, 0.004]
+    bag = write_bag(_bag_path(tmp_path, version), version, [(t, names, [0.1, 0.2, 0.3]) for t in times])
+    with pytest.raises(TraceError, match=r"topic /joint_states: message 4: duplicate time: header\.stamp .* "
+                                         r"\(times must be strictly increasing\)"):
+        read_trace(bag, ledge.robot)
+
+
+def test_zero_stamps_fall_back_to_bag_time(tmp_path, ledge):
+    names = ["joint1", "joint2", "joint3"]
+    bag = write_bag(tmp_path / "z.bag", 1, [(0.001 * i, names, [0.1, 0.2, 0.3]) for i in range(5)],
+                    stamp_zero=True)
+    got = read_trace(bag, ledge.robot)
+    np.testing.assert_allclose(got.t, 0.008 * np.arange(5), atol=1e-9)  # 1 ms + 7 ms of bag offset per step
+
+
+def test_topic_choice_and_errors(tmp_path, ledge):
+    names = ["joint1", "joint2", "joint3"]
+    samples = [(0.001 * i, names, [0.1, 0.2, 0.3]) for i in range(5)]
+    bag = write_bag(tmp_path / "two.bag", 1, samples, extra_topics=[("/other_states", None),
+                                                                     ("/chatter", "std_msgs/msg/String")])
+    assert bag_topics(bag) == {"/joint_states": JS, "/other_states": JS, "/chatter": "std_msgs/msg/String"}
+    with pytest.raises(TraceError, match=r"2 sensor_msgs/msg/JointState topics \(/joint_states, /other_states\); "
+                                         r"choose one with --topic"):
+        read_trace(bag, ledge.robot)
+    assert read_trace(bag, ledge.robot, topic="/other_states").n_samples == 5
+    with pytest.raises(TraceError, match=r"topic '/joint_state' is not in the bag \(did you mean '/joint_states'\?\)"):
+        read_bag(bag, ledge.robot, topic="/joint_state")
+    with pytest.raises(TraceError, match=r"topic '/chatter' has type std_msgs/msg/String, expected "):
+        read_bag(bag, ledge.robot, topic="/chatter")
+
+
+def test_too_few_messages_and_degrees(tmp_path, ledge):
+    names = ["joint1", "joint2", "joint3"]
+    bag = write_bag(tmp_path / "few.bag", 1, [(0.001 * i, names, [0.1, 0.2, 0.3]) for i in range(2)])
+    with pytest.raises(TraceError, match=r"few\.bag: topic /joint_states: only 2 message\(s\); at least 4"):
+        read_trace(bag, ledge.robot)
+    deg = write_bag(tmp_path / "deg.bag", 1, [(0.001 * i, names, [10.0, 20.0, 30.0]) for i in range(5)])
+    with pytest.warns(TraceWarning, match="look like degrees"):
+        read_trace(deg, ledge.robot)
+
+
+def test_bad_bag_files(tmp_path, ledge):
+    (tmp_path / "junk.bag").write_bytes(b"not a bag at all")
+    with pytest.raises(TraceError, match=r"junk\.bag: cannot read ROS bag"):
+        read_trace(tmp_path / "junk.bag", ledge.robot)
+    with pytest.raises(TraceError, match=r"nope\.bag: file not found"):
+        read_trace(tmp_path / "nope.bag", ledge.robot)
+    (tmp_path / "t.csv").write_text("t,q1\n0,0\n")
+    with pytest.raises(TraceError, match=r"t\.csv: a topic \('/js'\) can only be given for ROS bags"):
+        read_trace(tmp_path / "t.csv", topic="/js")
+
+
+def test_cli_localize_topic(tmp_path, ledge, ledge_samples, capsys, monkeypatch):
+    """``featloc localize SCENARIO run.bag --topic /joint_states`` reads the bag (the optimizer is stubbed:
+    its inputs are what this test is about)."""
+    import featloc.localization as loc
+    from featloc.cli import main
+
+    bag = write_bag(tmp_path / "run.bag", 1, ledge_samples[1])
+    seen = {}
+
+    def fake_localize(scenario, trace, tau0, delta0=None, **kw):
+        seen["trace"] = trace
+        raise loc.LocalizationError("stop here")
+
+    monkeypatch.setattr(loc, "localize", fake_localize)
+    scen = str(Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "ledge_finger3r.toml")
+    assert main(["localize", scen, str(bag), "--topic", "/joint_states", "--tau0", "0.03,0.06"]) == 2
+    assert "stop here" in capsys.readouterr().err
+    np.testing.assert_array_equal(seen["trace"].q, ledge_samples[0].q)
+    assert main(["localize", scen, str(bag), "--topic", "/nope", "--tau0", "0.03,0.06"]) == 2
+    assert "topic '/nope' is not in the bag" in capsys.readouterr().err
