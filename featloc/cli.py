@@ -97,9 +97,7 @@ def cmd_localize(args) -> int:
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
                    max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations)
-    print(f"{'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
-          f"({res.elapsed_s:.2f} s): J = {res.cost:.6g}, |DJ| = {res.grad_norm:.3g}")
-    print_features(res)
+    print_summary(res)
     if args.json:
         _write_result(res, args.json)
         print(f"wrote {args.json}")
@@ -108,8 +106,20 @@ def cmd_localize(args) -> int:
 
         plot_localization(res, args.plot, trace=trace, robot=sc.robot)
         print(f"wrote {args.plot}")
+    return exit_status(res, "localize")
+
+
+def print_summary(res, label: str = "") -> None:
+    """One line on the optimizer's outcome, then the table of features."""
+    print(f"{label}{'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
+          f"({res.elapsed_s:.2f} s): J = {res.cost:.6g}, |DJ| = {res.grad_norm:.3g}")
+    print_features(res)
+
+
+def exit_status(res, command: str) -> int:
+    """0 when the localization converged; else 1, with the reason on stderr."""
     if not res.converged:
-        print(f"featloc localize: not converged: {res.reason}", file=sys.stderr)
+        print(f"featloc {command}: not converged: {res.reason}", file=sys.stderr)
         return 1
     return 0
 

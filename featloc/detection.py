@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import itertools
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 
@@ -384,7 +383,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
 
 def cmd_detect(args) -> int:
-    from .cli import _write_result, print_features
+    from .cli import _write_result, exit_status, print_summary
     from .measurement import read_trace
     from .scenario import load_scenario
 
@@ -397,19 +396,14 @@ def cmd_detect(args) -> int:
     print(f"hypothesis: sequence {' -> '.join(res.sequence)}{' (given)' if res.sequence_given else ''}, "
           f"tau0 = {[round(float(x), 4) for x in res.tau0]}")
     loc = res.localization
-    print(f"localization: {'converged' if loc.converged else 'NOT converged'} after {loc.iterations} iterations "
-          f"({loc.elapsed_s:.2f} s): J = {loc.cost:.6g}, |DJ| = {loc.grad_norm:.3g}")
-    print_features(loc)
+    print_summary(loc, "localization: ")
     if args.json:
         _write_result(res, args.json)
         print(f"wrote {args.json}")
     if args.plot:
         plot_detection(res, args.plot)
         print(f"wrote {args.plot}")
-    if not loc.converged:
-        print(f"featloc detect: localization not converged: {loc.reason}", file=sys.stderr)
-        return 1
-    return 0
+    return exit_status(loc, "detect")
 
 
 def plot_detection(result: DetectionResult, path):

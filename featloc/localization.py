@@ -14,8 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .adjoints import AdjointResult, sensitivities
-from .dynamics import JointPD, ModeDynamics
-from .hybrid import HybridSystem, HybridTrajectory, ImpulseMap, check_times, simulate
+from .hybrid import HybridSystem, HybridTrajectory, check_times, simulate
 
 
 class LocalizationError(ValueError):
@@ -149,16 +148,13 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
         if scenario.sequence is None:
             raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")
         sequence = scenario.sequence
+    from .simulation import hybrid_system
+
     seq = tuple(sequence)
-    robot = scenario.robot
-    ctrl = JointPD.from_spec(scenario.controller)
-    cache: dict[str, ModeDynamics] = {}
-    for name in seq:
-        if name not in scenario.modes:
-            raise LocalizationError(f"sequence names an unknown mode {name!r}; modes: {list(scenario.modes)}")
-        if name not in cache:
-            cache[name] = ModeDynamics.from_mode(robot, scenario.modes[name], ctrl, scenario.contact)
-    system = HybridSystem(tuple(cache[s] for s in seq), ImpulseMap.velocity(robot.nv))
+    try:
+        system = hybrid_system(scenario, seq)
+    except ValueError as exc:
+        raise LocalizationError(str(exc)) from None
     grid = refine_grid(np.asarray(reference.samples.t, float), substeps)
     if weights is None:
         weights = np.asarray(reference.weights, float)

@@ -276,7 +276,7 @@ def index_html(scenario, res, files: dict, out: Path, truth=None, detection=None
 
 
 def cmd_report(args) -> int:
-    from .cli import print_features
+    from .cli import exit_status, print_features
 
     opts = {"tol": args.tol, "max_iter": args.max_iter}
     if args.sd_iterations is not None:
@@ -298,10 +298,7 @@ def cmd_report(args) -> int:
         print(f"wrote {rep.out}/: index.html, result.json, scene.html, figures/ "
               f"({', '.join(p.name for k, p in rep.files.items() if p.parent.name == 'figures')})")
         print(f"open {rep.index.resolve().as_uri()}")
-    if not res.converged:
-        print(f"featloc report: not converged: {res.reason}", file=sys.stderr)
-        return 1
-    return 0
+    return exit_status(res, "report")
 
 
 def register_cli(subparsers) -> None:
