@@ -203,7 +203,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
              steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
              eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
              max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
-             callback=None) -> tuple[np.ndarray, dict]:
+             stall_iterations: int = 3, stall_rtol: float = 1e-12, callback=None) -> tuple[np.ndarray, dict]:
     """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
 
     ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
@@ -256,6 +256,17 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             if it == max_iter:
                 hist["step"].append(0.0)
                 hist["method"].append("stop")
+                break
+            costs = hist["cost"]
+            if len(costs) > stall_iterations and \
+                    costs[-stall_iterations - 1] - J <= stall_rtol * max(abs(J), 1e-300):
+                # the last iterations changed J by a relative amount at the rounding level: the gradient cannot
+                # get smaller at this integration step (its accuracy is O(h^4)); stop instead of crawling
+                reason = (f"stalled: J changed by less than {stall_rtol:g} (relative) over {stall_iterations} "
+                          f"iterations at |DJ| = {gn:.3g} > tol {tol:g}; the adjoint gradient's accuracy is "
+                          "limited by the integration step (more substeps make it finer)")
+                hist["step"].append(0.0)
+                hist["method"].append("stalled")
                 break
             Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
             z_newton = -np.linalg.solve(Hs, g)
@@ -323,21 +334,25 @@ def _corner(robot, tip: np.ndarray, n_before: np.ndarray, n_after: np.ndarray) -
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
-             substeps: int = 2, delta_window: float | None = None, estimate_x0: bool = True,
+             substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
-    over (q, qdot) (default from the scenario's measured joints).  ``estimate_x0`` (default) also fits the
-    initial state, starting from ``x_r(t0)``: the paper fixes ``x0 = x_r(t0)``, but a smoothed, splined noisy
-    trace gives a poor velocity at its first sample, and the impulse times then absorb that error
-    (``estimate_x0=False`` reproduces the paper).  Other options go to :func:`optimize`.
+    over (q, qdot) (default from the scenario's measured joints).  ``estimate_x0`` also fits the initial
+    state, starting from ``x_r(t0)``: the paper fixes ``x0 = x_r(t0)``, but a smoothed, splined noisy trace
+    gives a poor velocity at its first sample, and the impulse times then absorb that error.  The default
+    (``None``) fits x0 when the trace is smoothed (``[measurement] smoothing_sigma > 0``, i.e. noisy data), and
+    keeps the paper's ``x0 = x_r(t0)`` otherwise, where fitting it only adds parameters whose adjoint gradient
+    is limited by the integration error.  Other options go to :func:`optimize`.
     """
     from .measurement import make_reference
 
     if reference is None:
         reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
                                    measured_joints=scenario.measurement.measured_joints)
+    if estimate_x0 is None:
+        estimate_x0 = scenario.measurement.smoothing_sigma > 0
     problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
                             estimate_x0=estimate_x0)
     K = problem.K
