@@ -321,16 +321,18 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                "trajectory": traj, "adjoint": res}
 
 
-def _corner(robot, tip: np.ndarray, n_before: np.ndarray, n_after: np.ndarray) -> np.ndarray:
-    """Surface point for a tip of radius r centred at ``tip``: the intersection of the two surface lines, each
-    the tip-centre line moved by r against its normal (a friction boundary: the point under the tip)."""
-    r = float(getattr(robot, "tip_radius", 0.0))
-    c = tip[[0, 2]]
-    n1, n2 = n_before[[0, 2]], n_after[[0, 2]]
+def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:
+    """Surface point of a tip of ``radius`` centred at ``tip_xz`` ((x, z)) between segments of unit normals
+    ``n_before`` and ``n_after`` ((x, z) or (x, y, z)): the intersection of the two surface lines, each the
+    tip-centre line moved by ``radius`` against its normal; for parallel segments (a friction boundary) the point
+    under the tip, ``c - r n``."""
+    c = np.asarray(tip_xz, float)[:2]
+    n1 = np.asarray(n_before, float)[[0, -1]]
+    n2 = np.asarray(n_after, float)[[0, -1]]
     N = np.vstack((n1, n2))
     if abs(np.linalg.det(N)) < 1e-9:
-        return c - r * n1
-    return np.linalg.solve(N, np.array([n1 @ c - r, n2 @ c - r]))
+        return c - radius * n1
+    return np.linalg.solve(N, np.array([n1 @ c - radius, n2 @ c - radius]))
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
@@ -421,7 +423,7 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         q = xm[:robot.nv].copy()
         tip = robot.tip_position(q)
         v_tip = robot.tip_jacobian(q) @ traj.x_plus[k][robot.nv:]
-        pos = _corner(robot, tip, modes[k].normal, modes[k + 1].normal)
+        pos = contact_point(tip[[0, 2]], modes[k].normal, modes[k + 1].normal, float(robot.tip_radius))
         feats.append(Feature(k, float(tau[k]), float(std[k]), pos, np.abs(v_tip[[0, 2]]) * std[k], tip, q,
                              problem.sequence[k], problem.sequence[k + 1]))
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan

@@ -22,12 +22,14 @@ class Truth:
     sequence: tuple[str, ...]
     tau: np.ndarray
     delta: np.ndarray  # (K, n)
-    positions: np.ndarray  # (K, 2) tip x, z at each tau (the corners)
+    positions: np.ndarray  # (K, 2) x, z of each corner on the surface (tip centre offset by the tip radius)
     x0: np.ndarray
+    tip_positions: np.ndarray | None = None  # (K, 2) tip-centre x, z at each tau
 
     def to_dict(self) -> dict:
         return {"sequence": list(self.sequence), "tau": self.tau.tolist(), "delta": self.delta.tolist(),
-                "positions": self.positions.tolist(), "x0": self.x0.tolist()}
+                "positions": self.positions.tolist(), "x0": self.x0.tolist(),
+                "tip_positions": None if self.tip_positions is None else self.tip_positions.tolist()}
 
 
 def hybrid_system(scenario, sequence) -> HybridSystem:
@@ -85,8 +87,13 @@ def simulate_trace(scenario, tau, delta=None, *, sequence=None, t0: float | None
     trace = Trace(t, q_meas, tuple(robot.joint_names), source="featloc simulate")
     if noise > 0:
         trace = add_noise(trace, noise, seed)
-    positions = np.array([robot.tip_position(x[:nv])[[0, 2]] for x in traj.x_minus]).reshape(-1, 2)
-    truth = Truth(seq, np.asarray(traj.tau, float), np.asarray(traj.delta, float), positions, x0)
+    from .localization import contact_point
+
+    tips = np.array([robot.tip_position(x[:nv])[[0, 2]] for x in traj.x_minus]).reshape(-1, 2)
+    modes = system.modes
+    positions = np.array([contact_point(c, modes[k].normal, modes[k + 1].normal, float(robot.tip_radius))
+                          for k, c in enumerate(tips)]).reshape(-1, 2)
+    truth = Truth(seq, np.asarray(traj.tau, float), np.asarray(traj.delta, float), positions, x0, tips)
     return trace, truth
 
 

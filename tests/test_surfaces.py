@@ -13,7 +13,9 @@ import featloc
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "examples"))
-from _common import realism, scenario_path, surface_point, truth_surface_points  # noqa: E402
+from _common import LOCALIZE, realism, scenario_path  # noqa: E402
+
+from featloc.localization import contact_point as surface_point  # noqa: E402
 
 KINDS = {"ledge": 2, "bump": 4, "hole": 4, "friction": 1}
 CASES = [(k, r) for r in ("finger3r", "omni") for k in KINDS]
@@ -36,7 +38,7 @@ def test_feature_heights():
         for kind in ("ledge", "bump", "hole"):
             sc = featloc.load_scenario(scenario_path(kind, robot))
             _, truth = featloc.simulate_trace(sc, sc.simulation.tau)
-            z = truth.positions[:, 1]
+            z = truth.tip_positions[:, 1]  # tip-centre heights, comparable with the tip at q0
             height = np.ptp(np.concatenate(([sc.robot.tip_position(sc.simulation_q0)[2]], z)))
             assert lo < height < hi, (kind, robot, height)
 
@@ -52,8 +54,9 @@ def test_surface_point_offsets_by_the_tip_radius():
 def test_noise_free_localization(kind, robot):
     sc = featloc.load_scenario(scenario_path(kind, robot))
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau)
-    res = featloc.localize(sc, trace, truth.tau + 0.005)
+    res = featloc.localize(sc, trace, truth.tau + 0.005, **LOCALIZE)
     assert res.converged, res.reason
     assert np.max(np.abs(res.tau - truth.tau)) < 0.002
-    points = truth_surface_points(sc, truth)
+    points = truth.positions  # on the surface, offset from the tip centres by the tip radius
+    assert np.max(np.abs(truth.tip_positions - points)) > 0.5 * sc.robot.tip_radius
     assert np.max(np.linalg.norm([f.position for f in res.features] - points, axis=1)) < 0.001

@@ -1,0 +1,15 @@
+"""Ledge: flat -> slope -> flat (2 impulses), for finger3r or the Omni.
+
+Simulates a realistic trace (scenario ``scenarios/surfaces/ledge_<robot>.toml``), detects and localizes the
+features from the noisy joint angles alone, prints them against the truth (positions on the surface) and writes
+a report folder: figures, 3D page (scene.html), index.html, result.json, trace.csv, truth.json.
+
+    python examples/ledge.py [--robot finger3r|omni] [--noise 0.002] [--seed 1] [--out ledge-finger3r]
+"""
+
+import sys
+
+from _common import run_example
+
+if __name__ == "__main__":
+    sys.exit(run_example("ledge", __doc__))
