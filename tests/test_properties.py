@@ -242,7 +242,7 @@ def test_atomic_write_failure_keeps_old_file(tmp_path, monkeypatch, old, new):
         m.setattr(os, "fsync", broken_fsync)
         with pytest.raises(OSError):
             atomic_write_text(p, new)
-    assert p.read_text(encoding="utf-8") == old
+    assert p.read_bytes() == old.encode("utf-8")  # bytes: read_text would translate a "\r"
     assert [f.name for f in tmp_path.iterdir()] == ["result.json"]
     atomic_write_text(p, new)
     assert p.read_bytes() == new.encode("utf-8")
