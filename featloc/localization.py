@@ -158,8 +158,24 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     grid = refine_grid(np.asarray(reference.samples.t, float), substeps)
     if weights is None:
         weights = np.asarray(reference.weights, float)
-    x0 = np.asarray(reference(grid[0]), float).ravel()
+    x0 = initial_state_guess(system, reference) if estimate_x0 else np.asarray(reference(grid[0]), float).ravel()
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0)
+
+
+def initial_state_guess(system: HybridSystem, reference, window: int = 15) -> np.ndarray:
+    """x0 to start the fit from: q_r(t0), and the velocity as the least-squares slope of q_r over the first
+    ``window`` samples projected onto the first segment's sliding constraint.  A spline's derivative at the
+    first sample of a smoothed noisy trace is its least reliable value (seen 1.5 rad/s off at 0.025 rad)."""
+    from .hybrid import plastic_impulse
+
+    t = np.asarray(reference.samples.t, float)[:window]
+    n = reference.n
+    q = np.asarray(reference(t), float)[:, :n]
+    A = np.column_stack((np.ones_like(t), t - t[0]))
+    coef = np.linalg.lstsq(A, q, rcond=None)[0]
+    x0 = np.concatenate((q[0], coef[1]))
+    x0[n:] += plastic_impulse(system.modes[0], x0)
+    return x0
 
 
 def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float | str = 1.0):
