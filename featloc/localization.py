@@ -288,7 +288,6 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             z_newton = -np.linalg.solve(Hs, g)
             # automatic: the (modified) Newton step first, steepest descent when its line search fails
             use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
-            accepted = False
             best = None  # (J_new, alpha, z, method)
             for method in (("newton", "steepest") if use_newton else ("steepest",)):
                 z = z_newton if method == "newton" else -g
@@ -318,15 +317,13 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                     alpha *= 0.5
                 if best is not None and (pd or not use_newton):
                     break  # a positive-definite Newton step is taken as is
-            if best is not None:
-                accepted = True
-                _, alpha, z, method = best
-            if not accepted:
+            if best is None:
                 reason = (f"line search found no decrease at |DJ| = {gn:.3g} (the adjoint gradient's accuracy "
                           "is limited by the integration step: more substeps make it finer)")
                 hist["step"].append(0.0)
                 hist["method"].append("failed")
                 break
+            _, alpha, z, method = best
             hist["step"].append(float(alpha * np.linalg.norm(z)))
             hist["method"].append(method)
             p = p + alpha * z
