@@ -62,3 +62,22 @@ def atomic_savez(path: str | os.PathLike, **arrays) -> Path:
     buf = io.BytesIO()
     np.savez_compressed(buf, **arrays)
     return atomic_write_bytes(path, buf.getvalue())
+
+
+def to_json(obj) -> str:
+    """JSON text (indent 2) of results holding numpy arrays and scalars or paths."""
+    import json
+    from pathlib import PurePath
+
+    import numpy as np
+
+    def default(o):
+        if isinstance(o, np.ndarray):
+            return o.tolist()
+        if isinstance(o, np.generic):
+            return o.item()
+        if isinstance(o, PurePath):
+            return str(o)
+        raise TypeError(type(o).__name__)
+
+    return json.dumps(obj, indent=2, default=default)

@@ -34,7 +34,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from ._io import atomic_write_text
+from ._io import atomic_write_text, to_json
 
 __all__ = ["BatchError", "Job", "discover", "run_job", "run_batch", "BatchSummary", "summary_table"]
 
@@ -197,12 +197,6 @@ def discover(source: str | os.PathLike) -> list[Job]:
 # --------------------------------------------------------------------------------------------------------
 
 
-def _json(obj) -> str:
-    from .cli import _json as to_json
-
-    return to_json(obj)
-
-
 def _row(job: Job, doc: dict | None, status: str, error: str | None = None, elapsed: float = 0.0) -> dict:
     row = {"name": job.name, "status": status, "converged": None, "tau": [], "features": None,
            "elapsed_s": elapsed, "scenario": job.scenario, "trace": job.trace, "error": error}
@@ -241,7 +235,7 @@ def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
         doc["batch"] = {"name": job.name, "scenario": job.scenario, "trace": job.trace, "topic": job.topic,
                         "elapsed_s": time.perf_counter() - start,
                         "warnings": [str(w.message) for w in caught]}
-        return _row(job, doc, "ok"), _json(doc)
+        return _row(job, doc, "ok"), to_json(doc)
     except (ValueError, FileNotFoundError, FloatingPointError) as exc:  # LinAlgError is a ValueError
         return _row(job, None, "error", f"{type(exc).__name__}: {exc}", time.perf_counter() - start), None
 

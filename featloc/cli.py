@@ -9,13 +9,12 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import sys
 from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_text
+from ._io import atomic_write_text, to_json
 
 # Modules that add their own subcommands with ``register_cli(subparsers)`` (each sets ``func`` to a
 # ``f(args) -> int``), so that features live in the module of their concept, not in one big CLI file.
@@ -35,14 +34,7 @@ def _delta(text: str) -> list[list[float]]:
 
 
 def _json(obj) -> str:
-    def default(o):
-        if isinstance(o, np.ndarray):
-            return o.tolist()
-        if isinstance(o, np.generic):
-            return o.item()
-        raise TypeError(type(o).__name__)
-
-    return json.dumps(obj, indent=2, default=default)
+    return to_json(obj)
 
 
 def cmd_simulate(args) -> int:

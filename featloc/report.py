@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ._io import atomic_write_text
+from ._io import atomic_write_text, to_json
 
 FIGURES = {
     "joint_fit": "Measured and fitted joint angles and velocities (paper Fig. 10); dashed red: estimated impulse "
@@ -65,15 +65,6 @@ class Report:
     def index(self) -> Path:
         return self.files["index"]
 
-
-def _json_default(o):
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o).__name__)
 
 
 def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, substeps: int = 2,
@@ -181,7 +172,7 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
         bar.set_postfix_str("index")
         doc = res.to_dict()
         doc["inputs"] = inputs
-        files["result"] = atomic_write_text(out / "result.json", json.dumps(doc, indent=2, default=_json_default))
+        files["result"] = atomic_write_text(out / "result.json", to_json(doc))
         files["index"] = atomic_write_text(out / "index.html", index_html(sc, res, files, out, truth_dict, det))
         bar.update()
     return Report(out, res, files, det, truth_dict)
