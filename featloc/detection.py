@@ -253,29 +253,10 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                              sequence_given=given is not None)
     if localize_result:
         opts = dict(localize_options or {})
-        result.localization = _localize(scenario, trace, tau0, delta0, seq, reference, substeps, **opts)
+        result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
+                                       substeps=substeps, **opts)
     result.elapsed_s = time.perf_counter() - start
     return result
-
-
-def _localize(scenario, trace, tau0, delta0, seq, reference, substeps, **options) -> LocalizationResult:
-    """:func:`featloc.localization.localize`, plus the no-feature hypothesis (nothing to optimize: the cost
-    of the single-mode trajectory; ``localize`` itself does not support K = 0 yet)."""
-    if len(seq) > 1:
-        return localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
-                        **options)
-    from .localization import build_problem
-
-    start = time.perf_counter()
-    problem = build_problem(scenario, reference, seq, substeps=substeps)
-    traj = problem.trajectory(np.zeros(0))
-    n_meas = int(np.count_nonzero(problem.weights)) * problem.grid.size
-    m = problem.m
-    empty = np.zeros(0)
-    return LocalizationResult(tuple(seq), empty, np.zeros((0, m)), empty, np.zeros((0, m)), float(traj.cost), 0.0,
-                              0, True, "no impulse times to optimize (single-mode hypothesis)",
-                              {"cost": [traj.cost], "grad_norm": [0.0]}, [], empty, np.zeros((0, m)),
-                              2.0 * traj.cost / max(n_meas, 1), None, time.perf_counter() - start, traj)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -367,7 +348,8 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
             except DetectionError:
                 tau0 = _spread_guess(t_grid[0], t_grid[-1], K)
         delta0 = impulse_magnitudes(detection.relaxation, tau0)
-        res = _localize(scenario, trace, tau0, delta0, seq, reference, substeps, tol=tol, max_iter=max_iter)
+        res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
+                       tol=tol, max_iter=max_iter)
         rss = 2.0 * res.cost / dt
         p = K * (1 + m)
         bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff)
