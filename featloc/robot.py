@@ -41,6 +41,7 @@ __all__ = [
     "RobotError",
     "bundled_urdf",
     "load_robot",
+    "scaled_robot",
 ]
 
 BUNDLED_ROBOTS: tuple[str, ...] = ("finger3r", "omni", "finger_edu")
@@ -593,3 +594,36 @@ def load_robot(
         damping=damp,
         q_from_measured=qfm,
     )
+
+
+def scaled_robot(robot: Robot, *, inertia: float | Sequence[float] = 1.0,
+                 damping: float | Sequence[float] = 1.0) -> Robot:
+    """A copy of ``robot`` with scaled dynamic parameters, e.g. a model that is off by some percent.
+
+    ``inertia`` scales the whole spatial inertia (mass and rotational inertia; the centre of mass is kept) of
+    the body moved by each free joint (in the reduced model, locked bodies are merged into it); ``damping``
+    scales :attr:`Robot.damping`.  Each is a scalar or one factor per free joint (:attr:`Robot.joint_names`
+    order), all > 0.  The kinematics (geometry, tip frame, coordinate map) are unchanged; the Pinocchio model
+    is a copy, so ``robot`` is not modified.
+    """
+    nv = robot.nv
+
+    def factors(value, what: str) -> np.ndarray:
+        f = np.asarray(value, dtype=float)
+        f = np.full(nv, float(f)) if f.ndim == 0 else f
+        if f.shape != (nv,) or not np.all(np.isfinite(f)) or np.any(f <= 0):
+            raise RobotError(f"robot {robot.name!r}: {what} factors must be a number or {nv} finite numbers > 0 "
+                             f"(one per free joint: {', '.join(robot.joint_names)}), got {np.asarray(value).tolist()}")
+        return f
+
+    s_inertia = factors(inertia, "inertia")
+    s_damping = factors(damping, "damping")
+    model = pin.Model(robot.model)
+    for jid in range(1, model.njoints):
+        i = model.joints[jid].idx_v
+        body = model.inertias[jid]
+        model.inertias[jid] = pin.Inertia(body.mass * s_inertia[i], body.lever, body.inertia * s_inertia[i])
+    return Robot(name=robot.name, urdf_path=robot.urdf_path, model=model, tip_frame=robot.tip_frame,
+                 tip_frame_id=robot.tip_frame_id, tip_radius=robot.tip_radius, joint_names=robot.joint_names,
+                 locked_joints=dict(robot.locked_joints), damping=robot.damping * s_damping,
+                 q_from_measured=robot.q_from_measured)

@@ -436,3 +436,36 @@ def test_error_example_robot_data_not_found(tmp_path, monkeypatch):
     target.write_text(bundled_urdf("finger_edu").read_text())
     monkeypatch.setenv("EXAMPLE_ROBOT_DATA_MODEL_DIR", str(robots))
     assert bundled_urdf("finger_edu") == target
+
+
+def test_scaled_robot():
+    from featloc.robot import scaled_robot
+
+    robot = load_robot("omni", locked_joints=OMNI_PLANAR_LOCK, damping=[0.002, 0.003])
+    q = np.array([-0.2, 0.4])
+    v = np.array([0.5, -0.3])
+    data = robot.create_data()
+    M = pin.crba(robot.model, data, q).copy()
+    g = pin.computeGeneralizedGravity(robot.model, data, q).copy()
+
+    same = scaled_robot(robot, inertia=1.2, damping=0.9)
+    np.testing.assert_allclose(pin.crba(same.model, same.create_data(), q), 1.2 * M, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(pin.computeGeneralizedGravity(same.model, same.create_data(), q), 1.2 * g,
+                               rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(same.damping, [0.0018, 0.0027])
+    np.testing.assert_allclose(same.tip_position(q), robot.tip_position(q))  # kinematics unchanged
+    np.testing.assert_allclose(pin.crba(robot.model, data, q), M)  # the original is untouched
+
+    per_joint = scaled_robot(robot, inertia=[1.1, 0.9])
+    d2 = per_joint.create_data()
+    h = pin.nonLinearEffects(per_joint.model, d2, q, v)
+    assert h.shape == (2,)
+    for jid, f in ((1, 1.1), (2, 0.9)):
+        assert per_joint.model.inertias[jid].mass == pytest.approx(f * robot.model.inertias[jid].mass)
+        np.testing.assert_allclose(per_joint.model.inertias[jid].lever, robot.model.inertias[jid].lever)
+    np.testing.assert_allclose(per_joint.damping, robot.damping)
+    assert per_joint.joint_names == robot.joint_names
+
+    for bad in (0.0, -1.0, [1.0], [1.0, np.nan]):
+        with pytest.raises(RobotError, match="inertia"):
+            scaled_robot(robot, inertia=bad)
