@@ -2,10 +2,12 @@
 
 ::
 
-    featloc batch DIR_OR_MANIFEST --out DIR [--workers N] [--scheduler ADDRESS] [--substeps 2] [--quiet]
+    featloc batch DIR_OR_MANIFEST --out DIR [--workers N] [--scheduler ADDRESS] [--substeps 2] [--topic T] [--quiet]
 
-The input is a folder (every ``DIR/*.csv`` but the scenario's desired trajectory, with ``DIR/scenario.toml``)
-or a manifest of (scenario, trace) pairs in TOML, JSON or CSV (see docs/batch.md).  Each trace runs
+The input is a folder (every ``DIR/*.csv`` but the scenario's desired trajectory, every ROS 1 ``DIR/*.bag`` and
+ROS 2 bag folder ``DIR/<name>/metadata.yaml``, with ``DIR/scenario.toml``) or a manifest of (scenario, trace)
+pairs in TOML, JSON or CSV (see docs/batch.md).  ``--topic`` is the ``JointState`` topic of every bag trace that
+does not name its own (a manifest entry's ``topic``).  Each trace runs
 :func:`featloc.detection.detect` (relaxation -> hypothesis -> localization) and its result is written
 atomically to ``OUT/<name>.json``; a result that already exists is skipped, so an interrupted batch resumes
 where it stopped.  Traces run on a local process
@@ -82,16 +84,33 @@ def _scenario_inputs(scenario: Path) -> set[Path]:
     return {(scenario.parent / desired).resolve()} if isinstance(desired, str) else set()
 
 
+def _is_bag(path: str | os.PathLike) -> bool:
+    from .rosbag import is_bag  # featloc.rosbag imports rosbags only when a bag is read
+
+    return is_bag(path)
+
+
 def _from_dir(folder: Path) -> list[Job]:
     scenario = folder / SCENARIO_IN_DIR
     if not scenario.is_file():
-        raise BatchError(f"{folder}: a batch folder needs {SCENARIO_IN_DIR} next to the traces (*.csv); "
-                         f"{scenario} not found")
+        raise BatchError(f"{folder}: a batch folder needs {SCENARIO_IN_DIR} next to the traces (*.csv, *.bag, "
+                         f"ROS 2 bag folders); {scenario} not found")
     exclude = _scenario_inputs(scenario)
-    traces = sorted(p for p in folder.glob("*.csv") if p.is_file() and p.resolve() not in exclude)
+    traces = [p for p in folder.glob("*.csv") if p.is_file() and p.resolve() not in exclude]
+    traces += [p for p in folder.glob("*.bag") if p.is_file()]
+    traces += [p for p in folder.iterdir() if p.is_dir() and (p / "metadata.yaml").is_file()]  # ROS 2 bags
     if not traces:
-        raise BatchError(f"{folder}: no traces (*.csv) in the folder")
-    return [Job(_check_name(p.stem, str(p)), str(scenario.absolute()), str(p.absolute())) for p in traces]
+        raise BatchError(f"{folder}: no traces (*.csv, *.bag or ROS 2 bag folders) in the folder")
+    jobs: list[Job] = []
+    seen: dict[str, Path] = {}
+    for p in sorted(traces):
+        name = _check_name(p.name if p.is_dir() else p.stem, str(p))
+        if name in seen:  # run.csv and run.bag would write the same OUT/run.json
+            raise BatchError(f"{folder}: traces {seen[name].name} and {p.name} have the same result name "
+                             f"{name!r}; rename one, or list them in a manifest with distinct names")
+        seen[name] = p
+        jobs.append(Job(name, str(scenario.absolute()), str(p.absolute())))
+    return jobs
 
 
 def _entries_from_manifest(path: Path) -> tuple[list[tuple[str, dict]], dict]:
@@ -154,13 +173,29 @@ def _entries_from_manifest(path: Path) -> tuple[list[tuple[str, dict]], dict]:
                      ".csv manifest")
 
 
-def discover(source: str | os.PathLike) -> list[Job]:
-    """The jobs of a batch folder or manifest (paths in a manifest are relative to its folder)."""
+def discover(source: str | os.PathLike, *, topic: str | None = None) -> list[Job]:
+    """The jobs of a batch folder or manifest (paths in a manifest are relative to its folder).
+
+    ``topic`` (``--topic``) becomes the topic of every ROS bag trace that has none of its own (a manifest
+    entry's ``topic`` wins); CSV/NPZ traces never get it.  A topic when no trace is a bag is an error.
+    """
     source = Path(source)
     if not source.exists():
         raise BatchError(f"{source}: not found (expected a folder of traces or a manifest)")
-    if source.is_dir():
-        return _from_dir(source)
+    if topic is not None and (not isinstance(topic, str) or not topic):
+        raise BatchError(f"--topic: expected a non-empty topic name, got {topic!r}")
+    jobs = _from_dir(source) if source.is_dir() else _from_manifest(source)
+    if topic is None:
+        return jobs
+    bags = [_is_bag(j.trace) for j in jobs]
+    if not any(bags):
+        raise BatchError(f"{source}: --topic {topic} given but none of its {len(jobs)} trace(s) is a ROS bag "
+                         "(a .bag file or a ROS 2 bag folder with metadata.yaml)")
+    return [Job(j.name, j.scenario, j.trace, topic) if bag and j.topic is None else j
+            for j, bag in zip(jobs, bags, strict=True)]
+
+
+def _from_manifest(source: Path) -> list[Job]:
     entries, defaults = _entries_from_manifest(source)
     if not entries:
         raise BatchError(f"{source}: the manifest lists no runs")
@@ -307,16 +342,17 @@ def _dask_results(jobs: list[Job], scheduler: str, substeps: int, task) -> Itera
 
 
 def run_batch(source, out, *, workers: int | None = None, scheduler: str | None = None, substeps: int = 2,
-              quiet: bool = False, task: Callable | None = None) -> BatchSummary:
+              quiet: bool = False, task: Callable | None = None, topic: str | None = None) -> BatchSummary:
     """Run every job of ``source`` (folder or manifest) not yet finished in ``out``; see the module doc.
 
+    ``topic``: the ``JointState`` topic of the bag traces that do not give their own (see :func:`discover`).
     ``task(job, substeps) -> (row, json_text)`` defaults to :func:`run_job` (tests substitute a cheap one;
     it must be importable by the workers).
     """
     from .report import progress
 
     start = time.perf_counter()
-    jobs = discover(source)
+    jobs = discover(source, topic=topic)
     if workers is not None and workers < 1:
         raise BatchError(f"--workers must be >= 1, got {workers}")
     out = Path(out)
@@ -373,7 +409,7 @@ def summary_table(rows: list[dict]) -> str:
 
 def cmd_batch(args) -> int:
     summary = run_batch(args.source, args.out, workers=args.workers, scheduler=args.scheduler,
-                        substeps=args.substeps, quiet=args.quiet)
+                        substeps=args.substeps, quiet=args.quiet, topic=args.topic)
     print(summary_table(summary.rows))
     n_conv = sum(1 for r in summary.rows if r["converged"])
     print(f"{len(summary.rows)} traces: {summary.ran} run, {summary.skipped} already done (skipped), "
@@ -386,10 +422,14 @@ def cmd_batch(args) -> int:
 
 def register_cli(subparsers) -> None:
     b = subparsers.add_parser("batch", help="detect and localize many traces (process pool or Dask), resumable")
-    b.add_argument("source", help="folder of *.csv traces with scenario.toml, or a TOML/JSON/CSV manifest")
+    b.add_argument("source", help="folder of traces (*.csv, *.bag, ROS 2 bag folders) with scenario.toml, or a "
+                                  "TOML/JSON/CSV manifest")
     b.add_argument("--out", required=True, help="result folder: one <trace>.json per trace, summary.json/.csv")
     b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     b.add_argument("--scheduler", default=None, help="Dask distributed scheduler address, e.g. tcp://host:8786")
     b.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    b.add_argument("--topic", default=None,
+                   help="JointState topic of every ROS bag trace without its own manifest topic (default: each "
+                        "bag's only JointState topic)")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
     b.set_defaults(func=cmd_batch)

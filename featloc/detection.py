@@ -370,7 +370,7 @@ def cmd_detect(args) -> int:
     from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)
-    trace = read_trace(args.trace, sc.robot)
+    trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
     rel = res.relaxation
     print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "
@@ -425,7 +425,9 @@ def plot_detection(result: DetectionResult, path):
 def register_cli(subparsers) -> None:
     d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
     d.add_argument("scenario")
-    d.add_argument("trace")
+    d.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
+    d.add_argument("--topic", default=None,
+                   help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
     d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
     d.add_argument("--max-passes", type=int, default=2, help="linearization passes of the relaxation")
     d.add_argument("--json", default=None)

@@ -69,10 +69,12 @@ class Report:
 
 def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, substeps: int = 2,
                smoothing_sigma: float | None = None, quiet: bool = False, animate: bool = True,
-               detect_options: dict | None = None, **localize_options) -> Report:
+               detect_options: dict | None = None, topic: str | None = None, **localize_options) -> Report:
     """Detect (unless ``tau0``), localize and write the report directory ``out``.
 
     ``scenario``/``trace``/``truth`` are paths (recorded in result.json for ``featloc view``) or objects.
+    ``topic`` is the ``JointState`` topic of a ROS bag trace (``read_trace(..., topic=)``; default: the bag's
+    only one); it is recorded in result.json's ``inputs`` too.
     Detection (``featloc.detection.detect``, asked not to localize itself) gives the sequence (the
     scenario's when it has one) and tau0/delta0; if it nevertheless returns a ``.localization``, that is used.
     Without ``featloc.detection``, ``tau0`` is required.
@@ -91,7 +93,10 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
         sc = sc.replace(measurement=dataclasses.replace(sc.measurement, smoothing_sigma=float(smoothing_sigma)))
     inputs["smoothing_sigma"] = float(sc.measurement.smoothing_sigma)
     tr_path = Path(trace).resolve() if isinstance(trace, (str, Path)) else None
-    tr = read_trace(trace, sc.robot) if tr_path is not None else trace
+    if topic is not None and tr_path is None:
+        raise ValueError(f"topic {topic!r}: a topic selects the JointState topic of a ROS bag path; the trace "
+                         "given is already a Trace object")
+    tr = read_trace(trace, sc.robot, topic=topic) if tr_path is not None else trace
     truth_dict, truth_path = None, None
     if isinstance(truth, (str, Path)):
         truth_path = Path(truth).resolve()
@@ -102,6 +107,8 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
     elif truth is not None:
         truth_dict = truth if isinstance(truth, dict) else truth.to_dict()
     inputs.update(scenario=sc_path, trace=tr_path, truth=truth_path)
+    if topic is not None:  # only when given, so the inputs of CSV reports stay as they were
+        inputs["topic"] = topic
 
     steps = ["detect"] if tau0 is None else []
     steps += ["localize", "figures", "3D page", "index"]
@@ -274,7 +281,7 @@ def cmd_report(args) -> int:
         opts["steepest_descent_iterations"] = args.sd_iterations
     rep = run_report(args.scenario, args.trace, args.out, tau0=args.tau0, delta0=args.delta0, truth=args.truth,
                      substeps=args.substeps, smoothing_sigma=args.smoothing, quiet=args.quiet,
-                     animate=not args.no_animation, **opts)
+                     animate=not args.no_animation, topic=args.topic, **opts)
     res = rep.result
     if not args.quiet:
         print(f"{'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
@@ -300,7 +307,9 @@ def register_cli(subparsers) -> None:
         description="Run detection (unless --tau0 is given) and localization on a trace and write a report "
                     "directory: index.html (features table, 3D view, figures), result.json, scene.html, figures/.")
     r.add_argument("scenario")
-    r.add_argument("trace")
+    r.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
+    r.add_argument("--topic", default=None,
+                   help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
     r.add_argument("--out", required=True, help="report directory (created)")
     r.add_argument("--tau0", type=lambda v: _floats(v, "--tau0"), default=None,
                    help="initial impulse times, e.g. 0.27,0.35 (default: from detection)")

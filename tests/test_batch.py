@@ -63,6 +63,31 @@ def test_discover_manifests(tmp_path, folder):
         assert Path(jobs[1].trace) == (folder / "b.csv").absolute()
 
 
+def test_discover_folder_bags_and_topic(tmp_path, folder):
+    """A folder's ROS 1 *.bag files and ROS 2 bag folders are traces too; --topic goes to the bags only, a
+    manifest entry's own topic wins, and a topic with no bag in the batch is an error."""
+    (folder / "c.bag").write_bytes(b"")  # discovery does not open the bags
+    (folder / "d").mkdir()
+    (folder / "d" / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+    (folder / "notes").mkdir()  # a folder without metadata.yaml is not a bag
+    assert [(j.name, j.topic) for j in discover(folder)] == [("a", None), ("b", None), ("c", None), ("d", None)]
+    jobs = discover(folder, topic="/js")
+    assert [(j.name, j.topic) for j in jobs] == [("a", None), ("b", None), ("c", "/js"), ("d", "/js")]
+    assert Path(jobs[3].trace) == (folder / "d").absolute()
+    (tmp_path / "m.csv").write_text("scenario,trace,topic\nruns/scenario.toml,runs/a.csv,\n"
+                                    "runs/scenario.toml,runs/c.bag,/own\nruns/scenario.toml,runs/d,\n")
+    assert [j.topic for j in discover(tmp_path / "m.csv", topic="/js")] == [None, "/own", "/js"]
+    (tmp_path / "csv_only.csv").write_text("scenario,trace\nruns/scenario.toml,runs/a.csv\n")
+    with pytest.raises(BatchError, match=r"csv_only\.csv: --topic /js given but none of its 1 trace\(s\) is a "
+                                         r"ROS bag"):
+        discover(tmp_path / "csv_only.csv", topic="/js")
+    with pytest.raises(BatchError, match=r"--topic: expected a non-empty topic name"):
+        discover(folder, topic="")
+    (folder / "a.bag").write_bytes(b"")
+    with pytest.raises(BatchError, match=r"traces a\.bag and a\.csv have the same result name 'a'"):
+        discover(folder)
+
+
 @pytest.mark.parametrize("name, text, match", [
     ("m.csv", "scenario,trace,colour\nx,y,z\n", r"m\.csv: line 1: unknown column 'colour'"),
     ("m.csv", "scenario,trace\nx\n", r"m\.csv: line 2: expected 2 values"),

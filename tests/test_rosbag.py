@@ -20,8 +20,10 @@ JS = "sensor_msgs/msg/JointState"
 T_START_NS = 1_700_000_000 * 1_000_000_000  # a wall-clock stamp: results must be relative to the first
 
 
-def write_bag(path: Path, version: int, samples, *, topic="/joint_states", stamp_zero=False, extra_topics=()):
-    """``samples``: list of ``(t_seconds, names, positions)``; the bag time is the stamp + 1 ms."""
+def write_bag(path: Path, version: int, samples, *, topic="/joint_states", stamp_zero=False, extra_topics=(),
+              extra_shift=0.0):
+    """``samples``: list of ``(t_seconds, names, positions)``; the bag time is the stamp + 1 ms.  Extra
+    JointState topics carry the same messages with ``extra_shift`` added to every position."""
     store = get_typestore(Stores.ROS1_NOETIC if version == 1 else Stores.ROS2_HUMBLE)
     JointState = store.types[JS]
     Header = store.types["std_msgs/msg/Header"]
@@ -39,6 +41,10 @@ def write_bag(path: Path, version: int, samples, *, topic="/joint_states", stamp
             data = store.serialize_ros1(msg, JS) if version == 1 else store.serialize_cdr(msg, JS)
             bag_ns = ns + 1_000_000 + (int(round(t * 7e9)) if stamp_zero else 0)  # distinct from the stamps
             writer.write(conn, bag_ns, data)
+            if extra_shift:
+                shifted = JointState(header=hdr, name=list(names), position=np.asarray(pos, float) + extra_shift,
+                                     velocity=np.zeros(0), effort=np.zeros(0))
+                data = store.serialize_ros1(shifted, JS) if version == 1 else store.serialize_cdr(shifted, JS)
             for oc in others:
                 if oc.msgtype == JS:
                     writer.write(oc, bag_ns, data)
@@ -173,3 +179,157 @@ def test_cli_localize_topic(tmp_path, ledge, ledge_samples, capsys, monkeypatch)
     np.testing.assert_array_equal(seen["trace"].q, ledge_samples[0].q)
     assert main(["localize", scen, str(bag), "--topic", "/nope", "--tau0", "0.03,0.06"]) == 2
     assert "topic '/nope' is not in the bag" in capsys.readouterr().err
+
+
+# --------------------------------------------------------------------------------------------------------
+# --topic on detect, report and batch: a bag with two JointState topics, the second shifted by SHIFT rad,
+# so the trace each command received tells which topic it read.  Detection is stubbed (its inputs are what
+# these tests are about; a real one takes ~10 s).
+# --------------------------------------------------------------------------------------------------------
+
+SHIFT = 0.01
+SCENARIO = Path(__file__).resolve().parent.parent / "examples" / "scenarios" / "ledge_finger3r.toml"
+
+
+@pytest.fixture
+def two_topic_bag(tmp_path, ledge_samples):
+    return write_bag(tmp_path / "run.bag", 1, ledge_samples[1], extra_topics=[("/other_states", None)],
+                     extra_shift=SHIFT)
+
+
+@pytest.fixture
+def stub_detect(monkeypatch):
+    """Replace featloc.detection.detect by one that records the trace and stops with a DetectionError."""
+    from featloc import detection
+
+    seen = []
+
+    def fake_detect(scenario, trace, **kw):
+        seen.append(trace)
+        raise detection.DetectionError("stop here")
+
+    monkeypatch.setattr(detection, "detect", fake_detect)
+    return seen
+
+
+def _check_topic_read(seen, trace, shift):
+    assert len(seen) == 1
+    np.testing.assert_allclose(seen[0].q, trace.q + shift, rtol=0, atol=1e-12)
+    seen.clear()
+
+
+@pytest.mark.parametrize("topic, shift", [("/joint_states", 0.0), ("/other_states", SHIFT)])
+def test_cli_detect_and_report_topic(tmp_path, ledge_samples, two_topic_bag, stub_detect, capsys, topic, shift):
+    from featloc.cli import main
+
+    bag, trace = str(two_topic_bag), ledge_samples[0]
+    assert main(["detect", str(SCENARIO), bag, "--topic", topic]) == 2
+    assert "featloc detect: error: stop here" in capsys.readouterr().err
+    _check_topic_read(stub_detect, trace, shift)
+    assert main(["report", str(SCENARIO), bag, "--topic", topic, "--out", str(tmp_path / "rep"), "--quiet"]) == 2
+    assert "featloc report: error: stop here" in capsys.readouterr().err
+    _check_topic_read(stub_detect, trace, shift)
+
+
+@pytest.mark.parametrize("command", ["detect", "report"])
+def test_cli_detect_and_report_topic_errors(tmp_path, two_topic_bag, stub_detect, capsys, command):
+    from featloc.cli import main
+
+    extra = ["--out", str(tmp_path / "rep"), "--quiet"] if command == "report" else []
+    assert main([command, str(SCENARIO), str(two_topic_bag), *extra]) == 2  # two JointState topics, none chosen
+    err = capsys.readouterr().err.strip()
+    assert err == (f"featloc {command}: error: {two_topic_bag}: 2 sensor_msgs/msg/JointState topics "
+                   "(/joint_states, /other_states); choose one with --topic (topic=...)")
+    assert main([command, str(SCENARIO), str(two_topic_bag), "--topic", "/joint_state", *extra]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith(f"featloc {command}: error: {two_topic_bag}: topic '/joint_state' is not in the bag "
+                          "(did you mean '/joint_states'?)"), err
+    assert len(err.splitlines()) == 1
+    assert not stub_detect  # the trace was never read
+    csv = tmp_path / "t.csv"
+    csv.write_text("t,joint1,joint2,joint3\n" + "".join(f"{0.001 * i},0.1,0.2,0.3\n" for i in range(5)))
+    assert main([command, str(SCENARIO), str(csv), "--topic", "/joint_states", *extra]) == 2
+    assert "a topic ('/joint_states') can only be given for ROS bags" in capsys.readouterr().err
+
+
+def test_run_report_topic(tmp_path, ledge, ledge_samples, two_topic_bag, monkeypatch):
+    """run_report(topic=) reads that topic (the localization is stubbed); a topic with a Trace object is an error."""
+    import featloc.localization as loc
+    from featloc import report
+
+    seen = {}
+
+    def fake_localize(scenario, trace, tau0, delta0=None, **kw):
+        seen["trace"] = trace
+        raise ValueError("stop after reading")
+
+    monkeypatch.setattr(loc, "localize", fake_localize)
+    with pytest.raises(ValueError, match="stop after reading"):
+        report.run_report(SCENARIO, two_topic_bag, tmp_path / "rep", tau0=[0.03, 0.06], topic="/other_states",
+                          quiet=True)
+    np.testing.assert_allclose(seen["trace"].q, ledge_samples[0].q + SHIFT, rtol=0, atol=1e-12)
+    with pytest.raises(ValueError, match=r"topic '/js': a topic selects the JointState topic of a ROS bag path"):
+        report.run_report(ledge, ledge_samples[0], tmp_path / "rep", tau0=[0.03, 0.06], topic="/js", quiet=True)
+    assert not (tmp_path / "rep" / "result.json").exists()
+
+
+def test_cli_batch_topic(tmp_path, ledge_samples, stub_detect, capsys):
+    """``featloc batch DIR --topic T``: T is used for every bag of the folder (ROS 1 file and ROS 2 folder); a
+    manifest entry's own topic wins over --topic; without --topic the two-topic bag fails with the clear error."""
+    import shutil
+
+    from featloc.cli import main
+
+    trace, samples = ledge_samples
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    shutil.copy(SCENARIO, runs / "scenario.toml")
+    shutil.copy(SCENARIO.parent / "qd.csv", runs / "qd.csv")
+    write_bag(runs / "one.bag", 1, samples, extra_topics=[("/other_states", None)], extra_shift=SHIFT)
+    write_bag(runs / "two_ros2", 2, samples, extra_topics=[("/other_states", None)], extra_shift=SHIFT)
+    out = tmp_path / "out"
+    args = ["batch", str(runs), "--out", str(out), "--workers", "1", "--quiet"]
+    assert main([*args, "--topic", "/other_states"]) == 1  # every trace "fails" at the stubbed detection
+    captured = capsys.readouterr()
+    assert "featloc batch: one: DetectionError: stop here" in captured.err
+    assert "featloc batch: two_ros2: DetectionError: stop here" in captured.err
+    assert len(stub_detect) == 2
+    for got in stub_detect:
+        np.testing.assert_allclose(got.q, trace.q + SHIFT, rtol=0, atol=1e-12)
+    stub_detect.clear()
+
+    assert main(args) == 1  # no --topic: each bag has two JointState topics
+    err = capsys.readouterr().err
+    assert ("featloc batch: one: TraceError: " + str(runs / "one.bag") + ": 2 sensor_msgs/msg/JointState topics "
+            "(/joint_states, /other_states); choose one with --topic") in err
+    assert not stub_detect
+
+    assert main([*args, "--topic", "/nope"]) == 1
+    assert "topic '/nope' is not in the bag" in capsys.readouterr().err
+
+    manifest = tmp_path / "m.toml"
+    manifest.write_text('scenario = "runs/scenario.toml"\n[[run]]\ntrace = "runs/one.bag"\n'
+                        '[[run]]\ntrace = "runs/two_ros2"\ntopic = "/joint_states"\n')
+    assert main(["batch", str(manifest), "--out", str(tmp_path / "o2"), "--workers", "1", "--quiet",
+                 "--topic", "/other_states"]) == 1
+    capsys.readouterr()
+    np.testing.assert_allclose(stub_detect[0].q, trace.q + SHIFT, rtol=0, atol=1e-12)  # --topic
+    np.testing.assert_allclose(stub_detect[1].q, trace.q, rtol=0, atol=1e-12)  # the entry's own topic
+
+
+def test_batch_topic_needs_a_bag(tmp_path, capsys):
+    """--topic on a batch without any bag trace is a bad input (exit 2, one line naming the option)."""
+    import shutil
+
+    from featloc.cli import main
+
+    runs = tmp_path / "runs"
+    runs.mkdir()
+    shutil.copy(SCENARIO, runs / "scenario.toml")
+    shutil.copy(SCENARIO.parent / "qd.csv", runs / "qd.csv")
+    (runs / "a.csv").write_text("t,q1,q2,q3\n0,0,0,0\n")
+    assert main(["batch", str(runs), "--out", str(tmp_path / "out"), "--topic", "/joint_states", "--quiet"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"featloc batch: error: {runs}: --topic /joint_states given but none of its 1 trace(s) is a "
+                   "ROS bag (a .bag file or a ROS 2 bag folder with metadata.yaml)")
+    assert not (tmp_path / "out").exists()
