@@ -99,8 +99,12 @@ class ModeDynamics:
         return DynamicsWorkspace(self.robot)
 
     # -- evaluation -------------------------------------------------------------------------------------
-    def _solve(self, ws: DynamicsWorkspace, q: np.ndarray, v: np.ndarray, t: float):
-        """Solve the KKT system at (q, v, t); fills ``ws`` with the quantities the derivatives reuse."""
+    def _solve(self, ws: DynamicsWorkspace, q: np.ndarray, v: np.ndarray, t: float, inverse: bool = True):
+        """Solve the KKT system at (q, v, t); fills ``ws`` with the quantities the derivatives reuse.
+
+        ``inverse``: also form ``M^-1`` (the derivatives need it).  Without it, the two solves with ``M`` are
+        Pinocchio's ABA (``M^-1 (tau - h)`` with the full model, ``M^-1 J^T w`` with a gravity-free one and
+        zero velocity), which the forward simulation calls four times per RK4 step."""
         model, data, fid = self.robot.model, ws.data, self.robot.tip_frame_id
         ctrl = self.controller
         pin.computeJointJacobians(model, data, q)
@@ -108,14 +112,8 @@ class ModeDynamics:
         pin.forwardKinematics(model, data, q, v, ws.zero)
         vel = pin.getFrameVelocity(model, data, fid, LWA).linear
         gamma = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
-        # M^-1 from Pinocchio (upper triangle filled): the KKT system is then solved by its Schur complement
-        Minv = pin.computeMinverse(model, data, q)
-        il = ws.lower
-        Minv[il] = Minv.T[il]
-        Minv = Minv.copy()
-        h = pin.nonLinearEffects(model, data, q, v)  # Coriolis, centrifugal and gravity terms
         qd, _ = ws.desired(ctrl.desired, t)
-        tau = ctrl.kp * (qd - q) - (ctrl.kd + self.robot.damping) * v
+        tau = ctrl.kp * (qd - q) - ws.damping(self) * v
         if ctrl.gravity_compensation:
             tau = tau + pin.computeGeneralizedGravity(model, data, q)
         vt = self.tangent @ vel
@@ -123,12 +121,21 @@ class ModeDynamics:
         w = self.normal - self.friction * s * self.tangent
         Jn = self.normal @ J
         Jw = w @ J
-        a0 = Minv @ (tau - h)
-        b = Minv @ Jw
+        if inverse:
+            # M^-1 from Pinocchio (upper triangle filled): the KKT system is then solved by its Schur complement
+            Minv = pin.computeMinverse(model, data, q)
+            Minv[ws.lower] = Minv.T[ws.lower]
+            Minv = Minv.copy()
+            a0 = Minv @ (tau - pin.nonLinearEffects(model, data, q, v))
+            b = Minv @ Jw
+            ws.Minv = Minv
+        else:
+            a0 = pin.aba(model, data, q, v, tau)
+            b = pin.aba(ws.model_ng, ws.data_ng, q, ws.zero, Jw)
         denom = Jn @ b
         lam = -(self.normal @ gamma + self.baumgarte * (self.normal @ vel) + Jn @ a0) / denom
         a = a0 + lam * b
-        ws.Minv, ws.b, ws.denom = Minv, b, denom
+        ws.b, ws.denom = b, denom
         ws.J, ws.w, ws.s, ws.lam, ws.Jn, ws.Jw = J, w, s, lam, Jn, Jw
         return a, lam
 
@@ -136,14 +143,14 @@ class ModeDynamics:
         """``f_i(x, t) = (v, a)``, paper eq. (3)."""
         ws = ws or self.workspace()
         n = self.nv
-        a, _ = self._solve(ws, x[:n], x[n:], t)
+        a, _ = self._solve(ws, x[:n], x[n:], t, inverse=False)
         return np.concatenate((x[n:], a))
 
     def contact_force(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> float:
         """Normal reaction ``lambda`` (N; positive when the surface pushes the tip along the normal)."""
         ws = ws or self.workspace()
         n = self.nv
-        return float(self._solve(ws, x[:n], x[n:], t)[1])
+        return float(self._solve(ws, x[:n], x[n:], t, inverse=False)[1])
 
     def _accel_jacobians(self, ws: DynamicsWorkspace, q, v, t):
         """(a, da/dq, da/dv, da/dt) by implicit differentiation of the KKT system."""
@@ -158,7 +165,7 @@ class ModeDynamics:
         dR_dq = data.dtau_dq.copy()
         dR_dv = data.dtau_dv.copy()
         # controller and damping
-        dR_dv[ws.diag] += ctrl.kd + self.robot.damping
+        dR_dv[ws.diag] += ws.damping(self)
         dR_dq[ws.diag] += ctrl.kp
         if ctrl.gravity_compensation:
             dR_dq -= pin.computeGeneralizedGravityDerivatives(model, data, q)
@@ -181,8 +188,9 @@ class ModeDynamics:
         dvt_dv = self.tangent @ J
         JTt = J.T @ self.tangent
         coef = lam * self.friction * ds
-        dR_dq -= lam * dJTw_dq - coef * np.outer(JTt, dvt_dq)
-        dR_dv += coef * np.outer(JTt, dvt_dv)
+        cJTt = (coef * JTt)[:, None]  # broadcasting: np.outer costs more than the product on 3-vectors
+        dR_dq -= lam * dJTw_dq - cJTt * dvt_dq
+        dR_dv += cJTt * dvt_dv
         # constraint row c = n.(J a + gamma) + beta n.(J v)
         dc_dq = self.normal @ (a_dq + self.baumgarte * v_dq)
         dc_dv = self.normal @ (a_dv + self.baumgarte * J)
@@ -197,7 +205,7 @@ class ModeDynamics:
         dc[n:2 * n] = dc_dv
         dc[2 * n] = 0.0
         MinvR = ws.Minv @ R
-        sol = -MinvR + np.outer(ws.b, (ws.Jn @ MinvR - dc) / ws.denom)
+        sol = ws.b[:, None] * ((ws.Jn @ MinvR - dc) / ws.denom) - MinvR
         return a, sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n]
 
     def derivatives(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None):
@@ -256,6 +264,8 @@ class DynamicsWorkspace:
     rhs: np.ndarray = field(init=False)
     dc: np.ndarray = field(init=False)
     lower: tuple = field(init=False)
+    model_ng: pin.Model = field(init=False)
+    data_ng: pin.Data = field(init=False)
     diag: tuple = field(init=False)
     eye: np.ndarray = field(init=False)
     dJTw: np.ndarray = field(init=False)
@@ -263,19 +273,37 @@ class DynamicsWorkspace:
     def __post_init__(self) -> None:
         n = self.robot.model.nv
         self.data = self.robot.model.createData()
+        # a gravity-free copy for M^-1 J^T w by ABA at zero velocity (see ModeDynamics._solve)
+        self.model_ng = self.robot.model.copy()
+        self.model_ng.gravity.setZero()
+        self.data_ng = self.model_ng.createData()
         self.zero = np.zeros(n)
         self.rhs = np.zeros((n, 2 * n + 1))
         self.dc = np.zeros(2 * n + 1)
         self.lower = np.tril_indices(n, -1)
         self.diag = np.diag_indices(n)
-        self._t = None
-        self._qd = None
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
+        self._desired: dict = {}
+        self._damping: dict = {}
 
     def desired(self, desired, t: float):
-        """(q_d(t), qdot_d(t)), cached for the last t (RK4 stages and derivative calls repeat times)."""
-        if t != self._t or self._qd is None or self._qd[2] is not desired:
-            self._qd = (np.asarray(desired.q(t), float), np.asarray(desired.qdot(t), float), desired)
-            self._t = t
-        return self._qd[0], self._qd[1]
+        """(q_d(t), qdot_d(t)), cached by time: the RK4 stages, the derivative sweeps and every optimizer
+        iteration evaluate the spline at the same grid times, and a scalar spline call costs more than f."""
+        key = (id(desired), t)
+        hit = self._desired.get(key)
+        if hit is None or hit[2] is not desired:
+            if len(self._desired) > 200_000:  # bounded: grids of a few thousand nodes repeat, tau nodes don't
+                self._desired.clear()
+            hit = (np.asarray(desired.q(t), float), np.asarray(desired.qdot(t), float), desired)
+            self._desired[key] = hit
+        return hit[0], hit[1]
+
+    def damping(self, mode: ModeDynamics) -> np.ndarray:
+        """``kd + D``: the velocity gain of the controller plus the joints' viscous damping."""
+        key = id(mode.controller)
+        hit = self._damping.get(key)
+        if hit is None or hit[1] is not mode.controller:
+            hit = (np.asarray(mode.controller.kd, float) + self.robot.damping, mode.controller)
+            self._damping[key] = hit
+        return hit[0]

@@ -33,7 +33,7 @@ def test_first_derivatives_match_finite_differences(ledge, gravity):
         for x in _states(ledge, 3):
             t = 0.13
             f, A, ft = md.derivatives(x, t, ws)
-            assert np.allclose(f, md.f(x, t, ws), rtol=0, atol=1e-12)
+            assert np.allclose(f, md.f(x, t, ws), rtol=1e-12, atol=1e-12)  # two solves of one system
             A_fd = fd_jacobian(lambda y, md=md, t=t, ws=ws: md.f(y, t, ws), x, 1e-6)
             assert np.max(np.abs(A - A_fd)) < 1e-6 * np.max(np.abs(A))
             ft_fd = (md.f(x, t + 1e-6, ws) - md.f(x, t - 1e-6, ws)) / 2e-6
