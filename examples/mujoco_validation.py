@@ -1,0 +1,124 @@
+"""Validate featloc against MuJoCo: the surface scenarios simulated by an independent physics engine.
+
+For each surface (ledge, bump, hole, friction) and robot (finger3r, omni) the scenario's robot, surface, tip
+sphere, PD controller and desired path are simulated in MuJoCo (``featloc.mujoco_validation``: soft contact,
+Coulomb cone, 0.1 ms steps), the joint angles are sampled at 1 kHz (optionally with seeded Gaussian noise), and
+featloc detects and localizes the features with its rigid hybrid model exactly as the surface examples do
+(``examples/_common.py``: detection, the cost-scored first guess, localization).  The table gives, per
+feature, the time error against MuJoCo's ground truth (the tip centre crossing the corner's bisector line) and
+the distance of the reported surface point from the corner of MuJoCo's surface.  See ``docs/mujoco.md``.
+
+    python examples/mujoco_validation.py [--noise 0.002] [--seed 1] [--cases ledge_finger3r ...] [--out DIR]
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import LOCALIZE, ROBOTS, initial_guess, scenario_path  # noqa: E402
+
+import featloc  # noqa: E402
+from featloc._io import atomic_write_text, to_json  # noqa: E402
+from featloc.mujoco_validation import ContactParams, simulate_mujoco  # noqa: E402
+from featloc.scenario import MeasurementSpec  # noqa: E402
+
+KINDS = ("ledge", "bump", "hole", "friction")
+CASES = tuple(f"{k}_{r}" for r in ROBOTS for k in KINDS)
+
+
+def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1,
+             contact: ContactParams | None = None) -> dict:
+    """MuJoCo trace -> featloc detection + localization for one scenario; returns the case's table as a dict.
+
+    Per feature: estimated and true time (s), time error (ms), estimated and true surface point (m), position
+    error (mm), the standard error featloc reports, and featloc's own (plastic-impact) simulation time of the
+    scenario for comparison (how differently the two engines move the tip).
+    """
+    start = time.perf_counter()
+    sc = featloc.load_scenario(scenario_path(kind, robot))
+    run = simulate_mujoco(sc, contact=contact, noise=noise, seed=seed)
+    sim_s = time.perf_counter() - start
+    if noise > 0:  # as the surface examples do: noisy traces are smoothed
+        sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    from featloc.detection import detect
+
+    det = detect(sc, run.trace, localize_result=False)
+    tau0, delta0, origin = initial_guess(sc, run.trace, det)
+    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
+    truth = run.truth
+    features = []
+    for k, f in enumerate(res.features):
+        tt = float(truth.tau[k]) if k < truth.tau.size else float("nan")
+        tp = truth.positions[k] if k < len(truth.positions) else np.full(2, np.nan)
+        features.append({
+            "k": k + 1, "from": f.from_mode, "to": f.to_mode, "tau": float(f.time), "tau_std_ms": f.time_std * 1e3,
+            "true_tau": tt, "tau_err_ms": (f.time - tt) * 1e3, "featloc_sim_tau": float(sc.simulation.tau[k]),
+            "position": f.position.tolist(), "true_position": np.asarray(tp).tolist(),
+            "pos_err_mm": float(np.linalg.norm(f.position - tp) * 1e3)})
+    return {"case": f"{kind}_{robot}", "kind": kind, "robot": robot, "noise": noise, "seed": seed,
+            "sequence": list(det.sequence), "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
+            "converged": bool(res.converged), "reason": res.reason, "iterations": int(res.iterations),
+            "cost": float(res.cost), "grad_norm": float(res.grad_norm),
+            "mujoco": run.diagnostics(), "truth": truth.to_dict(), "features": features,
+            "simulate_s": sim_s, "elapsed_s": time.perf_counter() - start}
+
+
+def format_case(case: dict) -> str:
+    """The text table of one case."""
+    d = case["mujoco"]
+    status = "converged" if case["converged"] else f"NOT converged ({case['reason']})"
+    lines = [f"{case['case']}: {status}, {case['iterations']} it, {case['elapsed_s']:.1f} s; MuJoCo: max "
+             f"penetration {d['max_penetration_mm']:.4f} mm, normal force {d['min_normal_force_N']:.2f}-"
+             f"{d['max_normal_force_N']:.2f} N, no contact {d['lost_contact_ms']:.1f} ms",
+             f"{'k':>2} {'from->to':>14} {'tau [s]':>8} {'true':>8} {'err[ms]':>8} {'+-[ms]':>7} "
+             f"{'featloc-sim':>11} {'x [mm]':>8} {'z [mm]':>8} {'err[mm]':>8}"]
+    for f in case["features"]:
+        lines.append(f"{f['k']:>2} {f['from'] + '->' + f['to']:>14} {f['tau']:8.4f} {f['true_tau']:8.4f} "
+                     f"{f['tau_err_ms']:8.2f} {f['tau_std_ms']:7.2f} {f['featloc_sim_tau']:11.4f} "
+                     f"{f['position'][0] * 1e3:8.2f} {f['position'][1] * 1e3:8.2f} {f['pos_err_mm']:8.3f}")
+    return "\n".join(lines)
+
+
+def summary_table(cases: list[dict]) -> str:
+    """One line per feature over all cases (Markdown), as in ``docs/mujoco.md``."""
+    rows = ["| case | feature | τ error [ms] | ± [ms] | position error [mm] | converged |", "|---|---|---|---|---|---|"]
+    for c in cases:
+        for f in c["features"]:
+            rows.append(f"| {c['case']} | {f['k']}: {f['from']}→{f['to']} | {f['tau_err_ms']:+.2f} | "
+                        f"{f['tau_std_ms']:.2f} | {f['pos_err_mm']:.3f} | {'yes' if c['converged'] else 'no'} |")
+    return "\n".join(rows)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.strip().splitlines()[0])
+    ap.add_argument("--noise", type=float, default=0.0, help="joint-angle noise sigma, rad (default 0: none)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--cases", nargs="*", default=list(CASES), choices=CASES, metavar="KIND_ROBOT",
+                    help=f"subset of {' '.join(CASES)}")
+    ap.add_argument("--out", default="mujoco-validation", help="folder for results.json")
+    args = ap.parse_args(argv)
+    start = time.perf_counter()
+    cases = []
+    for name in args.cases:
+        kind, robot = name.split("_", 1)
+        case = run_case(kind, robot, noise=args.noise, seed=args.seed)
+        cases.append(case)
+        print(format_case(case), flush=True)
+        print()
+    print(summary_table(cases))
+    out = Path(args.out)
+    doc = {"noise": args.noise, "seed": args.seed, "contact": ContactParams().__dict__, "cases": cases,
+           "elapsed_s": time.perf_counter() - start}
+    atomic_write_text(out / "results.json", to_json(doc))
+    print(f"wrote {out / 'results.json'} in {time.perf_counter() - start:.1f} s")
+    return 0 if all(c["converged"] for c in cases) else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
