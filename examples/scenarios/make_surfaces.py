@@ -225,7 +225,7 @@ q0 = [{q0_s}]
 
 
 def load_text(text: str, path: Path):
-    return scenario_from_dict(tomllib.loads(text), OUT, source=str(path), path=path)
+    return scenario_from_dict(tomllib.loads(text), path.parent, source=str(path), path=path)
 
 
 def corner_x(d: Design, rb: RobotSetup) -> np.ndarray:
@@ -248,12 +248,14 @@ def find_tau(sc, d: Design, rb: RobotSetup) -> list[float]:
     return tau
 
 
-def make(kind: str, rb: RobotSetup, iterations: int = 4) -> None:
+def make(kind: str, rb: RobotSetup, iterations: int = 4, out: Path = OUT) -> Path:
+    """Design, plan and write ``<kind>_<robot>.toml`` and its ``qd_<kind>_<robot>.csv`` into ``out``; returns the
+    TOML path.  Another flank angle is ``dataclasses.replace(OMNI, slope_deg=...)``."""
     d = design(kind, rb)
     t = np.arange(-0.02, d.tf + 0.05 + 1e-9, 0.001)
     csv_name = f"qd_{kind}_{rb.name}.csv"
-    path = OUT / f"{kind}_{rb.name}.toml"
-    OUT.mkdir(exist_ok=True)
+    path = out / f"{kind}_{rb.name}.toml"
+    out.mkdir(parents=True, exist_ok=True)
     robot = rb_robot(rb)
     posture = np.array(rb.posture)
     q0 = ik_tip_path(robot, np.array([[rb.x_start, rb.z_flat]]), posture, posture=posture)[0]
@@ -261,7 +263,7 @@ def make(kind: str, rb: RobotSetup, iterations: int = 4) -> None:
     every = 2  # the CSV keeps every 2nd ms (cubic spline in between)
     for _ in range(iterations):
         q = desired_joint_path(d, rb, robot, t, tau, q0)
-        np.savetxt(OUT / csv_name, np.column_stack((t, q))[::every], delimiter=",",
+        np.savetxt(out / csv_name, np.column_stack((t, q))[::every], delimiter=",",
                    header="t," + ",".join(rb.joints), comments="", fmt="%.10g")
         sc = load_text(toml_text(d, rb, csv_name, tau, q0), path)
         new_tau = find_tau(sc, d, rb)
@@ -273,6 +275,7 @@ def make(kind: str, rb: RobotSetup, iterations: int = 4) -> None:
     sc = load_text(text, path)
     path.write_text(text, encoding="utf-8")
     print(f"{path.name}: tau = {tau}; {realism(sc).summary()}", flush=True)
+    return path
 
 
 _ROBOTS: dict = {}
