@@ -424,16 +424,20 @@ def partial_summary(rows: list[dict], out: Path) -> None:
         ax1.plot(*(np.array(first["all"]["tip_fit"]) * 1e3).T, "--", color="C0", lw=1.4, label="fit, all joints")
         ax1.plot(*(np.array(first["base"]["tip_fit"]) * 1e3).T, color="k", lw=1.2, label="fit, base joint only")
         tp = np.array(first["all"]["truth_positions"]) * 1e3
-        ax1.plot(tp[:, 0], tp[:, 1], "kx", ms=8, label="true corners (surface)")
+        surface = np.vstack(([m[:, 0].min(), tp[0, 1]], tp, [m[:, 0].max(), tp[-1, 1]]))
+        ax1.plot(surface[:, 0], surface[:, 1], color="0.3", lw=0.8, label="true surface")
+        ax1.plot(tp[:, 0], tp[:, 1], "kx", ms=8, label="true corners")
         for name, mk, c in (("all", "o", "C0"), ("base", "s", "k")):
             p = np.array(first[name]["positions"]) * 1e3
-            ax1.plot(p[:, 0], p[:, 1], mk, mfc="none", color=c, ms=8)
+            ax1.plot(p[:, 0], p[:, 1], mk, mfc="none", color=c, ms=8,
+                     label=f"corners, {'all joints' if name == 'all' else 'base joint'} fit")
         ax1.set_xlabel("x [mm]")
         ax1.set_ylabel("z [mm]")
         ax1.set_aspect("equal", adjustable="datalim")
         ax1.grid(alpha=0.3)
         ax1.legend(fontsize=8, loc="upper left")
-        ax1.set_title("tip path, trial 0 (tip centre)", fontsize=10)
+        ax1.set_title(f"trial 0: tip-centre paths ({ms.OMNI.tip_radius * 1e3:g} mm above the surface) and corners",
+                      fontsize=10)
     for j, (name, c) in enumerate((("all", "C0"), ("base", "k"))):
         ok = [r[name] for r in rows if name in r and r[name].get("converged")]
         if not ok:
