@@ -32,13 +32,27 @@ KINDS = ("ledge", "bump", "hole", "friction")
 CASES = tuple(f"{k}_{r}" for r in ROBOTS for k in KINDS)
 
 
-def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1,
-             contact: ContactParams | None = None) -> dict:
+def _errors(res, truth) -> list[dict]:
+    out = []
+    for k, f in enumerate(res.features):
+        tt = float(truth.tau[k]) if k < truth.tau.size else float("nan")
+        tp = truth.positions[k] if k < len(truth.positions) else np.full(2, np.nan)
+        out.append({"k": k + 1, "from": f.from_mode, "to": f.to_mode, "tau": float(f.time),
+                    "tau_std_ms": f.time_std * 1e3, "true_tau": tt, "tau_err_ms": (f.time - tt) * 1e3,
+                    "position": f.position.tolist(), "true_position": np.asarray(tp).tolist(),
+                    "pos_err_mm": float(np.linalg.norm(f.position - tp) * 1e3)})
+    return out
+
+
+def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1, contact: ContactParams | None = None,
+             from_truth: bool = True) -> dict:
     """MuJoCo trace -> featloc detection + localization for one scenario; returns the case's table as a dict.
 
     Per feature: estimated and true time (s), time error (ms), estimated and true surface point (m), position
     error (mm), the standard error featloc reports, and featloc's own (plastic-impact) simulation time of the
-    scenario for comparison (how differently the two engines move the tip).
+    scenario for comparison (how differently the two engines move the tip).  With ``from_truth``, localization
+    is also started from MuJoCo's true times + 5 ms (``"from_truth"``): this separates a bias of featloc's
+    model on MuJoCo's physics from a wrong first guess of detection.
     """
     start = time.perf_counter()
     sc = featloc.load_scenario(scenario_path(kind, robot))
@@ -52,21 +66,20 @@ def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1,
     tau0, delta0, origin = initial_guess(sc, run.trace, det)
     res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
     truth = run.truth
-    features = []
-    for k, f in enumerate(res.features):
-        tt = float(truth.tau[k]) if k < truth.tau.size else float("nan")
-        tp = truth.positions[k] if k < len(truth.positions) else np.full(2, np.nan)
-        features.append({
-            "k": k + 1, "from": f.from_mode, "to": f.to_mode, "tau": float(f.time), "tau_std_ms": f.time_std * 1e3,
-            "true_tau": tt, "tau_err_ms": (f.time - tt) * 1e3, "featloc_sim_tau": float(sc.simulation.tau[k]),
-            "position": f.position.tolist(), "true_position": np.asarray(tp).tolist(),
-            "pos_err_mm": float(np.linalg.norm(f.position - tp) * 1e3)})
+    features = _errors(res, truth)
+    for k, f in enumerate(features):
+        f["featloc_sim_tau"] = float(sc.simulation.tau[k]) if k < len(sc.simulation.tau) else float("nan")
+    extra = {}
+    if from_truth and np.all(np.isfinite(truth.tau)):
+        res_t = featloc.localize(sc, run.trace, truth.tau + 0.005, sequence=sc.sequence, **LOCALIZE)
+        extra = {"from_truth": {"converged": bool(res_t.converged), "reason": res_t.reason,
+                                "iterations": int(res_t.iterations), "features": _errors(res_t, truth)}}
     return {"case": f"{kind}_{robot}", "kind": kind, "robot": robot, "noise": noise, "seed": seed,
             "sequence": list(det.sequence), "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
             "converged": bool(res.converged), "reason": res.reason, "iterations": int(res.iterations),
             "cost": float(res.cost), "grad_norm": float(res.grad_norm),
             "mujoco": run.diagnostics(), "truth": truth.to_dict(), "features": features,
-            "simulate_s": sim_s, "elapsed_s": time.perf_counter() - start}
+            "simulate_s": sim_s, **extra, "elapsed_s": time.perf_counter() - start}
 
 
 def format_case(case: dict) -> str:
@@ -75,23 +88,36 @@ def format_case(case: dict) -> str:
     status = "converged" if case["converged"] else f"NOT converged ({case['reason']})"
     lines = [f"{case['case']}: {status}, {case['iterations']} it, {case['elapsed_s']:.1f} s; MuJoCo: max "
              f"penetration {d['max_penetration_mm']:.4f} mm, normal force {d['min_normal_force_N']:.2f}-"
-             f"{d['max_normal_force_N']:.2f} N, no contact {d['lost_contact_ms']:.1f} ms",
+             f"{d['max_normal_force_N']:.2f} N, lift-off up to {d['max_separation_mm']:.3f} mm, "
+             f"{d['separated_ms']:.1f} ms off by > 0.01 mm",
              f"{'k':>2} {'from->to':>14} {'tau [s]':>8} {'true':>8} {'err[ms]':>8} {'+-[ms]':>7} "
-             f"{'featloc-sim':>11} {'x [mm]':>8} {'z [mm]':>8} {'err[mm]':>8}"]
-    for f in case["features"]:
+             f"{'featloc-sim':>11} {'x [mm]':>8} {'z [mm]':>8} {'err[mm]':>8} | from truth+5ms: "
+             f"{'err[ms]':>8} {'err[mm]':>8}"]
+    ft = case.get("from_truth", {}).get("features", [])
+    for i, f in enumerate(case["features"]):
+        g = ft[i] if i < len(ft) else {"tau_err_ms": float("nan"), "pos_err_mm": float("nan")}
         lines.append(f"{f['k']:>2} {f['from'] + '->' + f['to']:>14} {f['tau']:8.4f} {f['true_tau']:8.4f} "
                      f"{f['tau_err_ms']:8.2f} {f['tau_std_ms']:7.2f} {f['featloc_sim_tau']:11.4f} "
-                     f"{f['position'][0] * 1e3:8.2f} {f['position'][1] * 1e3:8.2f} {f['pos_err_mm']:8.3f}")
+                     f"{f['position'][0] * 1e3:8.2f} {f['position'][1] * 1e3:8.2f} {f['pos_err_mm']:8.3f} | "
+                     f"{'':15}{g['tau_err_ms']:8.2f} {g['pos_err_mm']:8.3f}")
+    if "from_truth" in case:
+        t = case["from_truth"]
+        lines.append(f"   from truth+5ms: {'converged' if t['converged'] else 'NOT converged (' + t['reason'] + ')'}"
+                     f", {t['iterations']} it")
     return "\n".join(lines)
 
 
 def summary_table(cases: list[dict]) -> str:
     """One line per feature over all cases (Markdown), as in ``docs/mujoco.md``."""
-    rows = ["| case | feature | τ error [ms] | ± [ms] | position error [mm] | converged |", "|---|---|---|---|---|---|"]
+    rows = ["| case | feature | τ error [ms] | ± [ms] | position error [mm] | converged | from truth + 5 ms: "
+            "τ error [ms] | position error [mm] | converged |", "|---|---|---|---|---|---|---|---|---|"]
     for c in cases:
-        for f in c["features"]:
+        t = c.get("from_truth", {"features": [], "converged": False})
+        for i, f in enumerate(c["features"]):
+            g = t["features"][i] if i < len(t["features"]) else {"tau_err_ms": float("nan"), "pos_err_mm": float("nan")}
             rows.append(f"| {c['case']} | {f['k']}: {f['from']}→{f['to']} | {f['tau_err_ms']:+.2f} | "
-                        f"{f['tau_std_ms']:.2f} | {f['pos_err_mm']:.3f} | {'yes' if c['converged'] else 'no'} |")
+                        f"{f['tau_std_ms']:.2f} | {f['pos_err_mm']:.3f} | {'yes' if c['converged'] else 'no'} | "
+                        f"{g['tau_err_ms']:+.2f} | {g['pos_err_mm']:.3f} | {'yes' if t['converged'] else 'no'} |")
     return "\n".join(rows)
 
 

@@ -338,6 +338,9 @@ class ContactParams:
     cone: str = "elliptic"
     condim: int = 3
     half_width: float = 0.02  # y half extent of the surface prisms, m
+    # contacts are detected up to ``watch`` away but only act at dist < 0 (margin = gap = watch): MuJoCo then
+    # reports the tip's distance from the surface during a lift-off too, for the diagnostics
+    watch: float = 0.005
     depth: float = 0.02  # how far the prisms reach below the lowest surface point, m
 
 
@@ -360,7 +363,7 @@ def build_mjcf(robot, surface: Surface | None = None, contact: ContactParams | N
             mu = float(surface.friction[0])
             pairs.append(f'    <pair geom1="tip" geom2="surface{i}" condim="{c.condim}" '
                          f'friction="{mu:.17g} {mu:.17g} 0.005 0.0001 0.0001" solref="{_fmt(c.solref)}" '
-                         f'solimp="{_fmt(c.solimp)}"/>')
+                         f'solimp="{_fmt(c.solimp)}" margin="{c.watch:.17g}" gap="{c.watch:.17g}"/>')
     asset = "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n" if assets else ""
     contact_xml = "  <contact>\n" + "\n".join(pairs) + "\n  </contact>\n" if pairs else ""
     return (f'<mujoco model="{robot.name}-validation">\n'
@@ -400,9 +403,11 @@ class MujocoTruth:
 class MujocoRun:
     """Result of :func:`simulate_mujoco`: the sampled trace, the ground truth and contact diagnostics.
 
-    ``max_penetration`` (m) and ``min_force`` / ``max_force`` (N, total normal force on the tip) are over the
-    run after the first ``settle`` seconds; ``lost_contact_s`` is the time without any tip-surface contact
-    then; ``tip`` (N, 3) is the tip centre at the trace's samples.
+    After the first ``settle`` seconds: ``max_penetration`` (m), ``min_force`` / ``max_force`` (N, total
+    normal force on the tip), ``max_separation`` (m, the largest distance between the sphere and the surface:
+    a lift-off) and ``separated_s``, the time during which the sphere is more than 10 um off the surface
+    (MuJoCo's frictional soft contact also makes micron-sized hops while sliding, which this ignores).
+    ``tip`` (N, 3) is the tip centre at the trace's samples.
     """
 
     trace: object
@@ -411,14 +416,16 @@ class MujocoRun:
     max_penetration: float
     min_force: float
     max_force: float
-    lost_contact_s: float
+    max_separation: float
+    separated_s: float
     tip: np.ndarray = field(repr=False)
     xml: str = field(repr=False, default="")
 
     def diagnostics(self) -> dict:
         """Contact diagnostics as a JSON-ready dict (mm, N, ms)."""
         return {"max_penetration_mm": self.max_penetration * 1e3, "min_normal_force_N": self.min_force,
-                "max_normal_force_N": self.max_force, "lost_contact_ms": self.lost_contact_s * 1e3}
+                "max_normal_force_N": self.max_force, "max_separation_mm": self.max_separation * 1e3,
+                "separated_ms": self.separated_s * 1e3}
 
 
 def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: Surface | None = None,
@@ -475,7 +482,7 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
     dirs = [surf.crossing_direction(k) for k in range(K)]
     prev_tip = mr.tip()[[0, 2]]
     prev_s = np.array([(prev_tip - surf.corners[k]) @ dirs[k] for k in range(K)])
-    max_pen, fmin, fmax, lost = 0.0, np.inf, 0.0, 0.0
+    max_pen, fmin, fmax, max_sep, separated = 0.0, np.inf, 0.0, 0.0, 0.0
     force6 = np.zeros(6)
     n_steps = (n_samples - 1) * per_sample
     for step in range(n_steps + 1):
@@ -503,17 +510,21 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
             prev_s[k] = s
         prev_tip = tip
         if data.time >= t0 + settle:
-            fn = 0.0
+            fn, gap = 0.0, c.watch
             for j in range(data.ncon):
-                max_pen = max(max_pen, -float(data.contact[j].dist))
-                mj.mj_contactForce(model, data, j, force6)
-                fn += force6[0]
-            if data.ncon == 0:
-                lost += c.timestep
+                con = data.contact[j]
+                gap = min(gap, float(con.dist))
+                if con.exclude == 0:  # acting (dist < 0), not only watched
+                    max_pen = max(max_pen, -float(con.dist))
+                    mj.mj_contactForce(model, data, j, force6)
+                    fn += force6[0]
+            max_sep = max(max_sep, gap)
+            if gap > 1e-5:
+                separated += c.timestep
             fmin, fmax = min(fmin, fn), max(fmax, fn)
     t = t0 + dt * np.arange(n_samples)
     trace = Trace(t, robot.model_to_measured(Q), tuple(robot.joint_names), source=f"MuJoCo {mj.__version__}")
     if noise > 0:
         trace = add_noise(trace, noise, seed)
     truth = MujocoTruth(tuple(scenario.sequence), tau, surf.corners.copy(), tip_at)
-    return MujocoRun(trace, truth, surf, max_pen, float(fmin), float(fmax), lost, tips, xml)
+    return MujocoRun(trace, truth, surf, max_pen, float(fmin), float(fmax), max_sep, separated, tips, xml)

@@ -1,0 +1,85 @@
+"""MuJoCo validation: the converted robots agree with Pinocchio, and featloc localizes a MuJoCo ledge trace."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+import featloc
+
+pytest.importorskip("mujoco")
+
+from featloc import mujoco_validation as mv  # noqa: E402
+
+ROOT = Path(__file__).resolve().parent.parent
+SURFACES = ROOT / "examples" / "scenarios" / "surfaces"
+sys.path.insert(0, str(ROOT / "examples"))
+
+
+def _robot(name: str):
+    return featloc.load_scenario(SURFACES / f"ledge_{name}.toml").robot
+
+
+@pytest.mark.parametrize("name", ["finger3r", "omni"])
+def test_forward_kinematics_and_mass_matrix_agree(name):
+    robot = _robot(name)
+    mr = mv.MujocoRobot.from_xml(robot, mv.build_mjcf(robot))
+    data = robot.create_data()
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.uniform(-np.pi, np.pi, robot.nv)
+        np.testing.assert_allclose(mv.tip_position(robot, q, mr), robot.tip_position(q), rtol=0, atol=1e-12)
+        M = pin.crba(robot.model, data, q)
+        M = np.triu(M) + np.triu(M, 1).T
+        np.testing.assert_allclose(mv.mass_matrix(robot, q, mr), M, rtol=1e-10, atol=1e-14 * np.abs(M).max())
+
+
+def test_gravity_agrees():
+    # the controller compensates gravity with Pinocchio's g(q): it must be MuJoCo's bias force at rest
+    import mujoco
+
+    robot = _robot("omni")
+    mr = mv.MujocoRobot.from_xml(robot, mv.build_mjcf(robot))
+    q = np.array([0.3, -0.7])
+    mr.set_state(q)
+    mujoco.mj_forward(mr.model, mr.data)
+    g = pin.computeGeneralizedGravity(robot.model, robot.create_data(), q)
+    np.testing.assert_allclose(mr.data.qfrc_bias[mr.joint_dof], g, rtol=1e-10, atol=1e-14)
+
+
+def test_surface_chains_are_convex():
+    sc = featloc.load_scenario(SURFACES / "hole_finger3r.toml")
+    surf = mv.scenario_surface(sc)
+    chains = surf.convex_chains()
+    assert len(chains) == 3  # cut at the two concave corners of the hole (down->bottom, bottom->up)
+    for ch in chains:
+        slopes = np.diff(ch[:, 1]) / np.diff(ch[:, 0])
+        assert np.all(np.diff(slopes) <= 1e-12)
+
+
+def test_ledge_finger3r_regression():
+    """MuJoCo ledge trace (noise-free) -> featloc detection + localization within 3 ms / 1 mm of MuJoCo's truth
+    at the concave foot, and within the measured 4 ms / 1 mm at the convex top, where MuJoCo's sphere rolls
+    over the edge for ~25 ms instead of featloc's instantaneous impact (docs/mujoco.md)."""
+    from _common import LOCALIZE, initial_guess, scenario_path
+
+    from featloc.detection import detect
+
+    sc = featloc.load_scenario(scenario_path("ledge", "finger3r"))
+    run = mv.simulate_mujoco(sc)
+    d = run.diagnostics()
+    assert d["max_penetration_mm"] < 0.1
+    assert np.all(np.isfinite(run.truth.tau))
+    det = detect(sc, run.trace, localize_result=False)
+    tau0, delta0, _ = initial_guess(sc, run.trace, det)
+    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
+    assert res.converged
+    tau_err = np.array([f.time for f in res.features]) - run.truth.tau
+    pos_err = np.array([np.linalg.norm(f.position - p) for f, p in zip(res.features, run.truth.positions,
+                                                                          strict=True)])
+    assert abs(tau_err[0]) <= 3e-3 and pos_err[0] <= 1e-3
+    assert abs(tau_err[1]) <= 4e-3 and pos_err[1] <= 1e-3
