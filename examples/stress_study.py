@@ -1,0 +1,109 @@
+"""Stress study of the optimizer at and beyond the paper's limit of noise (issue: honest optimizer under stress).
+
+For each noise SD sigma (default 0.1, 0.15, 0.2 rad), ``--trials`` noisy traces of the Section III ledge are
+localized exactly as in ``noise_study.py`` (sigma_G = 5 samples, tau0 = (0.270, 0.350)).  A run passes when it
+either converges or returns ``converged = False`` with a reason, and never gives a NaN, an infinite value or an
+impulse time outside the horizon.  Prints, per sigma: the convergence count, the reasons of the others, the
+checks, and the bias/SD of the converged estimates; writes ``stress_study.json``.
+
+Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present.
+
+    python examples/stress_study.py [--trials 100] [--sigmas 0.1,0.15,0.2] [--workers 1] [--out stress_study]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from collections import Counter
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+
+from featloc._io import atomic_write_text
+from featloc.report import progress
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from noise_study import trial  # noqa: E402  (the same trial, so the two studies agree by construction)
+
+HORIZON = (0.0, 0.38)
+
+
+def trial_path(out: Path, sigma: float, seed: int) -> Path:
+    return out / "trials" / f"{sigma:g}_{seed}.json"
+
+
+def run_trial(job) -> dict:
+    """One trial, saved at once so that an interrupted study resumes where it stopped."""
+    sigma, seed, out = job
+    try:
+        row = trial((sigma, seed))
+    except Exception as exc:  # an exception is a failure of the study, recorded rather than hidden
+        row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
+               "exception": True, "tau": [], "tau_std": [], "iterations": 0}
+    atomic_write_text(trial_path(Path(out), sigma, seed), json.dumps(row))
+    return row
+
+
+def checks(row: dict) -> list[str]:
+    """What is wrong with a trial's output (empty when the run is honest)."""
+    bad = []
+    if row.get("exception"):
+        bad.append("raised")
+    values = list(row.get("tau", [])) + list(row.get("tau_std", []))
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
+        bad.append("non-finite value")
+    tau = row.get("tau", [])
+    if tau and not all(HORIZON[0] < t < HORIZON[1] for t in tau):
+        bad.append("tau outside the horizon")
+    if len(tau) > 1 and np.any(np.diff(tau) <= 0):
+        bad.append("tau out of order")
+    if not row["converged"] and not row.get("reason"):
+        bad.append("not converged without a reason")
+    return bad
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--trials", type=int, default=100)
+    ap.add_argument("--sigmas", default="0.1,0.15,0.2")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--out", default="stress_study")
+    ap.add_argument("--quiet", action="store_true")
+    args = ap.parse_args()
+    out = Path(args.out)
+    sigmas = [float(s) for s in args.sigmas.split(",")]
+    rows, todo = [], []
+    for s in sigmas:
+        for k in range(args.trials):
+            path = trial_path(out, s, 1000 + k)
+            if path.exists():
+                rows.append(json.loads(path.read_text()))
+            else:
+                todo.append((s, 1000 + k, str(out)))
+    with ProcessPoolExecutor(max_workers=args.workers) as pool:
+        rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc="stress study", quiet=args.quiet))
+    summary = []
+    for s in sigmas:
+        sel = [r for r in rows if r["sigma"] == s]
+        ok = [r for r in sel if r["converged"]]
+        reasons = Counter(r["reason"].split(":")[0] for r in sel if not r["converged"])
+        problems = Counter(p for r in sel for p in checks(r))
+        tau = np.array([r["tau"] for r in ok]).reshape(-1, 2)
+        truth = np.array(ok[0]["truth"]) if ok else np.full(2, np.nan)
+        bias = (tau.mean(axis=0) - truth) * 1e3 if len(ok) else np.full(2, np.nan)
+        sd = tau.std(axis=0, ddof=1) * 1e3 if len(ok) > 1 else np.full(2, np.nan)
+        summary.append({"sigma": s, "trials": len(sel), "converged": len(ok), "reasons": dict(reasons),
+                        "problems": dict(problems), "tau_bias_ms": bias.tolist(), "tau_sd_ms": sd.tolist()})
+        print(f"sigma {s:g}: {len(ok)}/{len(sel)} converged; not converged: {dict(reasons) or 'none'}; "
+              f"problems (NaN, outside horizon, exception, silent failure): {dict(problems) or 'none'}; "
+              f"tau bias {np.round(bias, 2).tolist()} ms, SD {np.round(sd, 2).tolist()} ms")
+    atomic_write_text(out / "stress_study.json", json.dumps({"summary": summary, "trials": rows}, indent=2))
+    print(f"wrote {out}/stress_study.json")
+
+
+if __name__ == "__main__":
+    main()
