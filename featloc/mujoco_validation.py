@@ -283,6 +283,17 @@ class Surface:
         chains.append(pts[start:])
         return chains
 
+    def distance(self, points: np.ndarray) -> np.ndarray:
+        """Distance (N,) of each (x, z) point of ``points`` (N, 2) from the polyline."""
+        P = np.atleast_2d(np.asarray(points, float))
+        V = self.vertices()
+        best = np.full(P.shape[0], np.inf)
+        for a, b in zip(V[:-1], V[1:], strict=True):
+            ab = b - a
+            s = np.clip((P - a) @ ab / (ab @ ab), 0.0, 1.0)
+            best = np.minimum(best, np.linalg.norm(P - (a + s[:, None] * ab), axis=1))
+        return best
+
     def segment_at(self, c: np.ndarray) -> int:
         """Index of the segment the tip centre ``c`` (x, z) is on: the number of breakpoints passed."""
         c = np.asarray(c, float)[:2]
@@ -338,9 +349,6 @@ class ContactParams:
     cone: str = "elliptic"
     condim: int = 3
     half_width: float = 0.02  # y half extent of the surface prisms, m
-    # contacts are detected up to ``watch`` away but only act at dist < 0 (margin = gap = watch): MuJoCo then
-    # reports the tip's distance from the surface during a lift-off too, for the diagnostics
-    watch: float = 0.005
     depth: float = 0.02  # how far the prisms reach below the lowest surface point, m
 
 
@@ -363,7 +371,7 @@ def build_mjcf(robot, surface: Surface | None = None, contact: ContactParams | N
             mu = float(surface.friction[0])
             pairs.append(f'    <pair geom1="tip" geom2="surface{i}" condim="{c.condim}" '
                          f'friction="{mu:.17g} {mu:.17g} 0.005 0.0001 0.0001" solref="{_fmt(c.solref)}" '
-                         f'solimp="{_fmt(c.solimp)}" margin="{c.watch:.17g}" gap="{c.watch:.17g}"/>')
+                         f'solimp="{_fmt(c.solimp)}"/>')
     asset = "  <asset>\n" + "\n".join(assets) + "\n  </asset>\n" if assets else ""
     contact_xml = "  <contact>\n" + "\n".join(pairs) + "\n  </contact>\n" if pairs else ""
     return (f'<mujoco model="{robot.name}-validation">\n'
@@ -405,8 +413,9 @@ class MujocoRun:
 
     After the first ``settle`` seconds: ``max_penetration`` (m), ``min_force`` / ``max_force`` (N, total
     normal force on the tip), ``max_separation`` (m, the largest distance between the sphere and the surface:
-    a lift-off) and ``separated_s``, the time during which the sphere is more than 10 um off the surface
-    (MuJoCo's frictional soft contact also makes micron-sized hops while sliding, which this ignores).
+    a lift-off; from the tip centre's distance to the polyline at the samples) and ``separated_s``, the time
+    during which the sphere is more than 10 um off the surface (MuJoCo's frictional soft contact also makes
+    micron-sized hops while sliding, which this ignores).
     ``tip`` (N, 3) is the tip centre at the trace's samples.
     """
 
@@ -482,7 +491,7 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
     dirs = [surf.crossing_direction(k) for k in range(K)]
     prev_tip = mr.tip()[[0, 2]]
     prev_s = np.array([(prev_tip - surf.corners[k]) @ dirs[k] for k in range(K)])
-    max_pen, fmin, fmax, max_sep, separated = 0.0, np.inf, 0.0, 0.0, 0.0
+    max_pen, fmin, fmax = 0.0, np.inf, 0.0
     force6 = np.zeros(6)
     n_steps = (n_samples - 1) * per_sample
     for step in range(n_steps + 1):
@@ -510,19 +519,17 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
             prev_s[k] = s
         prev_tip = tip
         if data.time >= t0 + settle:
-            fn, gap = 0.0, c.watch
+            fn = 0.0
             for j in range(data.ncon):
-                con = data.contact[j]
-                gap = min(gap, float(con.dist))
-                if con.exclude == 0:  # acting (dist < 0), not only watched
-                    max_pen = max(max_pen, -float(con.dist))
-                    mj.mj_contactForce(model, data, j, force6)
-                    fn += force6[0]
-            max_sep = max(max_sep, gap)
-            if gap > 1e-5:
-                separated += c.timestep
+                max_pen = max(max_pen, -float(data.contact[j].dist))
+                mj.mj_contactForce(model, data, j, force6)
+                fn += force6[0]
             fmin, fmax = min(fmin, fn), max(fmax, fn)
     t = t0 + dt * np.arange(n_samples)
+    keep = t >= t0 + settle
+    gaps = surf.distance(tips[keep][:, [0, 2]]) - float(robot.tip_radius)
+    max_sep = float(max(gaps.max(), 0.0)) if gaps.size else 0.0
+    separated = float(np.count_nonzero(gaps > 1e-5) * dt)
     trace = Trace(t, robot.model_to_measured(Q), tuple(robot.joint_names), source=f"MuJoCo {mj.__version__}")
     if noise > 0:
         trace = add_noise(trace, noise, seed)
