@@ -313,6 +313,9 @@ def repeat_summary(rows: list[dict], out: Path) -> None:
     for kind, sel in per.items():
         res[kind] = {key: stats(sel, key) for key in ("tau", "delta")}
         res[kind]["tau_err"] = stats(sel, "tau", "truth_tau")
+        res[kind]["delta_err"] = stats(sel, "delta", "truth_delta")
+        res[kind]["truth_delta"] = stats(sel, "truth_delta")
+        res[kind]["tau_se"] = stats(sel, "tau_std")
         res[kind]["truth_tau"] = stats(sel, "truth_tau")
         res[kind]["n"] = (res[kind]["tau"][2], len(sel))
         ok = [r for r in sel if r.get("converged")]
@@ -340,15 +343,30 @@ def repeat_summary(rows: list[dict], out: Path) -> None:
     lines.append("\n**Errors** -- estimate minus the trial's true τ (the true τ themselves vary from trial to "
                  "trial with the set-up: their SD is given), and the mean distance of the localized feature from "
                  "the true one on the surface\n")
-    head = ["", "surface", "true τ SD [ms]", "error mean [ms]", "error SD [ms]", "mean pos. err [mm]"]
+    head = ["", "surface", "true τ SD [ms]", "error mean [ms]", "error SD [ms]", "mean Hessian SE [ms]",
+            "mean pos. err [mm]"]
     body = []
     for k in SURFACES:
         for i in range(K[k]):
             tm, tsd, _ = res[k]["truth_tau"]
             em, esd, _ = res[k]["tau_err"]
+            se = res[k]["tau_se"][0]
             pe = res[k]["pos_err"]
             body.append([f"τ{i + 1}", k, ms_(None if tsd is None else tsd[i]), ms_(None if em is None else em[i]),
-                         ms_(None if esd is None else esd[i]), "n/a" if pe is None else f"{pe[i] * 1e3:.2f}"])
+                         ms_(None if esd is None else esd[i]), ms_(None if se is None else se[i]),
+                         "n/a" if pe is None else f"{pe[i] * 1e3:.2f}"])
+    lines.append(md_table(head, body))
+    lines.append("\n**Impulse errors** -- the true δ (plastic impacts of the simulated robot; mean over the trials) "
+                 "and the estimate minus the trial's true δ, rad/s\n")
+    head = ["", "surface", "true δ mean", "error mean", "error SD"]
+    body = []
+    for k in SURFACES:
+        tm, _, _ = res[k]["truth_delta"]
+        em, esd, _ = res[k]["delta_err"]
+        for i in range(K[k]):
+            for j in range(2):
+                body.append([f"δ{i + 1},{j + 1}", k]
+                            + ["n/a" if v is None else f"{v[i, j]:.3f}" for v in (tm, em, esd)])
     lines.append(md_table(head, body))
 
     def js(v):
@@ -356,7 +374,8 @@ def repeat_summary(rows: list[dict], out: Path) -> None:
 
     write_outputs(out, "repeat", "\n".join(lines), {
         k: {"n_converged": res[k]["n"][0], "n": res[k]["n"][1],
-            **{f"{key}_{w}": js(res[k][key][j]) for key in ("tau", "delta", "tau_err", "truth_tau")
+            **{f"{key}_{w}": js(res[k][key][j])
+               for key in ("tau", "delta", "tau_err", "truth_tau", "delta_err", "truth_delta")
                for j, w in ((0, "mean"), (1, "sd"))}, "position_error_mean": js(res[k]["pos_err"])}
         for k in SURFACES})
 
