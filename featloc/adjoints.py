@@ -8,7 +8,8 @@ of impulses (Section II-C): every gradient and Hessian entry is then assembled f
 
 With the additive impulse map ``x(tau^+) = x(tau^-) + E delta``, ``psi`` and ``Omega`` are continuous across
 impulses.  Notation: ``f-`` and ``f+`` are the vector fields before and after impulse k at ``x(tau_k^-)`` and
-``x(tau_k^+)``, ``X^k = f- - f+`` (eq. 9), ``Delta^k = E`` (eq. 14), ``D1l = (x - x_r)^T Q``.
+``x(tau_k^+)``, ``X^k = f- - f+`` (eq. 9), ``Delta^k = E`` (eq. 14), ``D1l = (x - x_r)^T Q`` for the paper's
+quadratic cost (``featloc.loss``: ``Q rho'(e)`` and ``D1^2 l = diag(Q rho''(e))`` for the robust one).
 
 The diagonal time-time term uses ``dX/dtau = A- f- + dt f- - A+ f- - dt f+``; the paper's Theorem 1 prints the
 ``D2 f`` terms with the opposite sign, which the finite-difference tests rule out.
@@ -22,6 +23,7 @@ import numpy as np
 
 from .dynamics import DynamicsWorkspace
 from .hybrid import HybridSystem, HybridTrajectory
+from .loss import Loss, as_loss
 
 
 @dataclass(eq=False)
@@ -71,7 +73,7 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
     return out
 
 
-def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | None = None,
+def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | Loss | None = None,
                   hessian: bool = True, ws: DynamicsWorkspace | None = None,
                   accurate: bool = False, initial_state: bool = False) -> AdjointResult:
     """Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) of J at the trajectory ``traj``.
@@ -87,7 +89,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     n = nx // 2
     E = system.impulse.E
     mdim = E.shape[1]
-    Q = np.ones(nx) if weights is None else np.asarray(weights, float)
+    loss = as_loss(np.ones(nx) if weights is None else weights)
     lin = _segment_linearizations(system, traj, ws, hessian, accurate)
 
     # ---- backward sweep: psi (eq. 6) and Omega (eq. 16) -------------------------------------------------
@@ -95,13 +97,15 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     Om = np.zeros((nx, nx))
     psi_at = np.zeros((K, nx))
     Om_at = np.zeros((K, nx, nx)) if hessian else None
-    Qm = np.diag(Q)
+    Qm = np.diag(loss.weights) if loss.quadratic else None
+    dl = loss.grad
 
     def g_psi(p, A, e):
-        return -(Q * e) - p @ A
+        return -dl(e) - p @ A
 
-    def g_Om(p, O, A, T):
-        return -Qm - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
+    def g_Om(p, O, A, T, e):
+        L = Qm if Qm is not None else np.diag(loss.curvature(e))
+        return -L - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
 
     for s in range(len(segs) - 1, -1, -1):
         seg = segs[s]
@@ -113,16 +117,16 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
             hk = h[k]
             if hessian:
                 k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1])
+                K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1], e_nodes[k + 1])
                 p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
                 k2 = g_psi(p2, A_mid[k], e_mid[k])
-                K2 = g_Om(p2, O2, A_mid[k], T_mid[k])
+                K2 = g_Om(p2, O2, A_mid[k], T_mid[k], e_mid[k])
                 p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
                 k3 = g_psi(p3, A_mid[k], e_mid[k])
-                K3 = g_Om(p3, O3, A_mid[k], T_mid[k])
+                K3 = g_Om(p3, O3, A_mid[k], T_mid[k], e_mid[k])
                 p4, O4 = psi - hk * k3, Om - hk * K3
                 k4 = g_psi(p4, A_nodes[k], e_nodes[k])
-                K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k])
+                K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k], e_nodes[k])
                 Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
             else:
                 k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
@@ -148,7 +152,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         e_m = before.x[-1] - before.xr_nodes[-1]
         e_p = after.x[0] - after.xr_nodes[0]
         X[k] = before.f[-1] - after.f[0]  # eq. (9)
-        grad[k] = 0.5 * (Q @ (e_m * e_m)) - 0.5 * (Q @ (e_p * e_p)) + psi_at[k] @ X[k]  # eq. (5)
+        grad[k] = loss.value(e_m) - loss.value(e_p) + psi_at[k] @ X[k]  # eq. (5)
         grad[K + k * mdim:K + (k + 1) * mdim] = psi_at[k] @ E  # Lemma 2
     if not hessian:
         return AdjointResult(grad, None, psi_at, None, None)
@@ -194,8 +198,8 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         f_m, f_p = before.f[-1], after.f[0]
         A_m, A_p = lin[i][0][-1], lin[i + 1][0][0]
         ft_m, ft_p = lin[i][5][-1], lin[i + 1][5][0]
-        dl_m = Q * (before.x[-1] - before.xr_nodes[-1])
-        dl_p = Q * (after.x[0] - after.xr_nodes[0])
+        dl_m = dl(before.x[-1] - before.xr_nodes[-1])
+        dl_p = dl(after.x[0] - after.xr_nodes[0])
         p, O, Xi = psi_at[i], Om_at[i], X[i]
         # same impulse (Theorem 1 i = j, Theorem 2, Theorem 3 tau_i = tau_j)
         Xii = A_m @ f_m + A_p @ f_p - 2 * A_p @ f_m + ft_m - ft_p

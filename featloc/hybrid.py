@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .dynamics import DynamicsWorkspace, ModeDynamics
+from .loss import Loss, as_loss
 
 
 @dataclass(frozen=True, eq=False)
@@ -155,12 +156,13 @@ def check_times(tau: np.ndarray, t0: float, tf: float, n_impulses: int) -> np.nd
 
 
 def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray, reference=None,
-             weights: np.ndarray | None = None, ws: DynamicsWorkspace | None = None) -> HybridTrajectory:
+             weights: np.ndarray | Loss | None = None, ws: DynamicsWorkspace | None = None) -> HybridTrajectory:
     """Integrate the impulsive hybrid system over ``[grid[0], grid[-1]]``.
 
     ``tau`` (K,) impulse times, ``delta`` (K, m) impulse magnitudes (or ``None`` for plastic impacts onto the
     next mode, used to simulate realistic truth).  When ``reference`` (callable x_r(t), vectorised) is given,
-    the cost ``J = int 1/2 (x - x_r)^T Q (x - x_r) dt`` with ``Q = diag(weights)`` is integrated with RK4.
+    the cost ``J = int 1/2 (x - x_r)^T Q (x - x_r) dt`` with ``Q = diag(weights)`` is integrated with RK4;
+    ``weights`` may also be a :class:`featloc.loss.Loss` (e.g. the robust pseudo-Huber cost).
     """
     grid = np.asarray(grid, float)
     t0, tf = float(grid[0]), float(grid[-1])
@@ -171,7 +173,7 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
         delta = np.asarray(delta, float).reshape(K, system.impulse.m)
     ws = ws or system.modes[0].workspace()
     nx = system.nx
-    Q = np.ones(nx) if weights is None else np.asarray(weights, float)
+    loss = as_loss(np.ones(nx) if weights is None else weights)
     bounds = np.concatenate(([t0], tau, [tf]))
     x = np.asarray(x0, float).copy()
     segments: list[Segment] = []
@@ -180,13 +182,14 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     deltas = np.empty((K, system.impulse.m)) if plastic else delta
     J = 0.0
     with np.errstate(over="ignore", invalid="ignore"):  # divergence is detected and reported below
-        J = _integrate(system, x, bounds, grid, reference, Q, plastic, deltas, x_minus, x_plus, segments, ws)
+        J = _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws)
     return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
 
 
-def _integrate(system, x, bounds, grid, reference, Q, plastic, deltas, x_minus, x_plus, segments, ws) -> float:
+def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws) -> float:
     """RK4 through every segment (fills ``segments``, ``x_minus``, ``x_plus``); returns J."""
     nx = system.nx
+    Q = loss.weights if loss.quadratic else None  # the quadratic cost inline: it is evaluated 4x per step
     J = 0.0
     for i, mode in enumerate(system.modes):
         if i > 0:
@@ -219,7 +222,10 @@ def _integrate(system, x, bounds, grid, reference, Q, plastic, deltas, x_minus, 
             k4 = mode.f(x4, tk + hk, ws)
             if reference is not None:
                 e1, e2, e3, e4 = x - xr_nodes[k], x2 - xr_mid[k], x3 - xr_mid[k], x4 - xr_nodes[k + 1]
-                J += hk / 12.0 * (Q @ (e1 * e1) + 2 * Q @ (e2 * e2) + 2 * Q @ (e3 * e3) + Q @ (e4 * e4))
+                if Q is not None:
+                    J += hk / 12.0 * (Q @ (e1 * e1) + 2 * Q @ (e2 * e2) + 2 * Q @ (e3 * e3) + Q @ (e4 * e4))
+                else:
+                    J += hk / 6.0 * (loss.value(e1) + 2 * loss.value(e2) + 2 * loss.value(e3) + loss.value(e4))
             F[k] = k1
             x = x + hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
             X[k + 1] = x

@@ -15,6 +15,7 @@ import numpy as np
 
 from .adjoints import AdjointResult, sensitivities
 from .hybrid import HybridSystem, HybridTrajectory, check_times, simulate
+from .loss import Loss, huber_thresholds
 
 
 class LocalizationError(ValueError):
@@ -101,6 +102,12 @@ class LocalizationProblem:
     weights: np.ndarray
     sequence: tuple[str, ...]
     estimate_x0: bool = False  # append x0 to the parameters (beyond the paper, which takes x0 = x_r(t0))
+    huber: np.ndarray | None = None  # pseudo-Huber thresholds per state component (None: the paper's quadratic)
+
+    @property
+    def loss(self) -> Loss:
+        """The running cost: quadratic with Q = diag(weights), or the robust pseudo-Huber (featloc.loss)."""
+        return Loss(self.weights, self.huber)
 
     @property
     def K(self) -> int:
@@ -128,15 +135,14 @@ class LocalizationProblem:
 
     def trajectory(self, p: np.ndarray, ws=None) -> HybridTrajectory:
         tau, delta = self.split(p)
-        return simulate(self.system, self.initial_state(p), tau, delta, self.grid, self.reference, self.weights,
-                        ws)
+        return simulate(self.system, self.initial_state(p), tau, delta, self.grid, self.reference, self.loss, ws)
 
     def cost(self, p: np.ndarray, ws=None) -> float:
         return self.trajectory(p, ws).cost
 
     def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None) -> tuple[HybridTrajectory, AdjointResult]:
         traj = self.trajectory(p, ws)
-        return traj, sensitivities(self.system, traj, self.reference, self.weights, hessian, ws,
+        return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
                                    initial_state=self.estimate_x0)
 
 
@@ -350,7 +356,7 @@ def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
-             **options) -> LocalizationResult:
+             loss: str = "squared", huber_scale: float = 1.345, **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -359,7 +365,13 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     gives a poor velocity at its first sample, and the impulse times then absorb that error.  The default
     (``None``) fits x0 when the trace is smoothed (``[measurement] smoothing_sigma > 0``, i.e. noisy data), and
     keeps the paper's ``x0 = x_r(t0)`` otherwise, where fitting it only adds parameters whose adjoint gradient
-    is limited by the integration error.  Other options go to :func:`optimize`.
+    is limited by the integration error.
+
+    ``loss="huber"`` replaces the paper's quadratic cost by the robust pseudo-Huber cost (:mod:`featloc.loss`)
+    for traces with outliers (momentary contact loss, glitches): its thresholds are ``huber_scale`` robust SDs
+    (1.4826 MAD) of each residual component at the initial guess.  Standard errors then still come from the
+    Hessian of that cost and the residual variance, which is an approximation for a non-quadratic cost.
+    Other options go to :func:`optimize`.
     """
     from .measurement import make_reference
 
@@ -385,10 +397,33 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     if delta0.shape != (K, problem.m):
         raise LocalizationError(f"delta0 must have shape ({K}, {problem.m}) (one impulse of {problem.m} "
                                 f"components per impulse time), got {delta0.shape}")
+    if loss == "huber":
+        problem = _with_huber(problem, tau0, delta0, huber_scale)
+    elif loss != "squared":
+        raise LocalizationError(f"loss must be 'squared' or 'huber', got {loss!r}")
     start = time.perf_counter()
     p, info = optimize(problem, tau0, delta0, **options)
     elapsed = time.perf_counter() - start
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+
+
+def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> LocalizationProblem:
+    """The problem with pseudo-Huber thresholds from the residuals of the initial guess at the samples."""
+    import dataclasses
+
+    if not (np.isfinite(scale) and scale > 0):
+        raise LocalizationError(f"huber_scale must be a number > 0 (robust SDs), got {scale!r}")
+    t = np.asarray(problem.reference.samples.t, float)
+    try:
+        traj = problem.trajectory(problem.pack(tau0, delta0))
+    except FloatingPointError as exc:
+        raise LocalizationError(f"the initial guess diverges, cannot set Huber thresholds: {exc}") from None
+    residuals = traj.states(t) - np.asarray(problem.reference(t))
+    try:
+        c = huber_thresholds(residuals, problem.weights, scale)
+    except ValueError as exc:
+        raise LocalizationError(str(exc)) from None
+    return dataclasses.replace(problem, huber=c)
 
 
 def _integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationProblem, t: np.ndarray) -> float:

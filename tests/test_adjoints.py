@@ -129,3 +129,35 @@ def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):
         counts[K] = calls["n"]
     # nodes grow by one per extra impulse (tau is an extra node); nothing else
     assert counts[4] - counts[1] <= 2 * 3 + 3
+
+
+def test_huber_gradient_and_hessian_match_finite_differences(ledge, ledge_trace):
+    """The robust pseudo-Huber cost (featloc.loss): D1 l and D1^2 l enter psi and Omega; thresholds well inside
+    the residuals' spread so that most of the trace is in the non-quadratic regime.  Its sharper integrand
+    needs 8 RK4 steps per sample for 1e-5 on the time component (measured 3.8e-5 at 4, 1.7e-6 at 8)."""
+    import dataclasses
+
+    from featloc.loss import huber_thresholds
+
+    K = 2
+    pb, p = _problem(ledge, ledge_trace, K, noisy=True, substeps=8)
+    t = np.asarray(pb.reference.samples.t)
+    r = pb.trajectory(p).states(t) - pb.reference(t)
+    pb = dataclasses.replace(pb, huber=huber_thresholds(r, pb.weights, scale=0.3))
+    assert not pb.loss.quadratic
+    traj, res = pb.derivatives(p, hessian=False)
+    assert traj.cost < make_quadratic(pb).cost(p)  # the robust cost grows more slowly than the square
+    g_fd = fd_jacobian(lambda y: np.array([pb.cost(y)]), p, _steps(K, pb.m))[0]
+    assert np.max(np.abs(res.grad - g_fd)) < 1e-5 * np.max(np.abs(g_fd))
+    exact = sensitivities(pb.system, traj, pb.reference, pb.loss, hessian=True, accurate=True).hess
+    H_fd = fd_jacobian(lambda y: pb.derivatives(y, hessian=False)[1].grad, p, _steps(K, pb.m))
+    H_fd = 0.5 * (H_fd + H_fd.T)
+    err = np.abs(exact - H_fd) / np.max(np.abs(H_fd))
+    err[np.arange(K), np.arange(K)] *= 1e-3  # the time-time diagonal's O(h^3) step effect, as above
+    assert np.max(err) < 1e-4, np.max(err)
+
+
+def make_quadratic(pb):
+    import dataclasses
+
+    return dataclasses.replace(pb, huber=None)
