@@ -128,12 +128,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=CASES, metavar="KIND_ROBOT",
                     help=f"subset of {' '.join(CASES)}")
     ap.add_argument("--out", default="mujoco-validation", help="folder for results.json")
+    ap.add_argument("--no-from-truth", action="store_true",
+                    help="skip the second localization from the true times + 5 ms (about halves the run time)")
     args = ap.parse_args(argv)
     start = time.perf_counter()
     cases = []
     for name in args.cases:
         kind, robot = name.split("_", 1)
-        case = run_case(kind, robot, noise=args.noise, seed=args.seed)
+        case = run_case(kind, robot, noise=args.noise, seed=args.seed, from_truth=not args.no_from_truth)
         cases.append(case)
         print(format_case(case), flush=True)
         print()
