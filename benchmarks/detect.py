@@ -24,6 +24,7 @@ sample of the new segment) is the time midway between samples b-1 and b.  Wall t
 (relaxation + hypothesis) and localization; ruptures' reference + ``Dynp`` fit/predict.
 
 Run:  python benchmarks/detect.py [--quick] [--seeds N] [--noise 0.005] [--json OUT.json]
+      python benchmarks/detect.py --from-json OUT.json     # the tables of a saved run again
 """
 
 from __future__ import annotations
@@ -165,13 +166,62 @@ def _mean(values) -> float:
     return statistics.fmean(values) if values else float("nan")
 
 
+HIT_MS = 5.0  # a trace counts as "found" when its mean absolute impulse-time error is at most this
+
+
+def print_tables(runs: list[dict], n_seeds: int) -> None:
+    """The per-scenario table of mean errors, ratios and wall times, then the robustness table (median error,
+    traces found within ``HIT_MS``), from the records of :func:`run_one`."""
+    names = list(dict.fromkeys(r["scenario"] for r in runs))  # scenario order of the run
+    methods = {"featloc tau0": lambda r: r["featloc"]["err_tau0_ms"], "featloc": lambda r: r["featloc"]["err_ms"],
+               "rpt linear": lambda r: r["ruptures_linear"]["err_ms"], "rpt l2": lambda r: r["ruptures_l2"]["err_ms"]}
+    print("\nmean absolute impulse-time error [ms] and mean wall time [s] per trace "
+          f"({n_seeds} seed(s) each); ratio = ruptures / featloc (localized)")
+    head = (f"| {'scenario':<27} | K | featloc tau0 | featloc | rpt linear | rpt l2 | ratio linear | ratio l2 "
+            f"| t featloc det+loc | t rpt linear | t rpt l2 |")
+    print(head)
+    print("|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|")
+    for name in [*names, "all"]:
+        rs = runs if name == "all" else [r for r in runs if r["scenario"] == name]
+        e_f0, e_f, e_lin, e_l2 = (_mean(f(r) for r in rs) for f in methods.values())
+        t_d = _mean(r["featloc"]["detect_s"] for r in rs)
+        t_f = _mean(r["featloc"]["wall_s"] for r in rs)
+        t_lin = _mean(r["ruptures_linear"]["wall_s"] for r in rs)
+        t_l2 = _mean(r["ruptures_l2"]["wall_s"] for r in rs)
+        n_conv = sum(r["featloc"]["converged"] for r in rs)
+        conv = "" if n_conv == len(rs) else f" ({n_conv}/{len(rs)} conv.)"
+        K = "" if name == "all" else rs[0]["K"]
+        print(f"| {name:<27} | {K:1} | {e_f0:12.2f} | {e_f:7.2f}{conv} | {e_lin:10.2f} | {e_l2:6.2f} | "
+              f"{e_lin / e_f:11.1f}x | {e_l2 / e_f:7.1f}x | {t_d:6.1f} + {t_f - t_d:5.1f} s | {t_lin:10.2f} s | "
+              f"{t_l2:6.2f} s |")
+    print(f"\nrobustness over all {len(runs)} traces: median of the per-trace mean absolute error [ms] and traces "
+          f"found (per-trace error <= {HIT_MS:g} ms)")
+    print("| method | median error [ms] | found |")
+    print("|---|---|---|")
+    for label_, f in methods.items():
+        errs = [f(r) for r in runs]
+        hits = sum(1 for e in errs if np.isfinite(e) and e <= HIT_MS)
+        print(f"| {label_} | {statistics.median(errs):.2f} | {hits}/{len(errs)} |")
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help=f"{len(QUICK_SCENARIOS)} scenarios, 1 seed")
     ap.add_argument("--seeds", type=int, default=None, help="seeds 1..N per scenario (default 3; quick 1)")
     ap.add_argument("--noise", type=float, default=0.005, help="joint-angle noise sigma, rad (default 0.005)")
     ap.add_argument("--json", default=None, help="write every run's times and errors to this JSON file")
+    ap.add_argument("--from-json", default=None, metavar="RUN.json",
+                    help="print the tables of a run saved with --json (no computation)")
     args = ap.parse_args(argv)
+    if args.from_json:
+        try:
+            doc = json.loads(Path(args.from_json).read_text(encoding="utf-8"))
+            runs, seeds = doc["runs"], doc["seeds"]
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            ap.error(f"--from-json {args.from_json}: not a saved run of this benchmark ({type(exc).__name__}: {exc})")
+        print(f"{args.from_json}: {len(runs)} traces, noise sigma = {doc.get('noise')} rad, seeds {seeds}")
+        print_tables(runs, len(seeds))
+        return 0
     if args.seeds is not None and args.seeds < 1:
         ap.error(f"--seeds must be >= 1, got {args.seeds}")
     if not args.noise > 0:
@@ -193,37 +243,7 @@ def main(argv=None) -> int:
                   f"{f['err_ms']:6.2f} ms{'' if f['converged'] else ' (not converged)'} ({f['wall_s']:5.1f} s); "
                   + ", ".join(f"ruptures {c} {r[f'ruptures_{c}']['err_ms']:6.2f} ms "
                               f"({r[f'ruptures_{c}']['wall_s']:.2f} s)" for c in costs), flush=True)
-    print("\nmean absolute impulse-time error [ms] and mean wall time [s] per trace "
-          f"({len(seeds)} seed(s) each); ratio = ruptures / featloc (localized)")
-    head = (f"| {'scenario':<27} | K | featloc tau0 | featloc | rpt linear | rpt l2 | ratio linear | ratio l2 "
-            f"| t featloc det+loc | t rpt linear | t rpt l2 |")
-    print(head)
-    print("|" + "|".join("-" * (len(c)) for c in head.split("|")[1:-1]) + "|")
-    for path in scenarios:
-        name = label(path)
-        rs = [r for r in runs if r["scenario"] == name]
-        e_f0 = _mean(r["featloc"]["err_tau0_ms"] for r in rs)
-        e_f = _mean(r["featloc"]["err_ms"] for r in rs)
-        e_lin = _mean(r["ruptures_linear"]["err_ms"] for r in rs)
-        e_l2 = _mean(r["ruptures_l2"]["err_ms"] for r in rs)
-        t_d = _mean(r["featloc"]["detect_s"] for r in rs)
-        t_f = _mean(r["featloc"]["wall_s"] for r in rs)
-        t_lin = _mean(r["ruptures_linear"]["wall_s"] for r in rs)
-        t_l2 = _mean(r["ruptures_l2"]["wall_s"] for r in rs)
-        n_conv = sum(r["featloc"]["converged"] for r in rs)
-        conv = "" if n_conv == len(rs) else f" ({n_conv}/{len(rs)} conv.)"
-        print(f"| {name:<27} | {rs[0]['K']} | {e_f0:12.2f} | {e_f:7.2f}{conv} | {e_lin:10.2f} | {e_l2:6.2f} | "
-              f"{e_lin / e_f:11.1f}x | {e_l2 / e_f:7.1f}x | {t_d:6.1f} + {t_f - t_d:5.1f} s | {t_lin:10.2f} s | "
-              f"{t_l2:6.2f} s |")
-    all_f = _mean(r["featloc"]["err_ms"] for r in runs)
-    all_f0 = _mean(r["featloc"]["err_tau0_ms"] for r in runs)
-    all_lin = _mean(r["ruptures_linear"]["err_ms"] for r in runs)
-    all_l2 = _mean(r["ruptures_l2"]["err_ms"] for r in runs)
-    print(f"| {'all':<27} |   | {all_f0:12.2f} | {all_f:7.2f} | {all_lin:10.2f} | {all_l2:6.2f} | "
-          f"{all_lin / all_f:11.1f}x | {all_l2 / all_f:7.1f}x | "
-          f"{_mean(r['featloc']['wall_s'] for r in runs):14.1f} s | "
-          f"{_mean(r['ruptures_linear']['wall_s'] for r in runs):10.2f} s | "
-          f"{_mean(r['ruptures_l2']['wall_s'] for r in runs):6.2f} s |")
+    print_tables(runs, len(seeds))
     total = time.perf_counter() - t_start
     print(f"\n(total benchmark time {total:.0f} s)")
     if args.json:
