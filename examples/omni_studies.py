@@ -175,6 +175,12 @@ def stats(rows: list[dict], key: str, truth_key: str | None = None):
     return mean, sd, len(ok)
 
 
+def median_abs_error(rows: list[dict]):
+    """Median |tau - truth| over the converged rows (robust to the odd trial caught in another minimum)."""
+    ok = [r for r in rows if r.get("converged")]
+    return np.median(np.abs([np.subtract(r["tau"], r["truth_tau"]) for r in ok]), axis=0) if ok else None
+
+
 def position_errors(r: dict) -> np.ndarray:
     return np.linalg.norm(np.asarray(r["positions"], float) - np.asarray(r["truth_positions"], float), axis=1)
 
@@ -230,6 +236,8 @@ def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
         sel = [r for r in rows if r["trial"].startswith(f"a{a:.1f}_")]
         bias, sd, n_ok = stats(sel, "tau", "truth_tau")
         se, _, _ = stats(sel, "tau_std")
+        med = median_abs_error(sel)
+        med = np.full(2, np.nan) if med is None else med
         perr = [position_errors(r) for r in sel if r.get("converged")]
         perr = np.mean(perr, axis=0) if perr else np.full(2, np.nan)
         bias = np.full(2, np.nan) if bias is None else bias
@@ -240,9 +248,11 @@ def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
         bias_sd.append(sd / np.sqrt(max(n_ok, 1)))
         table.append([f"{a:.1f}", f"{n_ok}/{len(sel)}"]
                      + [ms_(bias[k]) for k in range(2)] + [ms_(sd[k]) for k in range(2)]
-                     + [ms_(se[k]) for k in range(2)] + [f"{perr[k] * 1e3:.2f}" for k in range(2)])
+                     + [ms_(med[k]) for k in range(2)] + [ms_(se[k]) for k in range(2)]
+                     + [f"{perr[k] * 1e3:.2f}" for k in range(2)])
     head = ["slope [deg]", "converged", "τ1 bias [ms]", "τ2 bias [ms]", "τ1 SD [ms]", "τ2 SD [ms]",
-            "τ1 Hessian SE [ms]", "τ2 Hessian SE [ms]", "corner 1 mean pos. err [mm]", "corner 2 mean pos. err [mm]"]
+            "τ1 median abs. err [ms]", "τ2 median abs. err [ms]", "τ1 Hessian SE [ms]", "τ2 Hessian SE [ms]",
+            "corner 1 mean pos. err [mm]", "corner 2 mean pos. err [mm]"]
     lines.append(f"### Slope-angle sensitivity (Fig. 12): ledge on the Omni, noise σ = {NOISE} rad\n")
     lines.append(md_table(head, table))
     sd_all, bias_all, bias_sd = np.array(sd_all), np.array(bias_all), np.array(bias_sd)
@@ -425,16 +435,19 @@ def partial_summary(rows: list[dict], out: Path) -> None:
         ok = [r for r in sel if r.get("converged")]
         rms = np.sqrt(np.mean([(np.subtract(r["tau"], r["truth_tau"])) ** 2 for r in ok], axis=0)) if ok else None
         pe = np.mean([position_errors(r) for r in ok], axis=0) if ok else None
+        med = median_abs_error(sel)
         summ[name] = {"n_converged": n_ok, "n": len(sel), "bias": None if bias is None else bias.tolist(),
+                      "median_abs_error": None if med is None else med.tolist(),
                       "sd": None if sd is None else sd.tolist(), "rms": None if rms is None else rms.tolist(),
                       "position_error_mean": None if pe is None else pe.tolist()}
         for k in range(2):
             body.append([label, f"τ{k + 1}", f"{n_ok}/{len(sel)}", ms_(None if bias is None else bias[k]),
                          ms_(None if sd is None else sd[k]), ms_(None if rms is None else rms[k]),
-                         ms_(None if se is None else se[k]), "n/a" if pe is None else f"{pe[k] * 1e3:.2f}"])
+                         ms_(None if med is None else med[k]), ms_(None if se is None else se[k]),
+                         "n/a" if pe is None else f"{pe[k] * 1e3:.2f}"])
     lines = [f"### Partial kinematics (Fig. 13): {PARTIAL_ANGLE} deg ledge on the Omni, σ = {NOISE} rad\n",
-             md_table(["measured", "", "converged", "bias [ms]", "SD [ms]", "RMS error [ms]", "Hessian SE [ms]",
-                       "mean pos. err [mm]"], body)]
+             md_table(["measured", "", "converged", "bias [ms]", "SD [ms]", "RMS error [ms]", "median abs. error [ms]",
+                       "Hessian SE [ms]", "mean pos. err [mm]"], body)]
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1.6, 1]})
     first = next((r for r in rows if r["trial"] == "t00" and "tip_measured" in r), None)
     if first is not None:
