@@ -550,12 +550,13 @@ def model_summary(rows: list[dict], out: Path) -> None:
         nom = {r["trial"].split("_t")[-1]: r for r in nominal if r.get("converged")}
         shift = [np.subtract(r["tau"], nom[r["trial"].split("_t")[-1]]["tau"]) for r in ok
                  if r["trial"].split("_t")[-1] in nom]
+        shift_sd = np.std(shift, axis=0, ddof=1) if len(shift) > 1 else None
         shift = np.mean(shift, axis=0) if shift else None
         pct = f"{(f - 1) * 100:+.0f} %" if g != "nominal" else "0"
         summ[f"{g} {pct}"] = {"group": g, "factor": f, "n_converged": n_ok, "n": len(sel),
                               **{k: None if v is None else np.asarray(v).tolist() for k, v in
                                  (("bias", bias), ("sd", sd), ("rms", rms), ("position_error_mean", pe),
-                                  ("shift_vs_nominal", shift))}}
+                                  ("shift_vs_nominal", shift), ("shift_vs_nominal_sd", shift_sd))}}
         body.append([g, pct, f"{n_ok}/{len(sel)}"]
                     + [ms_(None if bias is None else bias[k]) for k in range(2)]
                     + [ms_(None if sd is None else sd[k]) for k in range(2)]
@@ -572,22 +573,25 @@ def model_summary(rows: list[dict], out: Path) -> None:
         pts.sort(key=lambda p: p[0])
         x = np.array([p[0] for p in pts]) + 0.6 * (gi - 1)
         for k in range(2):
-            b = np.array([np.nan if p[1]["bias"] is None else p[1]["bias"][k] for p in pts]) * 1e3
-            s = np.array([np.nan if p[1]["sd"] is None else p[1]["sd"][k] for p in pts]) * 1e3
+            b = np.array([np.nan if p[1]["shift_vs_nominal"] is None else p[1]["shift_vs_nominal"][k]
+                          for p in pts]) * 1e3
+            s = np.array([0.0 if p[1]["shift_vs_nominal_sd"] is None else p[1]["shift_vs_nominal_sd"][k]
+                          for p in pts]) * 1e3
             axes[k].errorbar(x, b, yerr=s, fmt="o-", ms=4, lw=1.2, capsize=3, color=f"C{gi}", label=g)
         pe = np.array([np.nan if p[1]["position_error_mean"] is None else np.mean(p[1]["position_error_mean"])
                        for p in pts]) * 1e3
         axes[2].plot(x, pe, "o-", ms=4, lw=1.2, color=f"C{gi}", label=g)
     for k in range(2):
         axes[k].axhline(0, color="k", lw=0.8)
-        axes[k].set_ylabel(f"τ{k + 1} error [ms] (mean ± SD)")
+        axes[k].set_ylabel(f"τ{k + 1} shift vs nominal model [ms]")
     axes[2].set_ylabel("mean corner position error [mm]")
     axes[2].set_ylim(bottom=0)
     for ax in axes:
         ax.set_xlabel("estimator's model parameter error [%]")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8, title="parameters off", title_fontsize=8)
-    fig.suptitle("estimation error with a wrong model (data from the nominal model)", fontsize=10)
+    fig.suptitle("a wrong estimator model: change of the τ estimates against the nominal model on the same traces "
+                 "(mean ± SD over the trials), and the corner position error", fontsize=10)
     fig.tight_layout()
     save_fig(fig, out / "figures" / "omni_model_uncertainty.png")
     write_outputs(out, "model", "\n".join(lines), summ)
