@@ -27,7 +27,8 @@ import json
 import os
 import sys
 import time
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -44,6 +45,12 @@ SCENARIO_IN_DIR = "scenario.toml"
 _SUMMARY_FILES = ("summary.json", "summary.csv")
 _ENTRY_KEYS = ("scenario", "trace", "name", "topic")
 DASK_CONNECT_TIMEOUT = "10s"  # how long to wait for the scheduler at --scheduler
+# Math-library threads of the pool's worker processes.  featloc's linear algebra is on small matrices (KKT
+# systems of a few joints, recursions over a few hundred steps), where OpenBLAS's own threads only compete with
+# the other workers for the cores: on the 2-core machine one short-trace detection took 10.4 s with OpenBLAS's
+# default threads and 3.7 s with one (docs/batch.md).  Dask's workers set the same variables
+# (distributed's nanny "pre-spawn-environ").  Values the user has set are kept.
+WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
 
 
 class BatchError(ValueError):
@@ -306,15 +313,32 @@ def _finished(path: Path) -> dict | None:
     return doc if isinstance(doc, dict) and "tau" in doc and "converged" in doc else None
 
 
+@contextmanager
+def _worker_environ() -> Iterator[None]:
+    """:data:`WORKER_ENV` in ``os.environ`` (where not set already) while worker processes are started."""
+    added = {k: v for k, v in WORKER_ENV.items() if k not in os.environ}
+    os.environ.update(added)
+    try:
+        yield
+    finally:
+        for k in added:
+            os.environ.pop(k, None)
+
+
 def _pool_results(jobs: list[Job], workers: int | None, substeps: int, task) -> Iterable[tuple[dict, str | None]]:
     if workers == 1 or len(jobs) <= 1:
         for job in jobs:
             yield task(job, substeps)
         return
+    import multiprocessing
     from concurrent.futures import ProcessPoolExecutor, as_completed
 
-    with ProcessPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(task, job, substeps) for job in jobs]
+    # "spawn", not fork: a forked worker inherits this process's already started OpenBLAS with its thread
+    # count, a spawned one reads WORKER_ENV when it imports numpy.  A spawn pool starts its processes on
+    # demand inside submit(), hence the environment around the submits.
+    with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as pool:
+        with _worker_environ():
+            futures = [pool.submit(task, job, substeps) for job in jobs]
         try:
             for fut in as_completed(futures):
                 yield fut.result()

@@ -8,6 +8,7 @@ importable by pool and Dask workers) or stub ``featloc.detection.detect``; the w
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 from types import SimpleNamespace
@@ -29,6 +30,13 @@ def fake_task(job, substeps=2):
         return batch._row(job, None, "error", "TraceError: broken"), None
     doc = {"tau": [0.1, 0.2], "converged": job.name != "slow", "features": [{}, {}],
            "batch": {"name": job.name, "elapsed_s": 0.01, "substeps": substeps}}
+    return batch._row(job, doc, "ok"), json.dumps(doc)
+
+
+def env_task(job, substeps=2):
+    """Reports the worker's OPENBLAS_NUM_THREADS in the result (for the pool's math-library threads)."""
+    job = Job(**job) if isinstance(job, dict) else job
+    doc = {"tau": [], "converged": True, "features": [], "batch": {"blas": os.environ.get("OPENBLAS_NUM_THREADS")}}
     return batch._row(job, doc, "ok"), json.dumps(doc)
 
 
@@ -145,6 +153,16 @@ def test_failures_are_reported_not_written(folder, tmp_path):
 def test_process_pool(folder, tmp_path):
     s = run_batch(folder, tmp_path / "out", workers=2, quiet=True, task=fake_task)
     assert [r["status"] for r in s.rows] == ["ok", "ok"]
+
+
+def test_process_pool_single_threaded_blas(folder, tmp_path, monkeypatch):
+    """Pool workers start with one OpenBLAS/OpenMP/MKL thread (unless the user set the variable); the parent's
+    environment is left as it was."""
+    monkeypatch.delenv("OPENBLAS_NUM_THREADS", raising=False)
+    monkeypatch.setenv("OMP_NUM_THREADS", "3")
+    run_batch(folder, tmp_path / "out", workers=2, quiet=True, task=env_task)
+    assert json.loads((tmp_path / "out" / "a.json").read_text())["batch"]["blas"] == "1"
+    assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
 
 
 def test_dask_local_cluster(folder, tmp_path):
