@@ -135,9 +135,8 @@ def initial_guess(sc, trace, det) -> tuple[np.ndarray, np.ndarray, str]:
     relaxed impulse input matched to the switches of the mode weights), the switches alone, and the K largest
     spikes.  For a weak corner the mode weights can switch far from the spike, and for a friction change there is
     no spike at all, so each hypothesis is scored by the least-squares cost of the hybrid model with plastic
-    impacts (one simulation each) and the cheapest is kept, with its plastic impulses as delta0."""
-    from featloc.detection import DetectionError, impulse_guesses
-    from featloc.localization import build_problem
+    impacts (``featloc.detection.best_start``) and the cheapest is kept, with its plastic impulses as delta0."""
+    from featloc.detection import DetectionError, best_start, impulse_guesses
 
     K = len(det.sequence) - 1
     cands = {"detection": np.asarray(det.tau0, float)}
@@ -149,20 +148,10 @@ def initial_guess(sc, trace, det) -> tuple[np.ndarray, np.ndarray, str]:
         pass
     reference = featloc.make_reference(trace, sc.robot, smoothing_sigma=sc.measurement.smoothing_sigma,
                                        measured_joints=sc.measurement.measured_joints)
-    prob = build_problem(sc, reference, det.sequence, substeps=1)
-    best = None
-    for name, tau in cands.items():
-        if tau.size != K or np.any(np.diff(tau) <= 0) or tau[0] <= prob.grid[0] or tau[-1] >= prob.grid[-1]:
-            continue
-        try:
-            traj = simulate(prob.system, prob.x0, tau, None, prob.grid, prob.reference, prob.weights)
-        except (ValueError, FloatingPointError):
-            continue
-        if np.isfinite(traj.cost) and (best is None or traj.cost < best[0]):
-            best = (traj.cost, tau, np.asarray(traj.delta, float), name)
-    if best is None:
+    try:
+        return best_start(sc, reference, det.sequence, cands)
+    except DetectionError:
         return np.asarray(det.tau0, float), np.asarray(det.delta0, float), "detection"
-    return best[1], best[2], best[3]
 
 
 def parse_args(kind: str, doc: str) -> argparse.Namespace:

@@ -307,6 +307,51 @@ def _spread_guess(t0: float, tf: float, K: int) -> np.ndarray:
     return t0 + (tf - t0) * np.arange(1, K + 1) / (K + 1)
 
 
+def best_start(scenario, reference, sequence, starts: dict) -> tuple[np.ndarray, np.ndarray, str]:
+    """The cheapest of several first guesses of the impulse times ``starts`` (name -> tau) for ``sequence``:
+    each is scored by the least-squares cost of the hybrid model with plastic impacts (one simulation each),
+    which also gives its ``delta0``.  Returns ``(tau0, delta0, name)``; :class:`DetectionError` when none is
+    feasible (in order, inside the horizon, not diverging)."""
+    from .hybrid import simulate
+    from .localization import build_problem
+
+    problem = build_problem(scenario, reference, tuple(sequence), substeps=1)
+    K, (t0, tf) = problem.K, (problem.grid[0], problem.grid[-1])
+    best = None
+    for name, tau in starts.items():
+        tau = np.asarray(tau, float).ravel()
+        if tau.size != K or np.any(np.diff(tau) <= 0) or (K and (tau[0] <= t0 or tau[-1] >= tf)):
+            continue
+        try:
+            traj = simulate(problem.system, problem.x0, tau, None, problem.grid, problem.reference,
+                            problem.weights)
+        except (ValueError, FloatingPointError):
+            continue
+        if np.isfinite(traj.cost) and (best is None or traj.cost < best[0]):
+            best = (traj.cost, tau, np.asarray(traj.delta, float).reshape(K, problem.m), name)
+    if best is None:
+        raise DetectionError(f"no feasible first guess among {sorted(starts)} for {' -> '.join(sequence)}")
+    return best[1], best[2], best[3]
+
+
+def residual_peak(result: LocalizationResult, reference, *, guard: float = 0.005, smoothing: float = 0.003) -> float:
+    """Where a fit leaves the most unexplained: the time of the largest weighted squared residual (smoothed over
+    ``smoothing`` s), at least ``guard`` s from the fit's impulse times and the ends.  A corner that a fit with
+    one impulse too few misses shows up there, so the next model order starts from it (matching pursuit)."""
+    from scipy.ndimage import gaussian_filter1d
+
+    t = np.asarray(reference.samples.t, float)
+    dt = float(np.median(np.diff(t)))
+    r = (result.trajectory.states(t) - np.asarray(reference(t))) ** 2 @ np.asarray(reference.weights, float)
+    energy = gaussian_filter1d(r, max(smoothing / dt, 1e-9), mode="nearest")
+    keep = (t > t[0] + guard) & (t < t[-1] - guard)
+    for tk in result.tau:
+        keep &= np.abs(t - tk) > guard
+    if not np.any(keep):
+        return float(0.5 * (t[0] + t[-1]))
+    return float(t[keep][np.argmax(energy[keep])])
+
+
 def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, *, detection=None,
                        substeps: int = 1, tol: float = 1e-4, max_iter: int = 25, **detect_options) -> ModelOrderResult:
     """Fit every candidate hypothesis with the localization and choose the one of least BIC.
@@ -318,9 +363,11 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     (profiled out by its maximum-likelihood estimate RSS/n): Schwarz (1978).
 
     ``candidates``: sequences to compare (default: :func:`candidate_sequences` starting with the mode that
-    the relaxation finds at t0, up to ``max_impulses`` changes).  Initial times come from the relaxation's
-    hypothesis when it has the same number of impulses, else from its largest impulse spikes, else spread
-    evenly.  ``detection``: a :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed
+    the relaxation finds at t0, up to ``max_impulses`` changes), fitted in order of K.  Each starts from the
+    cheapest (:func:`best_start`) of: the relaxation's hypothesis when it has the same number of impulses, its
+    K largest impulse spikes, times spread evenly, and the best fit with K - 1 impulses plus one at that fit's
+    :func:`residual_peak` (so a corner the smaller model misses seeds the larger one).  ``detection``: a
+    :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed
     without localization.
     """
     reference = _reference(scenario, trace)
@@ -337,24 +384,34 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     n_eff = n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * sigma)
     m = reference.n
     table = []
-    for seq in candidates:
-        seq = tuple(seq)
+    fits: dict[int, LocalizationResult] = {}  # the best fit of each number of impulses so far
+    for seq in sorted((tuple(c) for c in candidates), key=len):
         K = len(seq) - 1
+        starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K)}
         if K == len(detection.tau0):
-            tau0 = detection.tau0
-        else:
-            try:
-                tau0 = impulse_guesses(detection.relaxation, None, n_impulses=K)[0] if K else np.zeros(0)
-            except DetectionError:
-                tau0 = _spread_guess(t_grid[0], t_grid[-1], K)
-        delta0 = impulse_magnitudes(detection.relaxation, tau0)
+            starts["detection"] = detection.tau0
+        try:
+            starts["largest spikes"] = impulse_guesses(detection.relaxation, None, n_impulses=K)[0] if K else []
+        except DetectionError:
+            pass
+        if K and (K - 1) in fits and fits[K - 1].trajectory is not None:
+            prev = fits[K - 1]
+            starts["previous order + residual peak"] = np.sort(np.append(prev.tau, residual_peak(prev, reference)))
+        try:
+            tau0, delta0, _ = best_start(scenario, reference, seq, starts)
+        except DetectionError:
+            tau0 = _spread_guess(t_grid[0], t_grid[-1], K)
+            delta0 = impulse_magnitudes(detection.relaxation, tau0)
         res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
                        tol=tol, max_iter=max_iter)
         rss = 2.0 * res.cost / dt
         p = K * (1 + m)
-        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff)
+        # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
+        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff) if np.isfinite(rss) else math.inf
         table.append(Candidate(seq, K, float(res.cost), float(rss), p, float(bic), bool(res.converged),
                                np.asarray(res.tau)))
+        if np.isfinite(res.cost) and (K not in fits or res.cost < fits[K].cost):
+            fits[K] = res
     choice = min(table, key=lambda c: c.bic)
     return ModelOrderResult(table, choice, float(n_eff))
 
