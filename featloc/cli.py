@@ -88,7 +88,7 @@ def cmd_localize(args) -> int:
     sc = load_scenario(args.scenario)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
-                   max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations)
+                   max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations, loss=args.loss)
     print_summary(res)
     if args.json:
         _write_result(res, args.json)
@@ -184,6 +184,8 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
     loc.add_argument("--tol", type=float, default=1e-5, help="stop when |DJ| < tol")
     loc.add_argument("--max-iter", type=int, default=60)
+    loc.add_argument("--loss", default="squared",
+                     help="running cost: the paper's squared error, or robust pseudo-Huber for traces with outliers")
     loc.add_argument("--sd-iterations", type=int, default=None,
                      help="fixed number of steepest-descent iterations before Newton (default: automatic)")
     loc.add_argument("--json", default=None)

@@ -354,6 +354,7 @@ OPTIMIZER_CASES = [
     ("delta0-wrong-shape", ["--tau0", TAU0, "--delta0", "1,2"], ["delta0 must have shape (2, 3)", "got (1, 2)"]),
     ("delta0-one-impulse", ["--tau0", TAU0, "--delta0", "1,2,3"], ["delta0 must have shape (2, 3)", "got (1, 3)"]),
     ("delta0-nan", ["--tau0", TAU0, "--delta0", "nan,0,0;0,0,0"], ["delta0 contains non-finite values"]),
+    ("loss-unknown", ["--tau0", TAU0, "--loss", "cauchy"], ["loss must be 'squared' or 'huber'", "'cauchy'"]),
 ]
 
 
