@@ -29,6 +29,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import shutil
 import sys
 import tempfile
@@ -63,23 +64,37 @@ def make_folder(folder: Path, n: int) -> None:
         featloc.write_trace(folder / f"trace_{i:02d}.csv", trace)
 
 
+def _cpu_s() -> float:
+    """CPU seconds (user + system) of this process and of its reaped children (the pool's workers, once the
+    pool has shut down; not Dask's, which the cluster's nannies reap)."""
+    own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
 def timed_batch(folder: Path, out: Path, **kw) -> dict:
-    """Run the batch into ``out`` (fresh); wall time and the rows' outcome."""
-    start = time.perf_counter()
+    """Run the batch into ``out`` (fresh); wall and CPU time and the rows' outcome."""
+    start, cpu0 = time.perf_counter(), _cpu_s()
     summary = run_batch(folder, out, quiet=True, **kw)
     wall = time.perf_counter() - start
+    cpu = _cpu_s() - cpu0
     ok = sum(r["status"] == "ok" for r in summary.rows)
     conv = sum(bool(r["converged"]) for r in summary.rows)
     per_trace = [r["elapsed_s"] for r in summary.rows if r["status"] == "ok"]
-    return {"wall_s": wall, "traces": len(summary.rows), "ok": ok, "converged": conv,
+    counted = "scheduler" not in kw  # Dask's worker processes are not our children
+    return {"wall_s": wall, "cpu_s": cpu if counted else None, "traces": len(summary.rows), "ok": ok, "converged": conv,
             "traces_per_s": len(summary.rows) / wall, "mean_trace_s": float(np.mean(per_trace)) if per_trace else None,
             "errors": [r["error"] for r in summary.failed]}
 
 
-def _print_run(mode: str, workers: int, rnd: int, r: dict, note: str = "") -> None:
+def _cores(r: dict) -> str:
+    return "-" if r["cpu_s"] is None else f"{r['cpu_s'] / r['wall_s']:.2f}"
+
+
+def _print_run(mode: str, workers: int, rnd: int, r: dict) -> None:
+    cpu = "" if r["cpu_s"] is None else f", CPU {r['cpu_s'] / r['traces']:.1f} s per trace ({_cores(r)} cores used)"
     print(f"  round {rnd}  {mode:<18} workers={workers}: {r['wall_s']:6.1f} s, {r['traces_per_s']:.3f} traces/s, "
-          f"{r['mean_trace_s'] or float('nan'):.1f} s per trace in its worker ({r['ok']}/{r['traces']} ok, "
-          f"{r['converged']} converged; load {r['load']:.1f}){note}", flush=True)
+          f"{r['mean_trace_s'] or float('nan'):.1f} s per trace in its worker{cpu} ({r['ok']}/{r['traces']} ok, "
+          f"{r['converged']} converged; load {r['load']:.1f})", flush=True)
 
 
 def main(argv=None) -> int:
@@ -145,13 +160,15 @@ def main(argv=None) -> int:
     base = best["in-process"]["traces_per_s"]
     print(f"\nload average {load1[0]:.2f} at the end; per mode its fastest of {repeat} round(s); speed-up = traces/s "
           "over the in-process run (workers=1)")
-    print("| mode | workers | wall [s] | traces/s | s per trace in its worker | speed-up | walls of all rounds [s] |")
-    print("|---|---|---|---|---|---|---|")
+    print("| mode | workers | wall [s] | traces/s | s per trace in its worker | CPU s per trace | cores used "
+          "| speed-up | walls of all rounds [s] |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for m, workers in modes:
         r = best[m]
         walls = ", ".join(f"{x['wall_s']:.1f}" for x in results if x["mode"] == m)
         per = r["mean_trace_s"] or float("nan")
-        print(f"| {m} | {workers} | {r['wall_s']:.1f} | {r['traces_per_s']:.3f} | {per:.1f} "
+        cpu = "-" if r["cpu_s"] is None else f"{r['cpu_s'] / r['traces']:.1f}"
+        print(f"| {m} | {workers} | {r['wall_s']:.1f} | {r['traces_per_s']:.3f} | {per:.1f} | {cpu} | {_cores(r)} "
               f"| {r['traces_per_s'] / base:.2f}x | {walls} |")
     errors = [(r["mode"], e) for r in results for e in r["errors"]]
     for mode, e in errors:
