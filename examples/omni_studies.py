@@ -175,6 +175,17 @@ def stats(rows: list[dict], key: str, truth_key: str | None = None):
     return mean, sd, len(ok)
 
 
+def mean_se(rows: list[dict]):
+    """Mean Hessian standard error of tau over the converged rows that have one (NaN when the Hessian at the
+    optimum is not positive definite), and the number of rows without."""
+    ok = [np.asarray(r["tau_std"], float) for r in rows if r.get("converged")]
+    if not ok:
+        return None, 0
+    a = np.array(ok)
+    finite = np.all(np.isfinite(a), axis=1)
+    return (a[finite].mean(axis=0) if finite.any() else None), int(np.count_nonzero(~finite))
+
+
 def median_abs_error(rows: list[dict]):
     """Median |tau - truth| over the converged rows (robust to the odd trial caught in another minimum)."""
     ok = [r for r in rows if r.get("converged")]
@@ -231,11 +242,12 @@ def slope_jobs(n: int, out: Path, angles=ANGLES):
 
 
 def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
-    lines, table, sd_all, bias_all, bias_sd = [], [], [], [], []
+    lines, table, sd_all, bias_all, bias_sd, nan_se = [], [], [], [], [], 0
     for a in angles:
         sel = [r for r in rows if r["trial"].startswith(f"a{a:.1f}_")]
         bias, sd, n_ok = stats(sel, "tau", "truth_tau")
-        se, _, _ = stats(sel, "tau_std")
+        se, n_nan = mean_se(sel)
+        nan_se += n_nan
         med = median_abs_error(sel)
         med = np.full(2, np.nan) if med is None else med
         perr = [position_errors(r) for r in sel if r.get("converged")]
@@ -255,6 +267,9 @@ def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
             "corner 1 mean pos. err [mm]", "corner 2 mean pos. err [mm]"]
     lines.append(f"### Slope-angle sensitivity (Fig. 12): ledge on the Omni, noise σ = {NOISE} rad\n")
     lines.append(md_table(head, table))
+    if nan_se:
+        lines.append(f"\n(Hessian SE: mean over the trials that have one; {nan_se} converged trial(s) without, where "
+                     "the Hessian at the optimum is not positive definite.)")
     sd_all, bias_all, bias_sd = np.array(sd_all), np.array(bias_all), np.array(bias_sd)
     figs = out / "figures"
     fig = plot_angle_study(np.array(angles), sd_all)
@@ -325,7 +340,7 @@ def repeat_summary(rows: list[dict], out: Path) -> None:
         res[kind]["tau_err"] = stats(sel, "tau", "truth_tau")
         res[kind]["delta_err"] = stats(sel, "delta", "truth_delta")
         res[kind]["truth_delta"] = stats(sel, "truth_delta")
-        res[kind]["tau_se"] = stats(sel, "tau_std")
+        res[kind]["tau_se"] = mean_se(sel)
         res[kind]["truth_tau"] = stats(sel, "truth_tau")
         res[kind]["n"] = (res[kind]["tau"][2], len(sel))
         ok = [r for r in sel if r.get("converged")]
@@ -431,7 +446,7 @@ def partial_summary(rows: list[dict], out: Path) -> None:
     for name, label in (("all", "all joints"), ("base", "base joint only")):
         sel = [{**r[name], "trial": r["trial"]} for r in rows if name in r]
         bias, sd, n_ok = stats(sel, "tau", "truth_tau")
-        se, _, _ = stats(sel, "tau_std")
+        se, _ = mean_se(sel)
         ok = [r for r in sel if r.get("converged")]
         rms = np.sqrt(np.mean([(np.subtract(r["tau"], r["truth_tau"])) ** 2 for r in ok], axis=0)) if ok else None
         pe = np.mean([position_errors(r) for r in ok], axis=0) if ok else None
