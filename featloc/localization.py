@@ -252,7 +252,9 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     margin = min_gap if min_gap is not None else 2.0 * dt_grid
     if max_tau_step is None:
         max_tau_step = 0.02 * (tf - t0)
-    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": []}
+    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": [], "substeps": []}
+    n_samples = np.asarray(problem.reference.samples.t).size
+    substeps = int(round((problem.grid.size - 1) / max(n_samples - 1, 1)))
     sd_alpha = np.inf
     converged, reason = False, f"maximum number of iterations ({max_iter}) reached"
     traj, res = None, None
@@ -265,6 +267,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             hist["cost"].append(J)
             hist["grad_norm"].append(gn)
             hist["tau"].append(p[:K].tolist())
+            hist["substeps"].append(substeps)
             if callback is not None:
                 callback(it, p, J, gn)
             if not (np.isfinite(J) and np.isfinite(gn)):
@@ -356,7 +359,8 @@ def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
-             loss: str = "squared", huber_scale: float = 1.345, **options) -> LocalizationResult:
+             loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
+             **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -371,7 +375,11 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     for traces with outliers (momentary contact loss, glitches): its thresholds are ``huber_scale`` robust SDs
     (1.4826 MAD) of each residual component at the initial guess.  Standard errors then still come from the
     Hessian of that cost and the residual variance, which is an approximation for a non-quadratic cost.
-    Other options go to :func:`optimize`.
+
+    ``refine_on_stall``: when the optimizer stalls (J no longer decreases while |DJ| > tol: the adjoint
+    gradient has reached its O(h^4) integration-error floor) with |DJ| < 100 tol, continue from where it stopped
+    with twice the RK4 steps per sample (at most 20 more iterations), up to this many times.  Other options go
+    to :func:`optimize`.
     """
     from .measurement import make_reference
 
@@ -403,8 +411,38 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         raise LocalizationError(f"loss must be 'squared' or 'huber', got {loss!r}")
     start = time.perf_counter()
     p, info = optimize(problem, tau0, delta0, **options)
+    tol = float(options.get("tol", 1e-5))
+    for _ in range(int(refine_on_stall)):
+        # only a stall near a stationary point is the integration-error floor (seen: |DJ| 2e-5 .. 1e-4 at 2
+        # substeps); a stall far from one (impulses collapsing onto each other) is reported as it is
+        if info["converged"] or not info["reason"].startswith("stalled") or \
+                info["history"]["grad_norm"][-1] > 100 * tol:
+            break
+        substeps *= 2
+        problem, p, info = _polish(problem, p, info, substeps, options)
     elapsed = time.perf_counter() - start
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+
+
+def _polish(problem: LocalizationProblem, p: np.ndarray, info: dict, substeps: int, options: dict):
+    """Continue a stalled optimization on a grid of ``substeps`` RK4 steps per sample from where it stopped;
+    the history runs on (its ``substeps`` entries tell the polishing iterations apart)."""
+    import dataclasses
+
+    fine = dataclasses.replace(problem, grid=refine_grid(np.asarray(problem.reference.samples.t, float), substeps),
+                               x0=np.array(problem.initial_state(p), float))
+    tau, delta = problem.split(p)
+    opts = dict(options)
+    if opts.get("steepest_descent_iterations") is not None:
+        opts["steepest_descent_iterations"] = 0  # the fixed first-order phase is over
+    opts["max_iter"] = min(int(opts.get("max_iter", 60)), 20)  # a polish, not a second run
+    p2, info2 = optimize(fine, tau, delta, **opts)
+    # the stalled point opens the fine history (re-evaluated on the fine grid), so the coarse one drops it
+    n_coarse = len(info["history"]["cost"]) - 1
+    hist = {k: info["history"][k][:n_coarse] + list(v) for k, v in info2["history"].items()}
+    merged = {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"],
+              "reason": f"{info2['reason']} (after refining to {substeps} RK4 steps per sample on a stall)"}
+    return fine, p2, merged
 
 
 def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> LocalizationProblem:

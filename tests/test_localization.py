@@ -139,3 +139,21 @@ def test_demo_end_to_end(tmp_path, capsys):
     truth = json.loads((tmp_path / "demo" / "truth.json").read_text())
     assert res["converged"] and np.all(np.abs(np.array(res["tau"]) - truth["tau"]) < 5e-3)
     assert (tmp_path / "demo" / "localization.png").stat().st_size > 10_000
+
+
+def test_a_stall_is_polished_on_a_finer_grid(ledge, ledge_trace):
+    """A stall continues from where it stopped with twice the RK4 steps per sample; the history runs on.
+    The stall is forced here (any relative change below 1 counts as no progress); the polish converges."""
+    trace, truth = ledge_trace
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    res = localize(ledge, trace, [0.25, 0.332], delta0, substeps=1, stall_rtol=1.0, stall_iterations=2,
+                   tol=1e-4)  # a polish needs |DJ| < 100 tol
+    assert res.converged and "after refining to 2 RK4 steps per sample on a stall" in res.reason
+    sub = res.history["substeps"]
+    assert sub[0] == 1 and sub[-1] == 2 and sorted(sub) == sub
+    assert all(len(v) == len(sub) for v in res.history.values())
+    assert res.iterations == len(sub) - 1
+    never = localize(ledge, trace, [0.25, 0.332], delta0, substeps=1, stall_rtol=1.0, stall_iterations=2,
+                     tol=1e-4, refine_on_stall=0)
+    assert not never.converged and never.reason.startswith("stalled")
+    assert set(never.history["substeps"]) == {1} and "refining" not in never.reason
