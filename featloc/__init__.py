@@ -5,11 +5,21 @@ least squares over impulse times tau and velocity impulses delta with first- and
 Data flow: scenario + trace -> measurement (reference) -> localization -> features -> report.
 """
 
-from .localization import Feature, LocalizationResult, localize
-from .measurement import Trace, make_reference, read_trace, write_trace
-from .robot import Robot, load_robot
-from .scenario import Scenario, load_scenario
-from .simulation import Truth, simulate_trace
+import os as _os
+import sys as _sys
+
+if _os.path.basename(_sys.argv[0] if _sys.argv else "") == "featloc" and "numpy" not in _sys.modules:
+    # The featloc command only: its arrays are tiny and BLAS threads only contend with each other and with
+    # batch workers (measured: one detection 9.9-10.4 s with OpenBLAS's default threads, 3.4-3.7 s with one).
+    # A library import leaves the user's threading alone.  Set before numpy loads, or it has no effect.
+    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        _os.environ.setdefault(_var, "1")
+
+from .localization import Feature, LocalizationResult, localize  # noqa: E402
+from .measurement import Trace, make_reference, read_trace, write_trace  # noqa: E402
+from .robot import Robot, load_robot  # noqa: E402
+from .scenario import Scenario, load_scenario  # noqa: E402
+from .simulation import Truth, simulate_trace  # noqa: E402
 
 __version__ = "0.1.0"
 __all__ = ["Feature", "LocalizationResult", "Robot", "Scenario", "Trace", "Truth", "load_robot", "load_scenario",

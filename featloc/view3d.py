@@ -222,7 +222,8 @@ def load_view_data(result_json, *, scenario=None, trace=None, truth=None, subste
         raise ValueError(f"{path}: the result does not record its scenario and trace (it was not written by "
                          "'featloc report'): pass --scenario SCENARIO.toml --trace TRACE.csv")
     sc = load_scenario(scenario) if isinstance(scenario, (str, Path)) else scenario
-    tr = read_trace(trace, sc.robot) if isinstance(trace, (str, Path)) else trace
+    # a bag with several JointState topics: the topic the report read is recorded with its inputs
+    tr = read_trace(trace, sc.robot, topic=inputs.get("topic")) if isinstance(trace, (str, Path)) else trace
     if isinstance(truth, (str, Path)):
         truth = json.loads(Path(truth).read_text(encoding="utf-8"))
     sub = substeps if substeps is not None else int(inputs.get("substeps", 2))
