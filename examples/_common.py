@@ -129,29 +129,11 @@ def feature_table(res, truth, truth_points) -> str:
 
 
 def initial_guess(sc, trace, det) -> tuple[np.ndarray, np.ndarray, str]:
-    """First guess ``(tau0, delta0, origin)`` for localization from a detection result.
-
-    Detection offers several hypotheses for the impulse times of the given sequence: its own (spikes of the
-    relaxed impulse input matched to the switches of the mode weights), the switches alone, and the K largest
-    spikes.  For a weak corner the mode weights can switch far from the spike, and for a friction change there is
-    no spike at all, so each hypothesis is scored by the least-squares cost of the hybrid model with plastic
-    impacts (``featloc.detection.best_start``) and the cheapest is kept, with its plastic impulses as delta0."""
-    from featloc.detection import DetectionError, best_start, impulse_guesses
-
-    K = len(det.sequence) - 1
-    cands = {"detection": np.asarray(det.tau0, float)}
-    if len(det.switch_times) == K:
-        cands["mode switches"] = np.asarray(det.switch_times, float)
-    try:
-        cands["largest spikes"] = impulse_guesses(det.relaxation, None, n_impulses=K)[0]
-    except DetectionError:
-        pass
-    reference = featloc.make_reference(trace, sc.robot, smoothing_sigma=sc.measurement.smoothing_sigma,
-                                       measured_joints=sc.measurement.measured_joints)
-    try:
-        return best_start(sc, reference, det.sequence, cands)
-    except DetectionError:
-        return np.asarray(det.tau0, float), np.asarray(det.delta0, float), "detection"
+    """First guess ``(tau0, delta0, origin)`` for localization from a detection result: the cheapest of its
+    hypotheses by the plastic-impact cost, which ``featloc.detect`` chose (``featloc.detection.best_start``)."""
+    if det.start_tau0 is None:
+        return np.asarray(det.tau0, float), np.asarray(det.delta0, float), "relaxation"
+    return np.asarray(det.start_tau0, float), np.asarray(det.start_delta0, float), det.start
 
 
 def parse_args(kind: str, doc: str) -> argparse.Namespace:

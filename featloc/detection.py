@@ -12,7 +12,8 @@
    one's and its spike drowns in noise).  With a given sequence of K impulses the K largest well-separated
    spikes are used when the detected sequence differs from it.
    ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
-4. :func:`featloc.localization.localize` from those guesses.
+4. :func:`featloc.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
+   hypothesis, its mode switches alone, its largest spikes and the reference's acceleration peaks.
 
 :func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
 fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
@@ -53,6 +54,9 @@ class DetectionResult:
     localization: LocalizationResult | None = field(repr=False, default=None)
     sequence_given: bool = False
     elapsed_s: float = 0.0
+    start: str = "relaxation"  # which hypothesis localization starts from (see start_hypotheses)
+    start_tau0: np.ndarray | None = None
+    start_delta0: np.ndarray | None = None
 
     @property
     def converged(self) -> bool:
@@ -61,7 +65,8 @@ class DetectionResult:
     def to_dict(self) -> dict:
         out = {"sequence": list(self.sequence), "tau0": self.tau0.tolist(), "delta0": self.delta0.tolist(),
                "sequence_given": self.sequence_given, "switch_times": self.switch_times.tolist(),
-               "spikes": self.spikes.tolist(), "detection_elapsed_s": self.elapsed_s,
+               "spikes": self.spikes.tolist(), "detection_elapsed_s": self.elapsed_s, "start": self.start,
+               "start_tau0": None if self.start_tau0 is None else self.start_tau0.tolist(),
                "relaxation": {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")}}
         if self.localization is not None:
             loc = self.localization.to_dict()
@@ -188,6 +193,47 @@ def impulse_magnitudes(relaxation: RelaxationResult, tau, window: float = 0.005)
     return np.asarray(out).reshape(-1, relaxation.v.shape[1])
 
 
+def acceleration_peaks(reference, n_impulses: int, *, min_separation: float = 0.01,
+                       edge: float = EDGE) -> np.ndarray:
+    """The ``n_impulses`` largest well-separated peaks of the reference's joint accelerations, each joint scaled
+    by its robust spread: a velocity jump of the data is an acceleration spike of the (smoothed) spline, so this
+    is a change-point guess that needs neither the relaxation nor a threshold.  :class:`DetectionError` when
+    there are fewer peaks."""
+    t = np.asarray(reference.samples.t, float)
+    n = reference.n
+    w = np.asarray(reference.weights, float)[n:] > 0
+    a = np.asarray(reference.dot(t))[:, n:][:, w]
+    scale = 1.4826 * np.median(np.abs(a - np.median(a, axis=0)), axis=0)
+    s = np.linalg.norm(a / np.where(scale > 0, scale, 1.0), axis=1)
+    s[(t < t[0] + edge) | (t > t[-1] - edge)] = 0.0
+    dt = float(np.median(np.diff(t)))
+    peaks, _ = find_peaks(s, distance=max(int(round(min_separation / dt)), 1))
+    best = peaks[np.argsort(s[peaks])[::-1][:n_impulses]]
+    if best.size < n_impulses:
+        raise DetectionError(f"the reference has only {best.size} acceleration peaks for {n_impulses} impulses")
+    return np.sort(t[best])
+
+
+def start_hypotheses(detection: DetectionResult, reference, n_impulses: int) -> dict[str, np.ndarray]:
+    """First guesses of ``n_impulses`` impulse times: the relaxation's own hypothesis (when it has that many),
+    its mode switches alone, its largest impulse spikes, and the reference's acceleration peaks.  For a weak
+    corner the mode weights may switch far from the spike, and a friction change has no spike at all: no one
+    of them is right on every surface, so :func:`best_start` scores them."""
+    K = n_impulses
+    starts = {}
+    if len(detection.tau0) == K:
+        starts["relaxation"] = np.asarray(detection.tau0, float)
+    if len(detection.switch_times) == K:
+        starts["mode switches"] = np.asarray(detection.switch_times, float)
+    for name, guess in (("largest spikes", lambda: impulse_guesses(detection.relaxation, None, n_impulses=K)[0]),
+                        ("acceleration peaks", lambda: acceleration_peaks(reference, K))):
+        try:
+            starts[name] = guess() if K else np.zeros(0)
+        except DetectionError:
+            pass
+    return starts
+
+
 def _reference(scenario, trace):
     from .measurement import make_reference
 
@@ -251,10 +297,15 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     delta0 = impulse_magnitudes(rel, tau0, impulse_window)
     result = DetectionResult(seq, tau0, delta0, t, rel.weights, rel.v, rel.modes, switches, spikes, rel,
                              sequence_given=given is not None)
+    try:
+        chosen = best_start(scenario, reference, seq, start_hypotheses(result, reference, len(seq) - 1))
+        result.start_tau0, result.start_delta0, result.start = chosen
+    except (DetectionError, ValueError):
+        result.start_tau0, result.start_delta0 = tau0, delta0
     if localize_result:
         opts = dict(localize_options or {})
-        result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
-                                       substeps=substeps, **opts)
+        result.localization = localize(scenario, trace, result.start_tau0, result.start_delta0, sequence=seq,
+                                       reference=reference, substeps=substeps, **opts)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -364,8 +415,8 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
     ``candidates``: sequences to compare (default: :func:`candidate_sequences` starting with the mode that
     the relaxation finds at t0, up to ``max_impulses`` changes), fitted in order of K.  Each starts from the
-    cheapest (:func:`best_start`) of: the relaxation's hypothesis when it has the same number of impulses, its
-    K largest impulse spikes, times spread evenly, and the best fit with K - 1 impulses plus one at that fit's
+    cheapest (:func:`best_start`) of :func:`start_hypotheses`, times spread evenly, and the best fit with K - 1
+    impulses plus one at that fit's
     :func:`residual_peak` (so a corner the smaller model misses seeds the larger one).  ``detection``: a
     :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed
     without localization.
@@ -387,13 +438,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     fits: dict[int, LocalizationResult] = {}  # the best fit of each number of impulses so far
     for seq in sorted((tuple(c) for c in candidates), key=len):
         K = len(seq) - 1
-        starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K)}
-        if K == len(detection.tau0):
-            starts["detection"] = detection.tau0
-        try:
-            starts["largest spikes"] = impulse_guesses(detection.relaxation, None, n_impulses=K)[0] if K else []
-        except DetectionError:
-            pass
+        starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}
         if K and (K - 1) in fits and fits[K - 1].trajectory is not None:
             prev = fits[K - 1]
             starts["previous order + residual peak"] = np.sort(np.append(prev.tau, residual_peak(prev, reference)))
