@@ -242,7 +242,7 @@ def slope_jobs(n: int, out: Path, angles=ANGLES):
 
 
 def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
-    lines, table, sd_all, bias_all, bias_sd, nan_se = [], [], [], [], [], 0
+    lines, table, sd_all, med_all, bias_all, bias_sd, nan_se = [], [], [], [], [], [], 0
     for a in angles:
         sel = [r for r in rows if r["trial"].startswith(f"a{a:.1f}_")]
         bias, sd, n_ok = stats(sel, "tau", "truth_tau")
@@ -256,6 +256,7 @@ def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
         sd = np.full(2, np.nan) if sd is None else sd
         se = np.full(2, np.nan) if se is None else se
         sd_all.append(sd)
+        med_all.append(med)
         bias_all.append(bias)
         bias_sd.append(sd / np.sqrt(max(n_ok, 1)))
         table.append([f"{a:.1f}", f"{n_ok}/{len(sel)}"]
@@ -273,6 +274,15 @@ def slope_summary(rows: list[dict], out: Path, angles=ANGLES) -> None:
     sd_all, bias_all, bias_sd = np.array(sd_all), np.array(bias_all), np.array(bias_sd)
     figs = out / "figures"
     fig = plot_angle_study(np.array(angles), sd_all)
+    ax = fig.axes[0]
+    med_all = np.array(med_all)
+    for k in range(2):  # robust companion of the SD: a few trials stop in another local minimum
+        ax.plot(angles, med_all[:, k] * 1e3, "s--", ms=4, lw=1, color=f"C{k}", mfc="white",
+                label=f"τ{k + 1}: median |error|")
+    ax.set_ylim(bottom=0)
+    ax.legend(fontsize=8, loc="best")
+    ax.set_title(f"effect of the slope angle on the impulse-time estimates (σ = {NOISE} rad, "
+                 f"{len(rows) // len(angles)} trials per angle)", fontsize=10)
     save_fig(fig, figs / "omni_fig12_slope_sd.png")
     import matplotlib.pyplot as plt
 
