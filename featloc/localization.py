@@ -288,8 +288,11 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 # the last iterations changed J by a relative amount at the rounding level: the gradient cannot
                 # get smaller at this integration step (its accuracy is O(h^4)); stop instead of crawling
                 reason = (f"stalled: J changed by less than {stall_rtol:g} (relative) over {stall_iterations} "
-                          f"iterations at |DJ| = {gn:.3g} > tol {tol:g}; the adjoint gradient's accuracy is "
-                          "limited by the integration step (more substeps make it finer)")
+                          f"iterations at |DJ| = {gn:.3g} > tol {tol:g}; " + (
+                              "the adjoint gradient's accuracy is limited by the integration step (more substeps "
+                              "make it finer)" if gn <= 100 * tol else
+                              "far above the gradient's integration-error floor: J is nearly flat or constrained "
+                              "along some direction of the parameters"))
                 hist["step"].append(0.0)
                 hist["method"].append("stalled")
                 break
@@ -339,8 +342,24 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             traj, res = problem.derivatives(p, hessian=True, ws=ws)
     except FloatingPointError as exc:
         reason = f"simulation diverged: {exc}"
+    if not converged:
+        reason += _collapsed(p[:K], t0, tf, margin)
     return p, {"history": hist, "converged": converged, "reason": reason, "iterations": it,
                "trajectory": traj, "adjoint": res}
+
+
+def _collapsed(tau: np.ndarray, t0: float, tf: float, margin: float) -> str:
+    """Why a failed run stopped where it did when the line search's order constraint holds it there: impulse
+    times pressed together (or against the horizon) at the minimum gap.  Empty when none is."""
+    bounds = np.concatenate(([t0], tau, [tf]))
+    tight = np.flatnonzero(np.diff(bounds) <= 1.5 * margin)
+    if not tight.size:
+        return ""
+    k = int(tight[0])
+    what = ("tau_1 and the start of the trace" if k == 0 else f"tau_{k} and the end of the trace" if k == tau.size
+            else f"tau_{k} and tau_{k + 1}")
+    return (f"; {what} are pressed together at the minimum gap ({margin * 1e3:.3g} ms): the data do not support "
+            "the segment between them (a sequence with fewer features may fit)")
 
 
 def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:

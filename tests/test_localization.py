@@ -157,3 +157,14 @@ def test_a_stall_is_polished_on_a_finer_grid(ledge, ledge_trace):
                      tol=1e-4, refine_on_stall=0)
     assert not never.converged and never.reason.startswith("stalled")
     assert set(never.history["substeps"]) == {1} and "refining" not in never.reason
+
+
+def test_a_failure_says_when_impulse_times_collapse():
+    """At sigma = 0.1 rad a few runs press two impulse times together at the line search's minimum gap (seen:
+    0.2666 and 0.2676 s); the reason says so instead of blaming the integration step."""
+    from featloc.localization import _collapsed
+
+    assert "tau_1 and tau_2 are pressed together at the minimum gap (1 ms)" in _collapsed(
+        np.array([0.2666, 0.2676]), 0.0, 0.38, 0.001)
+    assert "tau_2 and the end of the trace" in _collapsed(np.array([0.2, 0.3795]), 0.0, 0.38, 0.001)
+    assert _collapsed(np.array([0.247, 0.329]), 0.0, 0.38, 0.001) == ""
