@@ -49,14 +49,16 @@ def run_trial(job) -> dict:
 
 
 def checks(row: dict) -> list[str]:
-    """What is wrong with a trial's output (empty when the run is honest)."""
+    """What is wrong with a trial's output (empty when the run is honest).  A run that did not converge may have
+    no standard errors (its Hessian need not be positive definite): that is reported, not a problem."""
     bad = []
     if row.get("exception"):
         bad.append("raised")
-    values = list(row.get("tau", [])) + list(row.get("tau_std", []))
-    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in values):
-        bad.append("non-finite value")
-    tau = row.get("tau", [])
+    tau, std = list(row.get("tau", [])), list(row.get("tau_std", []))
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in tau):
+        bad.append("non-finite tau")
+    if row["converged"] and not all(isinstance(v, (int, float)) and math.isfinite(v) for v in std):
+        bad.append("converged without standard errors")
     if tau and not all(HORIZON[0] < t < HORIZON[1] for t in tau):
         bad.append("tau outside the horizon")
     if len(tau) > 1 and np.any(np.diff(tau) <= 0):
@@ -99,7 +101,7 @@ def main() -> None:
         summary.append({"sigma": s, "trials": len(sel), "converged": len(ok), "reasons": dict(reasons),
                         "problems": dict(problems), "tau_bias_ms": bias.tolist(), "tau_sd_ms": sd.tolist()})
         print(f"sigma {s:g}: {len(ok)}/{len(sel)} converged; not converged: {dict(reasons) or 'none'}; "
-              f"problems (NaN, outside horizon, exception, silent failure): {dict(problems) or 'none'}; "
+              f"problems (non-finite tau, outside the horizon, exception, silent failure): {dict(problems) or 'none'}; "
               f"tau bias {np.round(bias, 2).tolist()} ms, SD {np.round(sd, 2).tolist()} ms")
     atomic_write_text(out / "stress_study.json", json.dumps({"summary": summary, "trials": rows}, indent=2))
     print(f"wrote {out}/stress_study.json")
