@@ -48,9 +48,12 @@ def run_trial(job) -> dict:
     seq, tau = TRUTHS[K]
     trace, _ = featloc.simulate_trace(sc, tau, sequence=seq, noise=NOISE, seed=seed)
     open_sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0)).with_sequence(None)
-    res = select_model_order(open_sc, trace, max_impulses=max_impulses)
-    row = {"K": K, "seed": seed, "chosen": res.choice.K, "sequence": list(res.choice.sequence),
-           "table": [{"K": c.K, "bic": c.bic, "rss": c.rss, "converged": c.converged} for c in res.table]}
+    try:
+        res = select_model_order(open_sc, trace, max_impulses=max_impulses)
+        row = {"K": K, "seed": seed, "chosen": res.choice.K, "sequence": list(res.choice.sequence),
+               "table": [{"K": c.K, "bic": c.bic, "rss": c.rss, "converged": c.converged} for c in res.table]}
+    except Exception as exc:  # a crash is a wrong answer of the study, recorded rather than ending it
+        row = {"K": K, "seed": seed, "chosen": -1, "sequence": [], "table": [], "error": repr(exc)}
     atomic_write_text(trial_path(Path(out), K, seed), json.dumps(row))
     return row
 
@@ -75,6 +78,9 @@ def main() -> None:
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc="model order", quiet=args.quiet))
     choices = list(range(args.max_impulses + 1))
+    errors = [r for r in rows if r.get("error")]
+    if errors:
+        print(f"{len(errors)} trial(s) raised: {errors[0]['error']}")
     confusion = {K: [sum(1 for r in rows if r["K"] == K and r["chosen"] == c) for c in choices] for K in TRUTHS}
     print("true \\ chosen " + " ".join(f"{c:>4}" for c in choices) + "   right")
     right = {}

@@ -311,8 +311,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                     alpha = 1.0
                 else:
                     # steepest descent has no natural step length: cap the trial move of tau and delta
-                    cap = max_tau_step / max(np.max(np.abs(z[:K])), 1e-300)
-                    cap = min(cap, max_delta_step / max(np.max(np.abs(z[K:])), 1e-300))
+                    cap = max_tau_step / max(np.max(np.abs(z[:K]), initial=0.0), 1e-300)
+                    cap = min(cap, max_delta_step / max(np.max(np.abs(z[K:]), initial=0.0), 1e-300))
                     alpha = min(sd_alpha, cap)
                 alpha = min(alpha, 0.95 * a_max)
                 for _ in range(max_backtracks):

@@ -168,3 +168,17 @@ def test_a_failure_says_when_impulse_times_collapse():
         np.array([0.2666, 0.2676]), 0.0, 0.38, 0.001)
     assert "tau_2 and the end of the trace" in _collapsed(np.array([0.2, 0.3795]), 0.0, 0.38, 0.001)
     assert _collapsed(np.array([0.247, 0.329]), 0.0, 0.38, 0.001) == ""
+
+
+def test_no_feature_hypothesis_takes_steepest_descent_steps(ledge, ledge_trace):
+    """K = 0 with x0 fitted (a smoothed trace): the parameters are x0 alone, and a steepest-descent step must
+    not look for impulse times to cap (found by the model-order study: it raised on an empty array)."""
+    from featloc.measurement import add_noise
+    from featloc.scenario import MeasurementSpec
+
+    trace, _ = ledge_trace
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    res = localize(sc, add_noise(trace, 0.005, seed=2), [], np.zeros((0, 3)), sequence=("flat",),
+                   steepest_descent_iterations=3, max_iter=3)
+    assert res.tau.size == 0 and np.isfinite(res.cost)
+    assert res.history["method"][:3] == ["steepest"] * 3
