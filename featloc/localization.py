@@ -142,8 +142,9 @@ class LocalizationProblem:
 
     def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None) -> tuple[HybridTrajectory, AdjointResult]:
         traj = self.trajectory(p, ws)
-        return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
-                                   initial_state=self.estimate_x0)
+        with np.errstate(over="ignore", invalid="ignore"):  # an overflowing Hessian sweep is checked by optimize
+            return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
+                                       initial_state=self.estimate_x0)
 
 
 def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
@@ -296,15 +297,18 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 hist["step"].append(0.0)
                 hist["method"].append("stalled")
                 break
-            Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
-            z_newton = -np.linalg.solve(Hs, g)
+            if np.all(np.isfinite(res.hess)):
+                Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
+                z_newton = -np.linalg.solve(Hs, g)
+            else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
+                z_newton, pd = np.full_like(g, np.nan), False
             # automatic: the (modified) Newton step first, steepest descent when its line search fails
             use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
             best = None  # (J_new, alpha, z, method)
             for method in (("newton", "steepest") if use_newton else ("steepest",)):
                 z = z_newton if method == "newton" else -g
                 slope = float(g @ z)
-                if slope >= 0:
+                if not np.isfinite(slope) or slope >= 0:
                     continue
                 a_max = _max_feasible_step(p[:K], z[:K], t0, tf, margin)
                 if method == "newton":
@@ -318,7 +322,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 for _ in range(max_backtracks):
                     try:
                         Jn = problem.cost(p + alpha * z, ws)
-                    except FloatingPointError:
+                    except (FloatingPointError, ValueError):  # divergence, or times no longer valid
                         Jn = np.inf
                     if np.isfinite(Jn) and Jn <= J + armijo_c * alpha * slope:
                         if method == "steepest":

@@ -182,3 +182,25 @@ def test_no_feature_hypothesis_takes_steepest_descent_steps(ledge, ledge_trace):
                    steepest_descent_iterations=3, max_iter=3)
     assert res.tau.size == 0 and np.isfinite(res.cost)
     assert res.history["method"][:3] == ["steepest"] * 3
+
+
+def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_trace, monkeypatch):
+    """Found by the model-order study: a non-finite Hessian made a NaN Newton step and the cost check raised
+    'impulse times must be finite'.  The optimizer must take a steepest-descent step instead."""
+    from featloc.localization import LocalizationProblem, build_problem, optimize
+    from featloc.measurement import make_reference
+
+    trace, truth = ledge_trace
+    pb = build_problem(ledge, make_reference(trace, ledge.robot), substeps=1)
+    real = LocalizationProblem.derivatives
+
+    def broken(self, p, hessian=True, ws=None):
+        traj, res = real(self, p, hessian, ws)
+        if res.hess is not None:
+            res.hess = np.full_like(res.hess, np.nan)
+        return traj, res
+
+    monkeypatch.setattr(LocalizationProblem, "derivatives", broken)
+    p, info = optimize(pb, [0.25, 0.332], truth.delta, max_iter=2)
+    assert info["history"]["method"][:2] == ["steepest", "steepest"]
+    assert np.all(np.isfinite(p)) and info["history"]["cost"][-1] < info["history"]["cost"][0]
