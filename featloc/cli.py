@@ -33,10 +33,6 @@ def _delta(text: str) -> list[list[float]]:
     return [_floats(group, "--delta") for group in text.split(";") if group.strip()]
 
 
-def _json(obj) -> str:
-    return to_json(obj)
-
-
 def cmd_simulate(args) -> int:
     from .measurement import write_trace
     from .scenario import load_scenario
@@ -54,7 +50,7 @@ def cmd_simulate(args) -> int:
     print(f"wrote {args.out}: {trace.n_samples} samples of {trace.n_joints} joints, t = {trace.t0:g} .. "
           f"{trace.tf:g} s, noise sigma = {noise:g} rad")
     if args.truth:
-        atomic_write_text(args.truth, _json(truth.to_dict()))
+        atomic_write_text(args.truth, to_json(truth.to_dict()))
         print(f"wrote {args.truth}")
     for k, (t, pos) in enumerate(zip(truth.tau, truth.positions, strict=True)):
         print(f"  corner {k + 1}: tau = {t:.4f} s at x = {pos[0] * 1e3:8.3f} mm, z = {pos[1] * 1e3:8.3f} mm")
@@ -77,7 +73,7 @@ def print_features(result, truth=None, file=sys.stdout) -> None:
 
 
 def _write_result(result, path) -> None:
-    atomic_write_text(path, _json(result.to_dict()))
+    atomic_write_text(path, to_json(result.to_dict()))
 
 
 def cmd_localize(args) -> int:
@@ -99,6 +95,13 @@ def cmd_localize(args) -> int:
         plot_localization(res, args.plot, trace=trace, robot=sc.robot)
         print(f"wrote {args.plot}")
     return exit_status(res, "localize")
+
+
+def add_trace_arguments(parser) -> None:
+    """The positional ``trace`` and ``--topic`` of every command that reads one trace."""
+    parser.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
+    parser.add_argument("--topic", default=None,
+                        help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
 
 
 def print_summary(res, label: str = "") -> None:
@@ -132,7 +135,7 @@ def cmd_demo(args) -> int:
     if args.noise > 0:
         sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     write_trace(out / "trace.csv", trace)
-    atomic_write_text(out / "truth.json", _json(truth.to_dict()))
+    atomic_write_text(out / "truth.json", to_json(truth.to_dict()))
     # the user gives no sequence and no initial guess: both come from the relaxation
     det = detect(sc.with_sequence(None), trace, substeps=args.substeps)
     res = det.localization
@@ -144,7 +147,7 @@ def cmd_demo(args) -> int:
     print_features(res, truth if same else None)
     doc = res.to_dict()
     doc["detection"] = {"sequence": list(det.sequence), "tau0": det.tau0.tolist(), "delta0": det.delta0.tolist()}
-    atomic_write_text(out / "result.json", _json(doc))
+    atomic_write_text(out / "result.json", to_json(doc))
     written = ["trace.csv", "truth.json", "result.json"]
     from .visualization import plot_localization
 
@@ -176,9 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     loc = sub.add_parser("localize", help="localize features from initial impulse times (Section II-B)")
     loc.add_argument("scenario")
-    loc.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
-    loc.add_argument("--topic", default=None,
-                     help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
+    add_trace_arguments(loc)
     loc.add_argument("--tau0", type=lambda v: _floats(v, "--tau0"), required=True)
     loc.add_argument("--delta0", type=_delta, default=None)
     loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")

@@ -525,11 +525,11 @@ def plot_detection(result: DetectionResult, path):
 
 
 def register_cli(subparsers) -> None:
+    from .cli import add_trace_arguments
+
     d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
     d.add_argument("scenario")
-    d.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
-    d.add_argument("--topic", default=None,
-                   help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
+    add_trace_arguments(d)
     d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
     d.add_argument("--max-passes", type=int, default=2, help="linearization passes of the relaxation")
     d.add_argument("--json", default=None)

@@ -300,16 +300,14 @@ def cmd_report(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from .cli import _delta, _floats
+    from .cli import _delta, _floats, add_trace_arguments
 
     r = subparsers.add_parser(
         "report", help="detect (unless --tau0), localize, and write figures, a 3D page and index.html",
         description="Run detection (unless --tau0 is given) and localization on a trace and write a report "
                     "directory: index.html (features table, 3D view, figures), result.json, scene.html, figures/.")
     r.add_argument("scenario")
-    r.add_argument("trace", help="trace CSV/NPZ, or a ROS 1 .bag / ROS 2 bag folder (sensor_msgs/JointState)")
-    r.add_argument("--topic", default=None,
-                   help="JointState topic of a ROS bag trace (default: the bag's only JointState topic)")
+    add_trace_arguments(r)
     r.add_argument("--out", required=True, help="report directory (created)")
     r.add_argument("--tau0", type=lambda v: _floats(v, "--tau0"), default=None,
                    help="initial impulse times, e.g. 0.27,0.35 (default: from detection)")

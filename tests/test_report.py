@@ -11,7 +11,8 @@ import numpy as np
 import pytest
 
 from featloc import report, visualization
-from featloc.cli import _json, main
+from featloc._io import to_json
+from featloc.cli import main
 from featloc.measurement import write_trace
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -29,7 +30,7 @@ def files(ledge_trace, tmp_path_factory):
     trace, truth = ledge_trace
     d = tmp_path_factory.mktemp("report-in")
     write_trace(d / "trace.csv", trace)
-    (d / "truth.json").write_text(_json(truth.to_dict()))
+    (d / "truth.json").write_text(to_json(truth.to_dict()))
     return d, truth
 
 

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from featloc import view3d
-from featloc.cli import _json, main
+from featloc._io import to_json
+from featloc.cli import main
 from featloc.localization import localize
 from featloc.measurement import write_trace
 
@@ -30,8 +31,8 @@ def fitted(ledge, ledge_trace, tmp_path_factory):
     res = localize(ledge, trace, truth.tau + 0.001, truth.delta, substeps=1, max_iter=1)
     d = tmp_path_factory.mktemp("view")
     write_trace(d / "trace.csv", trace)
-    (d / "truth.json").write_text(_json(truth.to_dict()))
-    (d / "result.json").write_text(_json(res.to_dict()))  # as 'featloc localize --json': no inputs recorded
+    (d / "truth.json").write_text(to_json(truth.to_dict()))
+    (d / "result.json").write_text(to_json(res.to_dict()))  # as 'featloc localize --json': no inputs recorded
     return res, truth, d
 
 
