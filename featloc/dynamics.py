@@ -79,6 +79,12 @@ class ModeDynamics:
     baumgarte: float = 20.0
     name: str = ""
     fd_step: float = 1e-6
+    velocity_gain: np.ndarray = field(init=False, repr=False)  # kd + D, derived once (used 4x per RK4 step)
+
+    def __post_init__(self) -> None:
+        gain = np.asarray(self.controller.kd, float) + np.asarray(self.robot.damping, float)
+        gain.flags.writeable = False
+        object.__setattr__(self, "velocity_gain", gain)
 
     @classmethod
     def from_mode(cls, robot, mode, controller: JointPD, contact) -> ModeDynamics:
@@ -113,7 +119,7 @@ class ModeDynamics:
         vel = pin.getFrameVelocity(model, data, fid, LWA).linear
         gamma = pin.getFrameClassicalAcceleration(model, data, fid, LWA).linear
         qd, _ = ws.desired(ctrl.desired, t)
-        tau = ctrl.kp * (qd - q) - ws.damping(self) * v
+        tau = ctrl.kp * (qd - q) - self.velocity_gain * v
         if ctrl.gravity_compensation:
             tau = tau + pin.computeGeneralizedGravity(model, data, q)
         vt = self.tangent @ vel
@@ -165,7 +171,7 @@ class ModeDynamics:
         dR_dq = data.dtau_dq.copy()
         dR_dv = data.dtau_dv.copy()
         # controller and damping
-        dR_dv[ws.diag] += ws.damping(self)
+        dR_dv[ws.diag] += self.velocity_gain
         dR_dq[ws.diag] += ctrl.kp
         if ctrl.gravity_compensation:
             dR_dq -= pin.computeGeneralizedGravityDerivatives(model, data, q)
@@ -285,7 +291,6 @@ class DynamicsWorkspace:
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
         self._desired: dict = {}
-        self._damping: dict = {}
 
     def desired(self, desired, t: float):
         """(q_d(t), qdot_d(t)), cached by time: the RK4 stages, the derivative sweeps and every optimizer
@@ -298,12 +303,3 @@ class DynamicsWorkspace:
             hit = (np.asarray(desired.q(t), float), np.asarray(desired.qdot(t), float), desired)
             self._desired[key] = hit
         return hit[0], hit[1]
-
-    def damping(self, mode: ModeDynamics) -> np.ndarray:
-        """``kd + D``: the velocity gain of the controller plus the joints' viscous damping."""
-        key = id(mode.controller)
-        hit = self._damping.get(key)
-        if hit is None or hit[1] is not mode.controller:
-            hit = (np.asarray(mode.controller.kd, float) + self.robot.damping, mode.controller)
-            self._damping[key] = hit
-        return hit[0]
