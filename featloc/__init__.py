@@ -8,12 +8,15 @@ Data flow: scenario + trace -> measurement (reference) -> localization -> featur
 import os as _os
 import sys as _sys
 
+# one BLAS thread: the featloc command sets it for itself (below), featloc.batch for its worker processes
+ONE_BLAS_THREAD = {"OPENBLAS_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+
 if _os.path.basename(_sys.argv[0] if _sys.argv else "") == "featloc" and "numpy" not in _sys.modules:
     # The featloc command only: its arrays are tiny and BLAS threads only contend with each other and with
     # batch workers (measured: one detection 9.9-10.4 s with OpenBLAS's default threads, 3.4-3.7 s with one).
     # A library import leaves the user's threading alone.  Set before numpy loads, or it has no effect.
-    for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
-        _os.environ.setdefault(_var, "1")
+    for _var, _value in ONE_BLAS_THREAD.items():
+        _os.environ.setdefault(_var, _value)
 
 from .localization import Feature, LocalizationResult, localize  # noqa: E402
 from .measurement import Trace, make_reference, read_trace, write_trace  # noqa: E402

@@ -37,7 +37,9 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
+from . import ONE_BLAS_THREAD
 from ._io import atomic_write_text, to_json
+from .rosbag import is_bag  # rosbags itself is imported only when a bag is read
 
 __all__ = ["BatchError", "Job", "discover", "run_job", "run_batch", "BatchSummary", "summary_table"]
 
@@ -50,7 +52,7 @@ DASK_CONNECT_TIMEOUT = "10s"  # how long to wait for the scheduler at --schedule
 # the other workers for the cores: on the 2-core machine one short-trace detection took 10.4 s with OpenBLAS's
 # default threads and 3.7 s with one (docs/batch.md).  Dask's workers set the same variables
 # (distributed's nanny "pre-spawn-environ").  Values the user has set are kept.
-WORKER_ENV = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+WORKER_ENV = ONE_BLAS_THREAD
 
 
 class BatchError(ValueError):
@@ -89,12 +91,6 @@ def _scenario_inputs(scenario: Path) -> set[Path]:
     except (OSError, ValueError, AttributeError):
         return set()  # the scenario's own errors are reported when it is loaded
     return {(scenario.parent / desired).resolve()} if isinstance(desired, str) else set()
-
-
-def _is_bag(path: str | os.PathLike) -> bool:
-    from .rosbag import is_bag  # featloc.rosbag imports rosbags only when a bag is read
-
-    return is_bag(path)
 
 
 def _from_dir(folder: Path) -> list[Job]:
@@ -194,7 +190,7 @@ def discover(source: str | os.PathLike, *, topic: str | None = None) -> list[Job
     jobs = _from_dir(source) if source.is_dir() else _from_manifest(source)
     if topic is None:
         return jobs
-    bags = [_is_bag(j.trace) for j in jobs]
+    bags = [is_bag(j.trace) for j in jobs]
     if not any(bags):
         raise BatchError(f"{source}: --topic {topic} given but none of its {len(jobs)} trace(s) is a ROS bag "
                          "(a .bag file or a ROS 2 bag folder with metadata.yaml)")
