@@ -210,14 +210,18 @@ class RelaxedProblem:
         F, A = self.fields(X, ws)
         return Linearization(X[:-1], F[:-1], A[:-1], X[1:], F[1:], A[1:])
 
-    def rollout(self, u: np.ndarray, v: np.ndarray, ws=None, linearization: Linearization | None = None):
+    def rollout(self, u: np.ndarray, v: np.ndarray, ws=None, linearization: Linearization | None = None,
+                derivatives: bool = True):
         """Heun rollout (explicit trapezoid, piecewise-constant controls).
 
         Exact fields (Pinocchio, along the rollout: at ``x_k`` and at the predictor ``xt_{k+1}``) unless a
         :class:`Linearization` is given (then the affine recursion of :meth:`linear_rollout`).  Returns
-        ``(X (K+1, nx), Linearization of this rollout)``."""
+        ``(X (K+1, nx), Linearization of this rollout)``; with ``derivatives=False`` only the fields are
+        evaluated (about 4x cheaper: for cost-only trial points) and the second item is ``None``."""
         if linearization is not None:
             return self.linear_rollout(u, v, linearization)
+        if not derivatives:
+            return self._states(u, v, ws), None
         K, N, n = self.K, self.N, self.n
         nx = 2 * n
         h, t = self.h, self.t
@@ -243,6 +247,26 @@ class RelaxedProblem:
                 raise FloatingPointError(f"the relaxed trajectory diverged at t = {t[k + 1]:g} s")
             X[k + 1] = x
         return X, Linearization(X[:-1].copy(), F1, A1, Xt, F2, A2)
+
+    def _states(self, u: np.ndarray, v: np.ndarray, ws=None) -> np.ndarray:
+        """The exact Heun rollout's nodes only (fields, no Jacobians)."""
+        K, n = self.K, self.n
+        h, t = self.h, self.t
+        c = self.mix(u)
+        ws = ws or self.modes[0].workspace()
+        X = np.empty((K + 1, 2 * n))
+        x = X[0] = self.x0
+        for k in range(K):
+            f1 = sum(c[k, i] * mode.f(x, t[k], ws) for i, mode in enumerate(self.modes))
+            f1[n:] += v[k]
+            xt = x + h[k] * f1
+            f2 = sum(c[k, i] * mode.f(xt, t[k + 1], ws) for i, mode in enumerate(self.modes))
+            f2[n:] += v[k]
+            x = x + 0.5 * h[k] * (f1 + f2)
+            if not np.all(np.isfinite(x)):
+                raise FloatingPointError(f"the relaxed trajectory diverged at t = {t[k + 1]:g} s")
+            X[k + 1] = x
+        return X
 
     def _step_maps(self, c: np.ndarray, lin: Linearization):
         """Mixed Jacobians of both stages and the step Jacobian ``M_k = dx_{k+1}/dx_k`` (K, nx, nx)."""
@@ -312,6 +336,74 @@ class RelaxedProblem:
         gv += hc * self.Rv * v
         return self.chain(gu, gv)
 
+    def control_jacobians(self, u: np.ndarray, lin: Linearization) -> tuple[np.ndarray, np.ndarray]:
+        """Jacobians of one Heun step ``x_{k+1} = Phi_k(x_k, u_k, v_k)`` along ``lin``: ``M_k = dPhi/dx`` (K, nx, nx)
+        and ``B_k = dPhi/d(u_k, v_k)`` (K, nx, N-1+n), ``B_u = h/2 (dF1 + dF2 + h A2 dF1)``,
+        ``B_v = h E + h^2/2 A2 E`` (the same terms as :meth:`gradient`)."""
+        n = self.n
+        _, A2, M = self._step_maps(self.mix(u), lin)
+        h = self.h[:, None, None]
+        dF1 = np.swapaxes(lin.F1[:, :-1, :] - lin.F1[:, -1:, :], 1, 2)  # (K, nx, N-1)
+        dF2 = np.swapaxes(lin.F2[:, :-1, :] - lin.F2[:, -1:, :], 1, 2)
+        Bu = 0.5 * h * (dF1 + dF2 + h * (A2 @ dF1))
+        Bv = 0.5 * h * h * A2[:, :, n:]
+        Bv[:, n:, :] += h * np.eye(n)
+        return M, np.concatenate((Bu, Bv), axis=2)
+
+    def gauss_newton_step(self, X: np.ndarray, lin: Linearization, u: np.ndarray, v: np.ndarray):
+        """The Gauss-Newton step of the exact discrete problem at the controls ``(u, v)`` (trajectory ``X``,
+        fields and Jacobians ``lin``), with the mode weights kept in ``[0, 1]``.
+
+        The dynamics are linearized along the rollout, ``dx_{k+1} = M_k dx_k + B_k dw_k``, and the quadratic
+        cost (1) is kept: an LQ problem, solved by the backward Riccati recursion of the cost-to-go
+        ``1/2 dx^T P_k dx + s_k^T dx`` (an O(K) sweep, the second-order counterpart of the adjoint).  The bounds
+        are handled per step as in control-limited DDP (Tassa, Mansard & Todorov 2014): each step's small
+        box QP in ``dw_k`` is solved by an active-set loop, a clamped weight gets no feedback, and the forward
+        pass clips again.  Returns ``(du (K, N-1), dv (K, n), predicted change of J)`` (the LQ model's
+        decrease, <= 0)."""
+        K, n, nb = self.K, self.n, self.N - 1
+        nx = 2 * n
+        h, Q = self.h, self.Q
+        M, B = self.control_jacobians(u, lin)
+        R = np.concatenate((self.Ru, self.Rv))
+        w = np.concatenate((u, v), axis=1)
+        m = w.shape[1]
+        e = X - self.xr
+        P = h[K - 1] * np.diag(Q)
+        s = h[K - 1] * Q * e[K]
+        kff = np.empty((K, m))
+        Kfb = np.zeros((K, m, nx))
+        pred = 0.0
+        for k in range(K - 1, -1, -1):
+            Bk, Mk = B[k], M[k]
+            PB = P @ Bk
+            Quu = np.diag(h[k] * R) + Bk.T @ PB
+            Qux = PB.T @ Mk
+            Qu = h[k] * R * w[k] + Bk.T @ s
+            d, free = _box_qp(Quu, Qu, w[k, :nb], nb)
+            L = np.zeros((m, nx))
+            if free.all():
+                L = -np.linalg.solve(Quu, Qux)
+            elif free.any():
+                L[free] = -np.linalg.solve(Quu[np.ix_(free, free)], Qux[free])
+            kff[k], Kfb[k] = d, L
+            pred += d @ Qu + 0.5 * d @ Quu @ d
+            LQ = L.T @ Quu
+            P = Mk.T @ P @ Mk + LQ @ L + L.T @ Qux + Qux.T @ L
+            s = Mk.T @ s + LQ @ d + L.T @ Qu + Qux.T @ d
+            if k >= 1:
+                P = P + h[k - 1] * np.diag(Q)
+                s = s + h[k - 1] * Q * e[k]
+            P = 0.5 * (P + P.T)
+        dx = np.zeros(nx)
+        dw = np.empty((K, m))
+        for k in range(K):
+            d = kff[k] + Kfb[k] @ dx
+            d[:nb] = np.clip(w[k, :nb] + d[:nb], 0.0, 1.0) - w[k, :nb]
+            dw[k] = d
+            dx = M[k] @ dx + B[k] @ d
+        return dw[:, :nb], dw[:, nb:], float(pred)
+
     def projected_gradient_norm(self, z: np.ndarray, g: np.ndarray) -> float:
         """Infinity norm of the projected gradient (the bound-constrained first-order condition)."""
         KN = self.K * (self.N - 1)
@@ -321,6 +413,36 @@ class RelaxedProblem:
         gu[(zu <= 0.0) & (gu > 0)] = 0.0
         gu[(zu >= ub) & (gu < 0)] = 0.0
         return float(np.max(np.abs(gp))) if gp.size else 0.0
+
+
+def _box_qp(H: np.ndarray, g: np.ndarray, u: np.ndarray, nb: int, max_iter: int = 20):
+    """``min 1/2 d^T H d + g^T d`` subject to ``0 <= u + d[:nb] <= 1`` (``H`` positive definite, the other
+    entries free): a primal active-set loop (projected Newton).  Returns ``(d, free mask)``."""
+    m = g.size
+    d = np.linalg.solve(H, -g)
+    if nb == 0 or (np.all(u + d[:nb] >= 0.0) and np.all(u + d[:nb] <= 1.0)):
+        return d, np.ones(m, bool)
+    lo = np.zeros(m, bool)
+    hi = np.zeros(m, bool)
+    for _ in range(max_iter):
+        ub = u + d[:nb]
+        lo[:nb] |= ub < 0.0
+        hi[:nb] |= ub > 1.0
+        clamped = lo | hi
+        free = ~clamped
+        d = np.zeros(m)
+        d[:nb] = np.where(hi[:nb], 1.0 - u, np.where(lo[:nb], -u, 0.0))
+        if free.any():
+            d[free] = np.linalg.solve(H[np.ix_(free, free)], -(g[free] + H[np.ix_(free, clamped)] @ d[clamped]))
+        grad = g + H @ d  # multipliers of the clamped entries: release those pulled back inside
+        release = (lo & (grad < 0.0)) | (hi & (grad > 0.0))
+        ub = u + d[:nb]
+        if not release.any() and np.all(ub >= -1e-12) and np.all(ub <= 1.0 + 1e-12):
+            return d, free
+        if release.any():
+            j = np.flatnonzero(release)[np.argmax(np.abs(grad[release]))]  # one at a time
+            lo[j] = hi[j] = False
+    return d, ~(lo | hi)
 
 
 def data_scales(xr: np.ndarray, weights: np.ndarray) -> np.ndarray:
@@ -419,14 +541,20 @@ def _diag(M, size: int, what: str) -> np.ndarray:
 
 
 def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, Q=None, R=None,
-          max_passes: int = 3, inner_max_iter: int = 200, tol: float = 1e-3, inner_tol: float = 1e-9,
-          **weight_options) -> RelaxationResult:
+          max_passes: int = 1, inner_max_iter: int = 200, tol: float = 1e-6, inner_tol: float = 1e-9,
+          max_iter: int = 50, gtol: float = 0.0, **weight_options) -> RelaxationResult:
     """Solve the relaxed problem (eqs. 1-2) for ``trace`` (or a prepared ``reference``).
 
     ``modes``: the library (default: all of ``scenario.modes``).  ``stride``: control/integration grid every
     ``stride`` samples.  ``Q``, ``R``: explicit weights (diagonals), otherwise derived from the data
     (``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``; see :func:`default_weights`).
-    Converged when a pass changes the exact cost by less than ``tol`` (relative).
+
+    Two phases (module docstring): ``max_passes`` sequential-linearization passes (L-BFGS-B on the linearized
+    problem, at most ``inner_max_iter`` iterations, ``inner_tol`` its ``ftol``; 0: start from ``u = u_d``,
+    ``v = 0``), then at most ``max_iter`` projected Gauss-Newton iterations on the exact problem.  Converged
+    when the Gauss-Newton step from the current controls predicts a relative decrease of J below ``tol`` (the
+    squared Newton decrement in the Gauss-Newton metric: zero exactly at a stationary point), or when the
+    exact projected gradient (infinity norm, scaled variables; ``grad_norm``) is at most ``gtol``.
     """
     from .measurement import make_reference
 
@@ -436,11 +564,17 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
             raise RelaxationError("give a trace or a reference")
         reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
                                    measured_joints=scenario.measurement.measured_joints)
+    for name, value in (("max_passes", max_passes), ("max_iter", max_iter)):
+        if int(value) != value or value < 0:
+            raise RelaxationError(f"{name} must be an integer >= 0, got {value}")
+    if max_passes + max_iter < 1:
+        raise RelaxationError("max_passes + max_iter must be >= 1")
     prob = build_relaxed_problem(scenario, reference, modes=modes, stride=stride, Q=Q, R=R, **weight_options)
     K, N, n = prob.K, prob.N, prob.n
     ws = prob.modes[0].workspace()
     bounds = [(0.0, float(np.sqrt(r))) for _ in range(K) for r in prob.Ru] + [(None, None)] * (K * n)
-    hist: dict[str, list] = {"cost": [], "grad_norm": [], "inner_iterations": [], "step": []}
+    hist: dict[str, list] = {"cost": [], "grad_norm": [], "inner_iterations": [], "step": [], "method": [],
+                             "predicted": []}
     counts = {"eval": 0, "field": 0}
 
     def fun(zz, linearization):
@@ -452,51 +586,91 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
             return np.inf, np.zeros_like(zz)
         return prob.cost_terms(XX, uu, vv)[0], prob.gradient(XX, ll, uu, vv)
 
-    def exact(zz):
+    def exact(uu, vv, derivatives=True):
+        counts["eval"] += 1
         counts["field"] += 2 * K * N
-        uu, vv = prob.split(zz)
         try:
-            XX, ll = prob.rollout(uu, vv, ws)
+            XX, ll = prob.rollout(uu, vv, ws, derivatives=derivatives)
         except FloatingPointError:
-            return np.inf, None
+            return (np.inf, np.inf), None
         return prob.cost_terms(XX, uu, vv), (uu, vv, XX, ll)
 
-    # first linearization along the reference itself: the relaxed trajectory is meant to track it
-    lin = prob.linearization_along(prob.xr, ws)
-    counts["field"] += (K + 1) * N
+    def record(method, inner, step, predicted):
+        u_, v_, X_, l_ = state
+        g_ = prob.gradient(X_, l_, u_, v_)
+        hist["cost"].append(J)
+        hist["grad_norm"].append(prob.projected_gradient_norm(prob.join(u_, v_), g_))
+        hist["inner_iterations"].append(inner)
+        hist["step"].append(step)
+        hist["method"].append(method)
+        hist["predicted"].append(predicted)
+
+    message, converged = "", False
+    J, track, state = np.inf, np.inf, None
+    # Phase 1: sequential linearization (first along the reference x_r itself: the relaxed trajectory is meant
+    # to track it), L-BFGS-B on each linearized problem, exact rollout with backtracking
     z = prob.join(np.zeros((K, N - 1)), np.zeros((K, n)))  # u = u_d: the default mode only, no impulses
-    J, state = np.inf, None
-    converged, message = False, f"maximum number of passes ({max_passes}) reached"
-    passes = 0
-    for passes in range(1, max_passes + 1):
+    if max_passes:
+        lin = prob.linearization_along(prob.xr, ws)
+        counts["field"] += (K + 1) * N
+    for _ in range(int(max_passes)):
         sol = minimize(fun, z, args=(lin,), jac=True, method="L-BFGS-B", bounds=bounds,
                        options={"maxiter": inner_max_iter, "ftol": inner_tol, "gtol": 1e-12, "maxcor": 20})
-        hist["inner_iterations"].append(int(sol.nit))
-        # exact evaluation of the new controls; backtrack towards the old ones if the exact cost went up
         step = 1.0
         while True:
             zt = z + step * (sol.x - z)
-            (Jt, track_t), st = exact(zt)
+            (Jt, track_t), st = exact(*prob.split(zt))
             if Jt <= J or step < 1e-3:
                 break
             step *= 0.5
-        hist["step"].append(step)
         if not np.isfinite(Jt) or Jt > J:
             message = "no decrease of the exact cost along the linearized solution"
             break
-        rel = (J - Jt) / max(abs(Jt), 1e-300)
         z, J, track, state = zt, Jt, track_t, st
-        u, v, X, lin = state
-        g = prob.gradient(X, lin, u, v)
-        hist["cost"].append(J)
-        hist["grad_norm"].append(prob.projected_gradient_norm(z, g))
-        if rel < tol:
-            converged, message = True, f"relative cost change {rel:.2g} < tol {tol:g} after {passes} passes"
-            break
+        lin = state[3]
+        record("sequential linearization", int(sol.nit), step, np.nan)
     if state is None:
-        raise RelaxationError(f"the relaxed problem could not be solved: {message}")
+        (J, track), state = exact(*prob.split(z))
+        if state is None:
+            raise RelaxationError("the relaxed trajectory diverges at u = u_d, v = 0")
+        record("initial", 0, 0.0, np.nan)
+    # Phase 2: projected Gauss-Newton on the exact problem (one Riccati sweep per iteration, backtracking on
+    # the exact cost)
+    gn_iter = 0
+    while True:
+        if hist["grad_norm"][-1] <= gtol:
+            converged, message = True, f"projected gradient {hist['grad_norm'][-1]:.2g} <= gtol {gtol:g}"
+            break
+        if gn_iter >= max_iter:
+            message = f"maximum number of Gauss-Newton iterations ({max_iter}) reached"
+            break
+        gn_iter += 1
+        u, v, X, lin = state
+        du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+        if -pred <= tol * J:
+            converged, message = True, f"predicted relative decrease {-pred / J:.2g} < tol {tol:g}"
+            break
+        step, accepted = 1.0, None
+        # the trial points need the Jacobians only if accepted: evaluate them with the first trial only when
+        # the last full step was accepted (then this one usually is too), otherwise fields only (~4x cheaper)
+        full_first = len(hist["step"]) > 1 and hist["step"][-1] == 1.0
+        while step >= 1e-4:
+            ut, vt = np.clip(u + step * du, 0.0, 1.0), v + step * dv
+            (Jt, track_t), st = exact(ut, vt, derivatives=full_first and step == 1.0)
+            if Jt <= J + 1e-4 * step * pred:  # sufficient decrease (Armijo) against the model's prediction
+                accepted = (Jt, track_t, st)
+                break
+            step *= 0.5
+        if accepted is None:
+            message = "the Gauss-Newton line search found no decrease of the exact cost"
+            break
+        J, track, state = accepted
+        if state[3] is None:
+            (J, track), state = exact(ut, vt)
+        record("gauss-newton", 0, step, pred)
     u, v, X, lin = state
     c = prob.mix(u)
+    passes = len(hist["cost"])
     return RelaxationResult(prob.names, prob.names[-1], prob.t, u, c, v, X, float(J), float(track),
                             hist["grad_norm"][-1], np.diag(prob.Q), np.diag(np.concatenate((prob.Ru, prob.Rv))),
                             passes, counts["eval"], counts["field"], converged, message,

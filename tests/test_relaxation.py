@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from featloc.measurement import Trace, make_reference
-from featloc.relaxation import RelaxationError, build_relaxed_problem, default_weights, mode_separation, relax
+from featloc.relaxation import RelaxationError, _box_qp, build_relaxed_problem, default_weights, mode_separation, relax
 
 
 @pytest.fixture(scope="module")
@@ -96,15 +98,137 @@ def test_mode_separation():
 
 
 def test_relaxation_prefers_the_true_mode_on_a_short_trace(short_problem, ledge):
-    """On [0.2, 0.28] s the slope mode is active after 0.247 s: its weight must dominate there, and the
-    impulse input must peak at the corner."""
+    """On [0.2, 0.28] s the slope mode is active after 0.247 s: its weight must rise there, and the impulse input
+    must peak at the corner.  (At the optimum the weight stays near 0.3: just after the corner the two modes'
+    fields differ little, so r_mode keeps it small; an unconverged 2-pass iterate had 0.75.)"""
     _, ref = short_problem
-    res = relax(ledge, reference=ref, max_passes=2)
+    res = relax(ledge, reference=ref)
+    assert res.converged, res.message
     t = res.t_controls
     slope = res.weight_of("slope")
-    assert np.mean(slope[t < 0.24]) < 0.2
-    assert np.mean(slope[(t > 0.255) & (t < 0.275)]) > 0.6
+    assert np.mean(slope[t < 0.24]) < 0.02
+    assert np.mean(slope[(t > 0.255) & (t < 0.275)]) > 0.2
     assert np.allclose(res.weights.sum(axis=1), 1.0)
     vs = np.linalg.norm(res.v * np.sqrt(np.diag(res.R)[1:]), axis=1)
     assert abs(t[np.argmax(vs)] - 0.247) <= 0.003
     assert res.cost <= res.history["cost"][0]
+
+
+def test_step_jacobians_match_finite_differences(short_problem):
+    """``M_k``, ``B_k`` (the Gauss-Newton model's dynamics) predict the exact rollout's response to a control
+    perturbation to first order: the linear forward sweep equals central differences of the rollout."""
+    prob, _ = short_problem
+    u, v = _random_controls(prob, seed=4)
+    X, lin = prob.rollout(u, v)
+    M, B = prob.control_jacobians(u, lin)
+    rng = np.random.default_rng(5)
+    du, dv = rng.normal(0.0, 0.1, u.shape), rng.normal(0.0, 5.0, v.shape)
+    dw = np.concatenate((du, dv), axis=1)
+    dX = np.zeros_like(X)
+    for k in range(prob.K):
+        dX[k + 1] = M[k] @ dX[k] + B[k] @ dw[k]
+    eps = 1e-5
+    fd = (prob.rollout(u + eps * du, v + eps * dv)[0] - prob.rollout(u - eps * du, v - eps * dv)[0]) / (2 * eps)
+    assert np.allclose(dX, fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)))
+    # the states-only rollout (line-search trial points) is the same trajectory
+    assert np.allclose(prob.rollout(u, v, derivatives=False)[0], X, rtol=1e-12, atol=1e-12)
+
+
+def test_gauss_newton_step_solves_the_dense_lq_problem(short_problem):
+    """Away from the bounds the Riccati sweep gives the dense Gauss-Newton step ``-H^{-1} g`` (H = S^T W S + hR,
+    S the state sensitivities), its first-order change is ``g . d`` (g the adjoint gradient) and its predicted
+    decrease is the LQ model's."""
+    prob, _ = short_problem
+    K, nb, nx = prob.K, prob.N - 1, 2 * prob.n
+    rng = np.random.default_rng(6)
+    u, v = rng.uniform(0.45, 0.55, (K, nb)), rng.normal(0.0, 20.0, (K, prob.n))
+    X, lin = prob.rollout(u, v)
+    # a reference near this rollout and a weak mode penalty keep the step inside the bounds
+    prob = dataclasses.replace(prob, xr=X + rng.normal(0.0, 1e-3, X.shape), Ru=1e-3 * prob.Ru)
+    X, lin = prob.rollout(u, v)
+    du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+    assert np.all((u + du > 0) & (u + du < 1)), "the test needs an interior step"
+    M, B = prob.control_jacobians(u, lin)
+    m = nb + prob.n
+    S = np.zeros((K + 1, nx, K * m))  # S[k] = dX_k / dw
+    for k in range(K):
+        S[k + 1] = M[k] @ S[k]
+        S[k + 1][:, k * m:(k + 1) * m] += B[k]
+    h = prob.h
+    W = (h[:, None] * prob.Q)[:, :, None]
+    Sx = S[1:]
+    e = X[1:] - prob.xr[1:]
+    Rw = np.tile(np.concatenate((prob.Ru, prob.Rv)), K) * np.repeat(h, m)
+    w = np.concatenate((u, v), axis=1).ravel()
+    H = np.einsum("kai,kaj->ij", Sx, W * Sx) + np.diag(Rw)
+    g = np.einsum("kai,ka->i", Sx, (W[:, :, 0] * e)) + Rw * w
+    d = np.linalg.solve(H, -g)
+    step = np.concatenate((du, dv), axis=1).ravel()
+    assert np.allclose(step, d, rtol=1e-6, atol=1e-8 * np.max(np.abs(d)))
+    assert pred == pytest.approx(g @ d + 0.5 * d @ H @ d, rel=1e-8)
+    # g is the adjoint gradient in the physical controls (the chain rule of the scaled variables undone)
+    gz = prob.gradient(X, lin, u, v)
+    assert gz @ (prob.join(u + du, v + dv) - prob.join(u, v)) == pytest.approx(g @ d, rel=1e-8)
+
+
+def test_box_qp_matches_enumeration():
+    """The per-step box QP of the clamped Riccati sweep against all 9 active sets of two bounded entries."""
+    rng = np.random.default_rng(7)
+    for _ in range(50):
+        A = rng.normal(size=(4, 4))
+        H = A @ A.T + 0.1 * np.eye(4)
+        g = rng.normal(0.0, 2.0, 4)
+        u = rng.uniform(0.0, 1.0, 2)
+        d, free = _box_qp(H, g, u, 2)
+        best = np.inf
+        for lo0 in (None, 0.0, 1.0):
+            for lo1 in (None, 0.0, 1.0):
+                fix = {i: b for i, b in enumerate((lo0, lo1)) if b is not None}
+                f = np.array([i not in fix for i in range(4)])
+                dd = np.zeros(4)
+                for i, b in fix.items():
+                    dd[i] = b - u[i]
+                dd[f] = np.linalg.solve(H[np.ix_(f, f)], -(g[f] + H[np.ix_(f, ~f)] @ dd[~f]))
+                if np.all(u + dd[:2] >= -1e-12) and np.all(u + dd[:2] <= 1 + 1e-12):
+                    best = min(best, 0.5 * dd @ H @ dd + g @ dd)
+        assert 0.5 * d @ H @ d + g @ d == pytest.approx(best, rel=1e-9, abs=1e-12)
+        assert np.all(u + d[:2] >= -1e-12) and np.all(u + d[:2] <= 1 + 1e-12)
+
+
+@pytest.fixture(scope="module")
+def noisy_ledge(ledge):
+    """The shipped ledge at sigma = 0.005 rad (seed 1), smoothed with sigma_G = 5 samples, as in the examples."""
+    from featloc.scenario import MeasurementSpec
+    from featloc.simulation import simulate_trace
+
+    trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.005, seed=1)
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    return sc, trace, truth
+
+
+def test_relax_converges_on_the_noisy_ledge_trace(noisy_ledge):
+    """The issue's case: the 0.38 s trace (380 intervals) reaches a stationary point of the exact discrete
+    problem: the Gauss-Newton model predicts < 1e-6 relative decrease, the exact projected gradient fell by more
+    than 1e3 from the first exact evaluation, and the cost is far below the 3-pass sequential linearization's
+    (2.57, not converged).  Starting from u = u_d, v = 0 (no warm start) gives the same point."""
+    sc, trace, _ = noisy_ledge
+    res = relax(sc, trace)
+    assert res.converged and "predicted relative decrease" in res.message, res.message
+    assert res.passes <= 15
+    assert res.grad_norm < 1e-3 * res.history["grad_norm"][0]
+    assert np.all(np.diff(res.history["cost"]) <= 0)
+    old = relax(sc, trace, max_passes=3, max_iter=0)
+    assert not old.converged and res.cost < 0.2 * old.cost
+    cold = relax(sc, trace, max_passes=0)
+    assert cold.converged and cold.cost == pytest.approx(res.cost, rel=1e-4)
+    assert np.max(np.abs(cold.weights - res.weights)) < 0.05
+
+
+def test_relax_options_are_validated(short_problem, ledge):
+    _, ref = short_problem
+    with pytest.raises(RelaxationError, match="max_iter"):
+        relax(ledge, reference=ref, max_iter=-1)
+    with pytest.raises(RelaxationError, match=">= 1"):
+        relax(ledge, reference=ref, max_passes=0, max_iter=0)
+    res = relax(ledge, reference=ref, max_passes=1, max_iter=0)  # the sequential-linearization pass only
+    assert res.passes == 1 and not res.converged and res.history["method"] == ["sequential linearization"]
