@@ -12,33 +12,44 @@ The default mode (``[features] default``) is put last, so that it carries the re
 Discretization (discretize-then-optimize)
 -----------------------------------------
 Controls are piecewise constant on a control grid, the reference's sample grid taken every ``stride``
-samples (default 1: one control per sample).  The state is integrated with explicit Euler on the same grid,
-``x_{k+1} = x_k + h_k (sum_i c_{k,i} F_i(x_k, t_k) + E v_k)``, the cost (1) by the rectangle rule on the
-nodes, and the gradient is the *exact* discrete adjoint of that recursion,
-
-    p_K = h Q e_K,   p_k = h Q e_k + (I + h sum_i c_{k,i} D1F_i(x_k))^T p_{k+1},
-    dJ/du_{k,i} = h (F_i - F_N)(x_k)^T p_{k+1} + h R_u (u_k - u_d),   dJ/dv_k = h E^T p_{k+1} + h R_v v_k,
-
-so that the gradient agrees with finite differences of the computed J to round-off (tests).
+samples (default 1: one control per sample).  The state is integrated with Heun's method (explicit
+trapezoid) on the same grid, ``x_{k+1} = Phi_k(x_k, u_k, v_k)`` (:meth:`RelaxedProblem.rollout`), the cost (1)
+by the rectangle rule on the nodes, and the gradient is the *exact* discrete adjoint of that recursion
+(:meth:`RelaxedProblem.gradient`), so that it agrees with finite differences of the computed J to round-off
+(tests).
 
 Solver
 ------
-The controls are found by L-BFGS-B (limited-memory BFGS with bounds; Byrd, Lu, Nocedal & Zhu 1995,
-Nocedal & Wright 2006, ch. 7.2) from ``scipy.optimize``.  The mode weights are bounded to ``[0, 1]``: the
-relaxation needs no more (``c`` stays a convex combination when N = 2) and it keeps the mixed vector field
-inside the Euler step's stability region (the library's stiffest eigenvalue is ~ -1.6e3 1/s against the
-limit -2/h = -2e3 1/s at 1 kHz).  The impulse inputs ``v`` are free.
+Two phases.  The mode weights are bounded to ``[0, 1]``: the relaxation needs no more (``c`` stays a convex
+combination when N = 2) and it keeps the mixed vector field inside the explicit step's stability region (the
+library's stiffest eigenvalue is ~ -1.6e3 1/s against the limit -2/h = -2e3 1/s at 1 kHz).  The impulse
+inputs ``v`` are free.
 
-Evaluating the Pinocchio vector fields dominates (~0.1 ms for ``f``, ~0.2 ms for ``f`` with ``D1 f`` per mode
-and step).  Instead of evaluating them inside every L-BFGS iteration, the solver works in *sequential
-linearization* passes: the fields and Jacobians of every mode are evaluated once along a linearization
-trajectory (first the reference ``x_r`` itself, then the relaxed system's own nonlinear rollout), the inner
-L-BFGS-B solves the problem with ``F_i(x) ~ F_i(xbar) + D1F_i(xbar)(x - xbar)`` (pure numpy), and the next
-pass re-linearizes along the exact rollout of the new controls.  At a fixed point the linearized and exact
-problems have the same cost, dynamics and Jacobians along the trajectory, hence the same first-order
-optimality conditions: the result is a stationary point of the exact discrete problem (the reported
-``grad_norm`` is the exact projected gradient).  A pass whose exact cost does not decrease is halved back
-towards the previous controls (a backtracking line search on the exact cost).
+1. *Warm start* (``max_passes`` passes, default 1): every mode's field and Jacobian are evaluated once along
+   the reference ``x_r`` (the relaxed trajectory is meant to track it), and L-BFGS-B (limited-memory BFGS
+   with bounds; Byrd, Lu, Nocedal & Zhu 1995) solves the problem with ``F_i(x) ~ F_i(xbar) + D1F_i(xbar)
+   (x - xbar)`` (pure numpy); the new controls are rolled out exactly, halved back if the exact cost rose.
+   Further passes re-linearize along that rollout.  This alone converges badly: the inner problem is
+   ill-conditioned (L-BFGS-B needs thousands of iterations, and restarts its curvature memory each pass), so
+   the passes used to stop at their caps with the exact cost still falling ~8 % per pass.
+2. *Projected Gauss-Newton on the exact problem* (``max_iter`` iterations): at the current controls the
+   exact rollout gives the fields and Jacobians, the dynamics are linearized along it,
+   ``dx_{k+1} = M_k dx_k + B_k dw_k``, and the LQ problem with the exact quadratic cost (1) is solved by a
+   backward Riccati sweep in O(K) (:meth:`RelaxedProblem.gauss_newton_step`).  The bounds are handled per
+   step as in control-limited DDP (Tassa, Mansard & Todorov, ICRA 2014): a small box QP per step (projected
+   Newton / active set, Bertsekas 1982), no feedback on a clamped weight, and the result clipped to the box.
+   The step is accepted by backtracking (Armijo against the model's predicted decrease) on the exact cost;
+   trial points roll out the fields only (about 4x cheaper than with Jacobians).  The Gauss-Newton model
+   (Nocedal & Wright 2006, ch. 10.3) is accurate here because the residuals are small, so the iterations
+   converge fast once the step is full (typically 1e-2 -> 1e-4 -> 1e-5 in the projected gradient).
+
+Converged when the Gauss-Newton step from the current point predicts a relative decrease of J below ``tol``
+(the squared Newton decrement in the Gauss-Newton metric, which vanishes exactly at a stationary point of the
+bound-constrained problem), or when the exact projected gradient is at most ``gtol``.  The reported
+``grad_norm`` is the infinity norm of the exact projected gradient in the scaled variables (see
+:meth:`RelaxedProblem.split`).  An exact rollout with Jacobians costs ~0.07 ms per mode and Heun stage
+(Pinocchio ``derivatives``), i.e. ~0.13 s for 380 steps and two modes; L-BFGS-B on the exact problem would
+need hundreds of them.
 
 Weights (defaults derived from the data's scale)
 ------------------------------------------------
