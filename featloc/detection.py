@@ -363,6 +363,11 @@ def best_start(scenario, reference, sequence, starts: dict) -> tuple[np.ndarray,
     each is scored by the least-squares cost of the hybrid model with plastic impacts (one simulation each),
     which also gives its ``delta0``.  Returns ``(tau0, delta0, name)``; :class:`DetectionError` when none is
     feasible (in order, inside the horizon, not diverging)."""
+    return _scored_start(scenario, reference, sequence, starts)[1:]
+
+
+def _scored_start(scenario, reference, sequence, starts: dict) -> tuple[float, np.ndarray, np.ndarray, str]:
+    """:func:`best_start` with its plastic-impact cost first."""
     from .hybrid import simulate
     from .localization import build_problem
 
@@ -379,10 +384,28 @@ def best_start(scenario, reference, sequence, starts: dict) -> tuple[np.ndarray,
         except (ValueError, FloatingPointError):
             continue
         if np.isfinite(traj.cost) and (best is None or traj.cost < best[0]):
-            best = (traj.cost, tau, np.asarray(traj.delta, float).reshape(K, problem.m), name)
+            best = (float(traj.cost), tau, np.asarray(traj.delta, float).reshape(K, problem.m), name)
     if best is None:
         raise DetectionError(f"no feasible first guess among {sorted(starts)} for {' -> '.join(sequence)}")
-    return best[1], best[2], best[3]
+    return best
+
+
+def reduced_starts(fit: LocalizationResult, sequence, max_removed: int = 2) -> dict[str, np.ndarray]:
+    """First guesses for ``sequence`` from a fit with more impulses: its impulse times with one or two removed,
+    wherever what remains is ``sequence`` (removing impulse j drops the mode after it, so two adjacent ones keep
+    alternating modes alternating).  A larger model that found every true corner plus spurious ones then
+    seeds the true model with the true corners (backward elimination)."""
+    seq, big = tuple(sequence), tuple(fit.sequence)
+    K_big = len(big) - 1
+    out = {}
+    for r in range(1, max_removed + 1):
+        if K_big - r != len(seq) - 1:
+            continue
+        for drop in itertools.combinations(range(K_big), r):
+            modes = tuple(m for i, m in enumerate(big) if i - 1 not in drop)
+            if modes == seq:
+                out[f"{' -> '.join(big)} without impulse(s) {[d + 1 for d in drop]}"] = np.delete(fit.tau, drop)
+    return out
 
 
 def residual_peak(result: LocalizationResult, reference, *, guard: float = 0.005, smoothing: float = 0.003) -> float:
@@ -416,10 +439,12 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     ``candidates``: sequences to compare (default: :func:`candidate_sequences` starting with the mode that
     the relaxation finds at t0, up to ``max_impulses`` changes), fitted in order of K.  Each starts from the
     cheapest (:func:`best_start`) of :func:`start_hypotheses`, times spread evenly, and the best fit with K - 1
-    impulses plus one at that fit's
-    :func:`residual_peak` (so a corner the smaller model misses seeds the larger one).  ``detection``: a
-    :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed
-    without localization.
+    impulses plus one at that fit's :func:`residual_peak` (so a corner the smaller model misses seeds the
+    larger one).  A backward pass, from the largest K down, then refits a candidate from the fits with one or
+    two impulses more, those removed (:func:`reduced_starts`), when that start already costs less than the
+    candidate's fit: a larger model that found the true corners plus spurious ones seeds the true model.
+    ``detection``: a :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed without
+    localization.
     """
     reference = _reference(scenario, trace)
     if detection is None:
@@ -434,29 +459,57 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     sigma = float(scenario.measurement.smoothing_sigma)
     n_eff = n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * sigma)
     m = reference.n
-    table = []
-    fits: dict[int, LocalizationResult] = {}  # the best fit of each number of impulses so far
-    for seq in sorted((tuple(c) for c in candidates), key=len):
+    seqs = sorted((tuple(c) for c in candidates), key=len)
+    rows: dict[tuple[str, ...], Candidate] = {}
+    fits: dict[tuple[str, ...], LocalizationResult] = {}
+
+    def fit(seq, tau0, delta0) -> None:
+        K = len(seq) - 1
+        res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
+                       tol=tol, max_iter=max_iter)
+        if seq in fits and not res.cost < fits[seq].cost:
+            return  # a refit that found nothing better keeps the earlier fit
+        rss = 2.0 * res.cost / dt
+        p = K * (1 + m)
+        # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
+        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff) if np.isfinite(rss) else math.inf
+        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, float(bic), bool(res.converged),
+                              np.asarray(res.tau))
+        if np.isfinite(res.cost) and res.trajectory is not None:
+            fits[seq] = res
+
+    def best_fit(K: int) -> LocalizationResult | None:
+        same = [f for s, f in fits.items() if len(s) - 1 == K]
+        return min(same, key=lambda f: f.cost) if same else None
+
+    # forward: each order from the relaxation's guesses and the previous order plus its residual peak
+    for seq in seqs:
         K = len(seq) - 1
         starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}
-        if K and (K - 1) in fits and fits[K - 1].trajectory is not None:
-            prev = fits[K - 1]
+        prev = best_fit(K - 1) if K else None
+        if prev is not None:
             starts["previous order + residual peak"] = np.sort(np.append(prev.tau, residual_peak(prev, reference)))
         try:
             tau0, delta0, _ = best_start(scenario, reference, seq, starts)
         except DetectionError:
             tau0 = _spread_guess(t_grid[0], t_grid[-1], K)
             delta0 = impulse_magnitudes(detection.relaxation, tau0)
-        res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
-                       tol=tol, max_iter=max_iter)
-        rss = 2.0 * res.cost / dt
-        p = K * (1 + m)
-        # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
-        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff) if np.isfinite(rss) else math.inf
-        table.append(Candidate(seq, K, float(res.cost), float(rss), p, float(bic), bool(res.converged),
-                               np.asarray(res.tau)))
-        if np.isfinite(res.cost) and (K not in fits or res.cost < fits[K].cost):
-            fits[K] = res
+        fit(seq, tau0, delta0)
+    # backward: each order again from the larger fits with one or two impulses removed, when such a start is
+    # already cheaper than the fit it would replace (the forward fit then stopped in a poor local minimum)
+    for seq in reversed(seqs):
+        starts = {}
+        for big in [f for s, f in fits.items() if len(seq) < len(s) <= len(seq) + 2]:
+            starts.update(reduced_starts(big, seq))
+        if not starts:
+            continue
+        try:
+            score, tau0, delta0, _ = _scored_start(scenario, reference, seq, starts)
+        except DetectionError:
+            continue
+        if seq not in fits or score < fits[seq].cost:
+            fit(seq, tau0, delta0)
+    table = [rows[s] for s in seqs if s in rows]
     choice = min(table, key=lambda c: c.bic)
     return ModelOrderResult(table, choice, float(n_eff))
 

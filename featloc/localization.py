@@ -313,6 +313,11 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 a_max = _max_feasible_step(p[:K], z[:K], t0, tf, margin)
                 if method == "newton":
                     alpha = 1.0
+                    if not pd:
+                        # a quasi-Newton step comes from a model that is not convex there: trust it no further
+                        # in tau than a steepest-descent trial (seen: one such step moved tau_2 by 83 ms onto
+                        # tau_1, a collapse the line search then cannot undo)
+                        alpha = min(alpha, max_tau_step / max(np.max(np.abs(z[:K]), initial=0.0), 1e-300))
                 else:
                     # steepest descent has no natural step length: cap the trial move of tau and delta
                     cap = max_tau_step / max(np.max(np.abs(z[:K]), initial=0.0), 1e-300)
@@ -443,6 +448,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
             break
         substeps *= 2
         problem, p, info = _polish(problem, p, info, substeps, options)
+    if problem.estimate_x0 and K and not info["converged"] and not info["reason"].startswith("simulation diverged"):
+        problem, p, info = _hold_x0(problem, p, info, options)
     elapsed = time.perf_counter() - start
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
 
@@ -466,6 +473,35 @@ def _polish(problem: LocalizationProblem, p: np.ndarray, info: dict, substeps: i
     merged = {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"],
               "reason": f"{info2['reason']} (after refining to {substeps} RK4 steps per sample on a stall)"}
     return fine, p2, merged
+
+
+def _hold_x0(problem: LocalizationProblem, p: np.ndarray, info: dict, options: dict):
+    """Finish (tau, delta) with the initial state held at its fit, after a joint fit that did not converge.
+
+    The fitted x0 has a direction of extreme sensitivity (seen at sigma = 0.1 rad: curvature 1e8 against
+    1e-3 .. 1e4 for tau and delta, the joint gradient 1 .. 500 along it while J changed by 1e-6 relative per
+    iteration for 40 iterations): Newton crawls there, yet with x0 held the impulse parameters converge in two
+    or three iterations.  The result is then stationary in the paper's parameters (tau, delta) at that x0, and
+    its reason says so; a failure of this stage keeps the joint fit's own outcome."""
+    import dataclasses
+
+    held = dataclasses.replace(problem, estimate_x0=False, x0=np.array(problem.initial_state(p), float))
+    tau, delta = problem.split(p)
+    opts = dict(options)
+    opts["steepest_descent_iterations"] = None if opts.get("steepest_descent_iterations") is None else 0
+    opts["max_iter"] = min(int(opts.get("max_iter", 60)), 20)
+    try:
+        p2, info2 = optimize(held, tau, delta, **opts)
+    except (LocalizationError, ValueError):
+        return problem, p, info
+    if not info2["converged"]:
+        return problem, p, info
+    n_joint = len(info["history"]["cost"]) - 1
+    hist = {k: info["history"][k][:n_joint] + list(v) for k, v in info2["history"].items()}
+    reason = (f"{info2['reason']} in (tau, delta) with x0 held at its fit, after the joint fit with x0 stopped "
+              f"({info['reason']}) at |DJ| = {info['history']['grad_norm'][-1]:.3g} along x0")
+    return held, p2, {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"],
+                      "reason": reason}
 
 
 def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> LocalizationProblem:
