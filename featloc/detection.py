@@ -241,8 +241,8 @@ def _reference(scenario, trace):
                           measured_joints=scenario.measurement.measured_joints)
 
 
-_RELAX_KEYS = ("modes", "Q", "R", "max_passes", "inner_max_iter", "tol", "inner_tol", "q_weight", "r_mode",
-               "r_impulse", "impulse_time", "position_weight")
+_RELAX_KEYS = ("modes", "Q", "R", "max_passes", "max_iter", "inner_max_iter", "tol", "gtol", "inner_tol",
+               "q_weight", "r_mode", "r_impulse", "impulse_time", "position_weight")
 
 
 _HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0.015, "smoothing_window": 0.01,
@@ -584,7 +584,8 @@ def register_cli(subparsers) -> None:
     d.add_argument("scenario")
     add_trace_arguments(d)
     d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
-    d.add_argument("--max-passes", type=int, default=2, help="linearization passes of the relaxation")
+    d.add_argument("--max-passes", type=int, default=1,
+                   help="warm-start linearization passes of the relaxation (before its Gauss-Newton phase)")
     d.add_argument("--json", default=None)
     d.add_argument("--plot", default=None)
     d.set_defaults(func=cmd_detect)

@@ -517,7 +517,8 @@ _ALLOWED: dict[str | None, tuple[str, ...]] = {
     None: ("name", "robot", "controller", "modes", "features", "contact", "measurement", "simulation",
            "relaxation"),
     "relaxation": ("q_weight", "position_weight", "r_mode", "r_impulse", "impulse_time", "Q", "R", "max_passes",
-                   "inner_max_iter", "threshold", "match_window", "min_segment", "smoothing_window", "ambiguity"),
+                   "max_iter", "inner_max_iter", "tol", "gtol", "threshold", "match_window", "min_segment",
+                   "smoothing_window", "ambiguity"),
     "robot": ("urdf", "tip_frame", "tip_radius", "locked_joints", "damping", "measured_relative_to"),
     "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
     "mode": ("angle_deg", "friction"),
@@ -790,7 +791,7 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
         for key in rx:
             if key in ("Q", "R"):
                 relaxation[key] = tuple(r.numbers(rx, sec, key, what="diagonal weights"))
-            elif key in ("max_passes", "inner_max_iter"):
+            elif key in ("max_passes", "max_iter", "inner_max_iter"):
                 relaxation[key] = r.integer(rx, sec, key)
             else:
                 relaxation[key] = r.number(rx, sec, key)

@@ -126,3 +126,19 @@ def test_cli_detect(tmp_path, flat_only):
     for key in ("tau", "delta", "tau_std", "features", "cost"):
         assert key in data
     assert (tmp_path / "relax.png").stat().st_size > 0
+
+
+def test_reduced_starts_remove_impulses_so_that_the_sequence_remains():
+    """Backward elimination: the 4-corner fit seeds the ledge with any two adjacent impulses removed (each
+    removal drops the mode after the impulse), and the 3-impulse staircase with the last one removed."""
+    from types import SimpleNamespace
+
+    from featloc.detection import reduced_starts
+
+    fit = SimpleNamespace(sequence=("flat", "slope", "flat", "slope", "flat"), tau=np.array([0.1, 0.16, 0.247, 0.329]))
+    ledge = sorted(tuple(v) for v in reduced_starts(fit, ("flat", "slope", "flat")).values())
+    assert ledge == [(0.1, 0.16), (0.1, 0.329), (0.247, 0.329)]
+    three = list(reduced_starts(fit, ("flat", "slope", "flat", "slope")).values())
+    assert len(three) == 1 and np.allclose(three[0], [0.1, 0.16, 0.247])
+    assert reduced_starts(fit, ("flat", "slope")) == {}  # three removals: beyond max_removed
+    assert reduced_starts(fit, ("slope", "flat", "slope")) == {}  # the first mode cannot change

@@ -204,3 +204,52 @@ def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_t
     p, info = optimize(pb, [0.25, 0.332], truth.delta, max_iter=2)
     assert info["history"]["method"][:2] == ["steepest", "steepest"]
     assert np.all(np.isfinite(p)) and info["history"]["cost"][-1] < info["history"]["cost"][0]
+
+
+def _stress_case(ledge, seed: int):
+    """A trace of the stress study (examples/stress_study.py): sigma = 0.1 rad, smoothed with sigma_G = 5."""
+    from featloc.scenario import MeasurementSpec
+    from featloc.simulation import simulate_trace
+
+    trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.1, seed=seed)
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    return sc, trace, truth.delta + 0.05 * np.sign(truth.delta)
+
+
+def test_quasi_newton_steps_do_not_jump_in_tau(ledge):
+    """Stress study, seed 1035: one quasi-Newton step (indefinite Hessian) moved tau_2 by 83 ms onto tau_1 and
+    the run ended with the two pressed together.  Such steps are now capped in tau like a steepest-descent
+    trial (``max_tau_step``, 2 % of the horizon), and the run converges with the impulses apart."""
+    sc, trace, delta0 = _stress_case(ledge, 1035)
+    res = localize(sc, trace, [0.270, 0.350], delta0)
+    assert res.converged and res.tau[1] - res.tau[0] > 0.03
+    moves = np.abs(np.diff(np.array(res.history["tau"]), axis=0)).max(axis=1)
+    quasi = [i for i, m in enumerate(res.history["method"][:-1]) if m == "quasi-newton"]
+    assert quasi and all(moves[i] <= 0.02 * 0.38 * (1 + 1e-9) for i in quasi)
+
+
+def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
+    """Stress study, seed 1060: the joint fit of (tau, delta, x0) crawls along a stiff direction of x0 (its
+    gradient stays at 1 .. 500 while J changes by 1e-6 per iteration) and reaches the iteration limit.  The
+    impulse parameters are then finished with x0 held at its fit; the result must be a stationary point of J in
+    tau at that x0, checked here on the cost itself, independently of the adjoints."""
+    import dataclasses
+
+    from featloc.localization import build_problem
+    from featloc.measurement import make_reference
+
+    sc, trace, delta0 = _stress_case(ledge, 1060)
+    res = localize(sc, trace, [0.270, 0.350], delta0, max_iter=30)
+    assert res.converged and "with x0 held at its fit" in res.reason
+    assert "maximum number of iterations (30) reached" in res.reason
+    assert res.grad_norm < 1e-5 and res.hessian.shape == (8, 8)
+    assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)
+    ref = make_reference(trace, sc.robot, smoothing_sigma=5.0, measured_joints=sc.measurement.measured_joints)
+    pb = dataclasses.replace(build_problem(sc, ref, substeps=2), x0=res.x0)
+    p = pb.pack(res.tau, res.delta)
+    J = pb.cost(p)
+    for k in range(2):  # a minimum in each tau at the 10 us scale (the adjoint gradient's own error is ~1e-4)
+        e = np.zeros_like(p)
+        e[k] = 1e-5
+        assert pb.cost(p + e) > J and pb.cost(p - e) > J
+        assert abs((pb.cost(p + e) - pb.cost(p - e)) / 2e-5) < 1e-3
