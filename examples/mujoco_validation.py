@@ -54,8 +54,15 @@ def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1, contac
     is also started from MuJoCo's true times + 5 ms (``"from_truth"``): this separates a bias of featloc's
     model on MuJoCo's physics from a wrong first guess of detection.
     """
-    start = time.perf_counter()
     sc = featloc.load_scenario(scenario_path(kind, robot))
+    return run_scenario(sc, kind, robot, noise=noise, seed=seed, contact=contact, from_truth=from_truth)
+
+
+def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1,
+                 contact: ContactParams | None = None, from_truth: bool = True, keep_run: bool = False) -> dict:
+    """:func:`run_case` for a loaded scenario ``sc`` (e.g. a variant of a surface scenario); with ``keep_run``
+    the :class:`featloc.mujoco_validation.MujocoRun` is returned too, as ``"run"`` (not JSON)."""
+    start = time.perf_counter()
     run = simulate_mujoco(sc, contact=contact, noise=noise, seed=seed)
     sim_s = time.perf_counter() - start
     if noise > 0:  # as the surface examples do: noisy traces are smoothed
@@ -79,7 +86,8 @@ def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1, contac
             "converged": bool(res.converged), "reason": res.reason, "iterations": int(res.iterations),
             "cost": float(res.cost), "grad_norm": float(res.grad_norm),
             "mujoco": run.diagnostics(), "truth": truth.to_dict(), "features": features,
-            "simulate_s": sim_s, **extra, "elapsed_s": time.perf_counter() - start}
+            "simulate_s": sim_s, **extra, "elapsed_s": time.perf_counter() - start,
+            **({"run": run} if keep_run else {})}
 
 
 def format_case(case: dict) -> str:

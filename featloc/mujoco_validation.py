@@ -416,7 +416,10 @@ class MujocoRun:
     a lift-off; from the tip centre's distance to the polyline at the samples) and ``separated_s``, the time
     during which the sphere is more than 10 um off the surface (MuJoCo's frictional soft contact also makes
     micron-sized hops while sliding, which this ignores).
-    ``tip`` (N, 3) is the tip centre at the trace's samples.
+    ``tip`` (N, 3) is the tip centre at the trace's samples and ``normal_force`` (N,) the total normal contact
+    force on the tip, averaged over the MuJoCo steps of the sample interval before each sample (N; the force of
+    single steps chatters between 0 and a multiple of its mean while sliding, the micron hops above, which also
+    make ``min_force`` 0; 0 at the first sample).
     """
 
     trace: object
@@ -429,6 +432,7 @@ class MujocoRun:
     separated_s: float
     tip: np.ndarray = field(repr=False)
     xml: str = field(repr=False, default="")
+    normal_force: np.ndarray = field(repr=False, default_factory=lambda: np.zeros(0))
 
     def diagnostics(self) -> dict:
         """Contact diagnostics as a JSON-ready dict (mm, N, ms)."""
@@ -485,6 +489,7 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
 
     Q = np.empty((n_samples, n))
     tips = np.empty((n_samples, 3))
+    forces = np.zeros(n_samples)
     K = surf.K
     tau = np.full(K, np.nan)
     tip_at = np.full((K, 2), np.nan)
@@ -493,12 +498,15 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
     prev_s = np.array([(prev_tip - surf.corners[k]) @ dirs[k] for k in range(K)])
     max_pen, fmin, fmax = 0.0, np.inf, 0.0
     force6 = np.zeros(6)
+    f_sum = 0.0
     n_steps = (n_samples - 1) * per_sample
     for step in range(n_steps + 1):
         if step % per_sample == 0:
             i = step // per_sample
             Q[i] = mr.q()
             tips[i] = mr.tip()
+            forces[i] = f_sum / per_sample
+            f_sum = 0.0
         if step == n_steps:
             break
         t = data.time
@@ -518,12 +526,14 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
                 tip_at[k] = prev_tip + a * (tip - prev_tip)
             prev_s[k] = s
         prev_tip = tip
+        fn = 0.0
+        for j in range(data.ncon):
+            mj.mj_contactForce(model, data, j, force6)
+            fn += force6[0]
+        f_sum += fn
         if data.time >= t0 + settle:
-            fn = 0.0
             for j in range(data.ncon):
                 max_pen = max(max_pen, -float(data.contact[j].dist))
-                mj.mj_contactForce(model, data, j, force6)
-                fn += force6[0]
             fmin, fmax = min(fmin, fn), max(fmax, fn)
     t = t0 + dt * np.arange(n_samples)
     keep = t >= t0 + settle
@@ -534,4 +544,4 @@ def simulate_mujoco(scenario, *, contact: ContactParams | None = None, surface: 
     if noise > 0:
         trace = add_noise(trace, noise, seed)
     truth = MujocoTruth(tuple(scenario.sequence), tau, surf.corners.copy(), tip_at)
-    return MujocoRun(trace, truth, surf, max_pen, float(fmin), float(fmax), max_sep, separated, tips, xml)
+    return MujocoRun(trace, truth, surf, max_pen, float(fmin), float(fmax), max_sep, separated, tips, xml, forces)

@@ -74,6 +74,9 @@ def test_ledge_finger3r_regression():
     d = run.diagnostics()
     assert d["max_penetration_mm"] < 0.1
     assert np.all(np.isfinite(run.truth.tau))
+    # the normal force at the samples: the finger presses with ~0.2-0.5 N while sliding (planned 0.3 N)
+    assert run.normal_force.shape == run.trace.t.shape
+    assert 0.1 < np.median(run.normal_force[run.trace.t > 0.005]) < 1.0
     det = detect(sc, run.trace, localize_result=False)
     tau0, delta0, _ = initial_guess(sc, run.trace, det)
     res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
