@@ -3,7 +3,8 @@
 Simulated 3R-finger traces of the Section III scenario with 0, 1, 2 and 4 corners (the flat and slope modes
 alternating: nothing, one step onto the slope, the ledge, a two-step staircase), noise sigma = 0.005 rad
 smoothed with sigma_G = 5 samples.  Each trace goes through ``featloc.detection.select_model_order`` on the
-scenario *without* its sequence, with candidates of 0 .. ``--max-impulses`` changes; the study prints the
+scenario *without* its sequence, with candidates of 0 .. ``--max-impulses`` changes (the forward pass stops
+after two orders that do not lower the best BIC: ``patience=2``, the default); the study prints the
 confusion table (true number of corners against the chosen one) and the fraction right per class, and writes
 ``model_order_study.json``.
 
