@@ -9,11 +9,12 @@
 3. Impulse times are the spikes of the (R_v-scaled) impulse input |v|: local maxima above ``threshold`` (1/2,
    Fig. 5) of the maximum, matched to the mode changes within ``match_window`` seconds; a mode change with no
    spike above the threshold keeps its switch time (a convex corner's impulse is ~10x weaker than a concave
-   one's and its spike drowns in noise).  With a given sequence of K impulses the K largest well-separated
-   spikes are used when the detected sequence differs from it.
+   one's and its spike drowns in noise).  With a given sequence that the detected one differs from, the
+   switches of the given sequence's schedule nearest to the weights (:func:`fit_schedule`) are matched instead.
    ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
 4. :func:`featloc.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
-   hypothesis, its mode switches alone, its largest spikes and the reference's acceleration peaks.
+   hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
+   acceleration peaks, refined per feature among those candidate times by the same cost (:func:`refine_start`).
 
 :func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
 fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
@@ -57,6 +58,7 @@ class DetectionResult:
     start: str = "relaxation"  # which hypothesis localization starts from (see start_hypotheses)
     start_tau0: np.ndarray | None = None
     start_delta0: np.ndarray | None = None
+    schedule_times: np.ndarray | None = None  # switch times of the given sequence's nearest schedule (fit_schedule)
 
     @property
     def converged(self) -> bool:
@@ -67,6 +69,7 @@ class DetectionResult:
                "sequence_given": self.sequence_given, "switch_times": self.switch_times.tolist(),
                "spikes": self.spikes.tolist(), "detection_elapsed_s": self.elapsed_s, "start": self.start,
                "start_tau0": None if self.start_tau0 is None else self.start_tau0.tolist(),
+               "schedule_times": None if self.schedule_times is None else self.schedule_times.tolist(),
                "relaxation": {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")}}
         if self.localization is not None:
             loc = self.localization.to_dict()
@@ -137,6 +140,88 @@ def mode_segments(t: np.ndarray, weights: np.ndarray, modes, *, smoothing_window
     starts = np.flatnonzero(np.diff(lab, prepend=-1))
     seq = tuple(modes[i] for i in lab[starts])
     return seq, t[starts[1:]]
+
+
+def fit_schedule(t: np.ndarray, weights: np.ndarray, modes, sequence, *, separation: np.ndarray | None = None,
+                 ambiguity: float = 0.35, impulse_signal: np.ndarray | None = None, equivalent=None,
+                 min_segment: float = 0.015) -> np.ndarray:
+    """Switch times (K,) of the mode schedule with the given ``sequence`` (K + 1 modes, in that order) nearest to
+    the relaxed weights: the binary weights ``e(t)`` (one-hot on the active mode) that minimize
+    ``int |c(t) - e(t)|^2 dt``, i.e. that maximize ``int c_{active}(t) dt`` since ``|c|`` does not depend on
+    the schedule.  Solved exactly by dynamic programming over the control intervals, O(K x intervals).
+
+    Every mode lasts at least ``min_segment`` seconds (as the runs of :func:`mode_segments`; one interval when
+    the horizon is too short for that), so that a mode without evidence does not shrink to nothing.  Unlike
+    :func:`mode_segments` this needs no smoothing and no majority: the integral weighs the evidence, so where a
+    converged relaxation mixes the modes (weights hovering around 1/2 on a surface that the model fits only
+    approximately, e.g. a friction change) short excursions cost little and do not add switches.  Intervals
+    where the modes cannot be told apart (``separation`` below ``ambiguity`` times its median, as in
+    :func:`mode_segments`) carry no evidence; ties are broken towards the largest ``impulse_signal`` (a mode
+    change comes with an impulse).  ``equivalent``: mode name -> names of the library's modes with the same
+    dynamics (e.g. a hole's bottom and the flat), whose weights are pooled, since the relaxation splits the
+    weight of identical fields arbitrarily (all to the one that ``u_d`` favours).
+    """
+    t = np.asarray(t, float)
+    W = np.asarray(weights, float)
+    n_int = W.shape[0]
+    seq = tuple(sequence)
+    K = len(seq) - 1
+    if K < 0:
+        raise DetectionError("empty sequence")
+    if K == 0:
+        return np.zeros(0)
+    if n_int < K + 1:
+        raise DetectionError(f"{n_int} control intervals cannot hold {K + 1} modes")
+    dt = float(np.median(np.diff(t))) if t.size > 1 else 1.0
+    m = max(int(round(min_segment / dt)), 1)
+    if n_int < (K + 1) * m:
+        m = 1
+    index = {m: i for i, m in enumerate(modes)}
+    equivalent = equivalent or {}
+    evidence = np.zeros((n_int, K + 1))
+    for j, name in enumerate(seq):
+        cols = [index[q] for q in sorted({name, *equivalent.get(name, ())}) if q in index]
+        if cols:
+            evidence[:, j] = W[:, cols].sum(axis=1)
+    if separation is not None and np.all(np.isfinite(separation)):
+        amb = np.asarray(separation) < ambiguity * np.median(separation)
+        if not np.all(amb):
+            evidence[amb] = 0.0
+    h = np.diff(np.append(t, t[-1] + (t[-1] - t[-2] if t.size > 1 else 1.0)))[:n_int]
+    P = np.vstack((np.zeros(K + 1), np.cumsum(evidence * h[:, None], axis=0)))  # (n_int + 1, K + 1)
+    # tie-breaker, far below any evidence: prefer a boundary at a large impulse spike
+    bonus = np.zeros(n_int + 1)
+    if impulse_signal is not None and np.max(impulse_signal) > 0:
+        bonus[:n_int] = 1e-9 * float(np.min(h)) * np.asarray(impulse_signal) / np.max(impulse_signal)
+    # V[j][b]: best score of modes 0..j on intervals [0, b) with mode j ending at b; arg[j][b] its start
+    V = np.full((K + 1, n_int + 1), -np.inf)
+    arg = np.zeros((K + 1, n_int + 1), int)
+    V[0, m:] = P[m:, 0]
+    for j in range(1, K + 1):
+        # V[j][b] = max_{a <= b - m} V[j-1][a] + bonus[a] - P[a, j] + P[b, j]
+        cand = V[j - 1] + bonus - P[:, j]
+        best, best_a = -np.inf, 0
+        for b in range(m, n_int + 1):
+            a = b - m
+            if cand[a] > best:
+                best, best_a = cand[a], a
+            V[j, b] = best + P[b, j]
+            arg[j, b] = best_a
+    cuts, b = [], n_int
+    for j in range(K, 0, -1):
+        b = arg[j, b]
+        cuts.append(b)
+    cuts = np.asarray(cuts[::-1], int)
+    if np.any(cuts <= 0) or np.any(np.diff(cuts) <= 0):
+        raise DetectionError("no schedule with one interval per mode at least")
+    return t[cuts]
+
+
+def equivalent_modes(scenario, names) -> dict[str, tuple[str, ...]]:
+    """Mode name -> the other modes of ``names`` with the same dynamics (same angle and friction)."""
+    spec = {m: (float(scenario.modes[m].angle_deg), float(scenario.modes[m].friction))
+            for m in set(names) | set(scenario.modes) if m in scenario.modes}
+    return {m: tuple(q for q in names if q != m and q in spec and spec[q] == spec[m]) for m in spec}
 
 
 EDGE = 0.01  # s: spikes this close to the ends are the initial-state mismatch, not impulses
@@ -225,6 +310,8 @@ def start_hypotheses(detection: DetectionResult, reference, n_impulses: int) -> 
         starts["relaxation"] = np.asarray(detection.tau0, float)
     if len(detection.switch_times) == K:
         starts["mode switches"] = np.asarray(detection.switch_times, float)
+    if detection.schedule_times is not None and len(detection.schedule_times) == K:
+        starts["mode schedule"] = np.asarray(detection.schedule_times, float)
     for name, guess in (("largest spikes", lambda: impulse_guesses(detection.relaxation, None, n_impulses=K)[0]),
                         ("acceleration peaks", lambda: acceleration_peaks(reference, K))):
         try:
@@ -232,6 +319,44 @@ def start_hypotheses(detection: DetectionResult, reference, n_impulses: int) -> 
         except DetectionError:
             pass
     return starts
+
+
+def refine_start(scenario, reference, sequence, tau, candidates, *, max_moves: int | None = None):
+    """Per-feature choice among the candidate times: a local search of the plastic-impact cost of
+    :func:`best_start` from ``tau``.  A move replaces one impulse time by a candidate time between its
+    neighbours; every move is scored (one simulation each) and the cheapest taken if it lowers the cost (steepest
+    descent in that neighbourhood, not the first improvement: moving one wrong time onto another can be cheaper
+    than the start yet worse than fixing the wrong time), until none does or after ``max_moves`` (default
+    2 K) moves.  Returns ``(cost, tau, delta0, changed)``.
+
+    The hypotheses of :func:`start_hypotheses` differ in which evidence they read each feature from (mode
+    weights or impulse spikes), and no one is right on every feature of a surface: a friction change has no
+    spike, a convex corner's spike is weak, and where the model fits the data only approximately the converged
+    weights hover near 1/2 and put a switch far from the impulse.  Choosing per feature among the same
+    candidate times, by the same cost, removes that all-or-nothing choice."""
+    cost, tau, delta, _ = _scored_start(scenario, reference, sequence, {"start": tau})
+    pool = np.unique(np.round(np.asarray(candidates, float).ravel(), 9))
+    moves = 0
+    for _ in range(2 * tau.size if max_moves is None else max_moves):
+        trials = {}
+        for j in range(tau.size):
+            lo = tau[j - 1] if j else -np.inf
+            hi = tau[j + 1] if j + 1 < tau.size else np.inf
+            for c in pool[(pool > lo) & (pool < hi) & (np.abs(pool - tau[j]) > 1e-9)]:
+                trial = tau.copy()
+                trial[j] = c
+                trials[(j, float(c))] = trial
+        if not trials:
+            break
+        try:
+            c_cost, c_tau, c_delta, _ = _scored_start(scenario, reference, sequence, trials)
+        except DetectionError:
+            break
+        if not c_cost < cost:
+            break
+        cost, tau, delta = c_cost, np.asarray(c_tau, float), c_delta
+        moves += 1
+    return cost, tau, delta, moves > 0
 
 
 def _reference(scenario, trace):
@@ -252,14 +377,15 @@ _HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0
 def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float | None = None,
            match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
            min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
-           localize_options: dict | None = None,
+           localize_options: dict | None = None, refine: bool = True,
            **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
 
     ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
     Relaxation options (``Q``, ``R``, ``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``,
     ``position_weight``, ``max_passes``, ...) go to :func:`featloc.relaxation.relax`; ``localize_options`` to
-    :func:`featloc.localization.localize`.
+    :func:`featloc.localization.localize`.  ``refine``: refine the cheapest first guess per feature
+    (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").
     """
     start = time.perf_counter()
     # the scenario's [relaxation] table fills in what the call does not give
@@ -282,11 +408,20 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
                                        impulse_signal=_impulse_signal(rel))
     given = tuple(sequence) if sequence is not None else scenario.sequence
+    schedule = None
     if given is not None:
         seq = tuple(given)
         K = len(seq) - 1
+        try:  # the given sequence's schedule nearest to the relaxed weights
+            schedule = fit_schedule(t, rel.weights, rel.modes, seq, separation=rel.separation,
+                                    ambiguity=ambiguity, impulse_signal=_impulse_signal(rel),
+                                    equivalent=equivalent_modes(scenario, rel.modes), min_segment=min_segment)
+        except (DetectionError, KeyError):
+            schedule = None
         if detected == seq:
             tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
+        elif K and schedule is not None:
+            tau0, spikes = impulse_guesses(rel, schedule, threshold=threshold, match_window=match_window)
         elif K:
             tau0, spikes = impulse_guesses(rel, None, threshold=threshold, n_impulses=K)
         else:
@@ -296,10 +431,17 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
     delta0 = impulse_magnitudes(rel, tau0, impulse_window)
     result = DetectionResult(seq, tau0, delta0, t, rel.weights, rel.v, rel.modes, switches, spikes, rel,
-                             sequence_given=given is not None)
+                             sequence_given=given is not None, schedule_times=schedule)
     try:
-        chosen = best_start(scenario, reference, seq, start_hypotheses(result, reference, len(seq) - 1))
-        result.start_tau0, result.start_delta0, result.start = chosen
+        starts = start_hypotheses(result, reference, len(seq) - 1)
+        result.start_tau0, result.start_delta0, result.start = best_start(scenario, reference, seq, starts)
+        if refine and len(seq) > 1:
+            pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
+                                  + [switches, spikes] + ([] if schedule is None else [schedule]))
+            _, tau_r, delta_r, changed = refine_start(scenario, reference, seq, result.start_tau0, pool)
+            if changed:
+                result.start_tau0, result.start_delta0 = tau_r, delta_r
+                result.start = f"{result.start}, refined per feature"
     except (DetectionError, ValueError):
         result.start_tau0, result.start_delta0 = tau0, delta0
     if localize_result:

@@ -142,3 +142,76 @@ def test_reduced_starts_remove_impulses_so_that_the_sequence_remains():
     assert len(three) == 1 and np.allclose(three[0], [0.1, 0.16, 0.247])
     assert reduced_starts(fit, ("flat", "slope")) == {}  # three removals: beyond max_removed
     assert reduced_starts(fit, ("slope", "flat", "slope")) == {}  # the first mode cannot change
+
+
+def test_fit_schedule_is_the_nearest_schedule_of_the_given_sequence():
+    """The converged relaxation can mix the modes (weights hovering near 1/2 where the model fits the data only
+    approximately): the dominant-mode segmentation then switches back and forth, the nearest schedule of the
+    given sequence (max of the integrated active weight) switches once."""
+    from featloc.detection import fit_schedule
+
+    t = np.arange(200) * 1e-3
+    rng = np.random.default_rng(3)
+    w = np.zeros((200, 2))
+    w[:, 0] = np.clip(0.05 + 0.05 * rng.standard_normal(200), 0, 1)  # "rough" (column 0) absent ...
+    w[90:, 0] = np.clip(0.65 + 0.1 * rng.standard_normal(110), 0, 1)  # ... then present but diluted
+    w[130:150, 0] = 0.42  # a 20 ms excursion below 1/2
+    w[:, 1] = 1.0 - w[:, 0]
+    seq = mode_segments(t, w, ("rough", "smooth"))[0]
+    assert len(seq) > 2  # the dominant-mode reading adds switches
+    sw = fit_schedule(t, w, ("rough", "smooth"), ("smooth", "rough"))
+    assert sw.shape == (1,) and abs(sw[0] - 0.090) <= 0.002, sw
+    # two switches of a three-mode sequence whose last mode has the same dynamics as the first ("bottom" of a
+    # hole = "flat"): the relaxation gives all of its weight to one of them, the evidence is pooled
+    w3 = np.zeros((200, 3))
+    w3[:, 2] = 1.0
+    w3[60:120] = [1.0, 0.0, 0.0]
+    sw = fit_schedule(t, w3, ("down", "bottom", "flat"), ("flat", "down", "bottom"),
+                      equivalent={"bottom": ("flat",), "flat": ("bottom",)})
+    assert np.allclose(sw, [0.060, 0.120]), sw
+    # intervals where the modes cannot be told apart carry no evidence: a wrong weight there does not move
+    # the switch, which goes to the largest impulse spike inside the stretch
+    w4 = w3.copy()
+    w4[100:140] = [0.0, 0.0, 1.0]
+    sep = np.ones(200)
+    sep[100:140] = 0.01
+    spikes = np.zeros(200)
+    spikes[125] = 1.0
+    sw = fit_schedule(t, w4, ("down", "bottom", "flat"), ("flat", "down", "bottom"), separation=sep,
+                      impulse_signal=spikes, equivalent={"bottom": ("flat",), "flat": ("bottom",)})
+    assert np.allclose(sw, [0.060, 0.125]), sw
+    assert fit_schedule(t, w3, ("down", "bottom", "flat"), ("flat",)).size == 0
+
+
+def test_refine_start_chooses_per_feature_among_the_candidate_times(ledge, ledge_trace):
+    """One impulse time of the start is wrong, the right one is among the candidates (e.g. another hypothesis'
+    time for that feature): the coordinate descent of the plastic-impact cost takes it, the other is kept."""
+    from featloc.detection import _reference, _scored_start, refine_start
+
+    trace, truth = ledge_trace
+    ref = _reference(ledge, trace)
+    start = np.array([truth.tau[0], truth.tau[1] + 0.04])
+    cost0 = _scored_start(ledge, ref, TRUE_SEQ, {"s": start})[0]
+    cost, tau, delta, changed = refine_start(ledge, ref, TRUE_SEQ, start, [0.15, truth.tau[1], 0.30, 0.36])
+    assert changed and cost < cost0
+    assert np.allclose(tau, truth.tau), tau
+    assert delta.shape == (2, 3)
+    # nothing better among the candidates: unchanged
+    cost2, tau2, _, changed2 = refine_start(ledge, ref, TRUE_SEQ, tau, [0.05, 0.36])
+    assert not changed2 and np.allclose(tau2, tau) and cost2 == pytest.approx(cost)
+
+
+def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
+    """With a given sequence the nearest schedule is one of the first guesses, and the chosen start is at
+    least as cheap as every hypothesis."""
+    from featloc.detection import _reference, _scored_start, start_hypotheses
+
+    trace, truth = ledge_trace
+    res = detect(ledge, trace, localize_result=False)
+    assert res.schedule_times is not None and np.all(np.abs(res.schedule_times - truth.tau) < 0.01)
+    ref = _reference(ledge, trace)
+    starts = start_hypotheses(res, ref, 2)
+    assert "mode schedule" in starts
+    chosen = _scored_start(ledge, ref, TRUE_SEQ, {"chosen": res.start_tau0})[0]
+    assert all(chosen <= _scored_start(ledge, ref, TRUE_SEQ, {k: v})[0] + 1e-12 for k, v in starts.items())
+    assert res.to_dict()["schedule_times"] == res.schedule_times.tolist()
