@@ -569,7 +569,8 @@ def residual_peak(result: LocalizationResult, reference, *, guard: float = 0.005
 
 
 def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, *, detection=None,
-                       substeps: int = 1, tol: float = 1e-4, max_iter: int = 25, **detect_options) -> ModelOrderResult:
+                       substeps: int = 1, tol: float = 1e-4, max_iter: int = 25, patience: int | None = 2,
+                       **detect_options) -> ModelOrderResult:
     """Fit every candidate hypothesis with the localization and choose the one of least BIC.
 
     ``BIC = n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` the residual sum of squares of the
@@ -585,13 +586,17 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     larger one).  A backward pass, from the largest K down, then refits a candidate from the fits with one or
     two impulses more, those removed (:func:`reduced_starts`), when that start already costs less than the
     candidate's fit: a larger model that found the true corners plus spurious ones seeds the true model.
+    ``patience``: the forward pass stops once that many consecutive orders failed to lower the best BIC
+    (stepwise selection's usual stopping rule; the larger orders are then not fitted and not in the table);
+    ``None`` fits every candidate.
     ``detection``: a :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed without
     localization.
     """
     reference = _reference(scenario, trace)
     if detection is None:
+        # its own start is not used here (each candidate is scored from start_hypotheses), so no refine search
         detection = detect(scenario.with_sequence(None), trace, reference=reference, localize_result=False,
-                           **detect_options)
+                           **{"refine": False, **detect_options})
     if candidates is None:
         candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
     t_grid = np.asarray(reference.samples.t, float)
@@ -625,8 +630,14 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         return min(same, key=lambda f: f.cost) if same else None
 
     # forward: each order from the relaxation's guesses and the previous order plus its residual peak
+    fitted = []
     for seq in seqs:
         K = len(seq) - 1
+        if patience is not None and fitted and K > len(fitted[-1]) - 1:
+            best_K = min((rows[s] for s in fitted), key=lambda c: c.bic).K
+            if K - 1 - best_K >= patience:
+                break  # the last `patience` orders all failed to improve on the best BIC: stop growing
+        fitted.append(seq)
         starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}
         prev = best_fit(K - 1) if K else None
         if prev is not None:
@@ -639,7 +650,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         fit(seq, tau0, delta0)
     # backward: each order again from the larger fits with one or two impulses removed, when such a start is
     # already cheaper than the fit it would replace (the forward fit then stopped in a poor local minimum)
-    for seq in reversed(seqs):
+    for seq in reversed(fitted):
         starts = {}
         for big in [f for s, f in fits.items() if len(seq) < len(s) <= len(seq) + 2]:
             starts.update(reduced_starts(big, seq))
@@ -651,7 +662,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
             continue
         if seq not in fits or score < fits[seq].cost:
             fit(seq, tau0, delta0)
-    table = [rows[s] for s in seqs if s in rows]
+    table = [rows[s] for s in fitted if s in rows]
     choice = min(table, key=lambda c: c.bic)
     return ModelOrderResult(table, choice, float(n_eff))
 

@@ -215,3 +215,14 @@ def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
     chosen = _scored_start(ledge, ref, TRUE_SEQ, {"chosen": res.start_tau0})[0]
     assert all(chosen <= _scored_start(ledge, ref, TRUE_SEQ, {k: v})[0] + 1e-12 for k, v in starts.items())
     assert res.to_dict()["schedule_times"] == res.schedule_times.tolist()
+
+
+def test_model_order_stops_after_orders_that_do_not_improve(open_ledge, flat_only):
+    """patience=1: on a featureless trace the forward pass stops after one order that is worse than K = 0, so
+    the table holds K = 0 and 1 only; patience=None fits every candidate."""
+    det_flat, flat_trace = flat_only
+    short = select_model_order(open_ledge, flat_trace, detection=det_flat, max_iter=4, patience=1)
+    assert [c.K for c in short.table] == [0, 1] and short.choice.K == 0
+    full = select_model_order(open_ledge, flat_trace, detection=det_flat, max_iter=4, patience=None)
+    assert [c.K for c in full.table] == [0, 1, 2]
+    assert full.table[0].rss == pytest.approx(short.table[0].rss)
