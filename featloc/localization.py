@@ -388,7 +388,7 @@ def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             **options) -> LocalizationResult:
+             continuation=(), **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -408,9 +408,21 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     gradient has reached its O(h^4) integration-error floor) with |DJ| < 100 tol, continue from where it stopped
     with twice the RK4 steps per sample (at most 20 more iterations), up to this many times.  Other options go
     to :func:`optimize`.
+
+    ``continuation``: Gaussian smoothing widths (samples, coarse to fine) to fit first, each from the previous
+    fit, before the fit at the scenario's own smoothing (beyond the paper).  On very noisy traces the cost has
+    local minima in tau near any start; a more smoothed trace has fewer (seen at sigma = 0.1 rad: from tau0 =
+    (0.270, 0.350) the plain fit left tau_1 21-26 ms late, near its start, on 5 of 6 seeds, while
+    ``continuation=(15,)`` gave -9.3 .. +10.0 ms on 5 of them and -20 ms on the sixth; tau_2 came out no
+    better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
     """
     from .measurement import make_reference
 
+    start = time.perf_counter()
+    if continuation:
+        tau0, delta0 = _continuation(scenario, trace, tau0, delta0, continuation, reference=reference,
+                                     sequence=sequence, weights=weights, substeps=substeps,
+                                     estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale, **options)
     if reference is None:
         reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
                                    measured_joints=scenario.measurement.measured_joints)
@@ -437,7 +449,6 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         problem = _with_huber(problem, tau0, delta0, huber_scale)
     elif loss != "squared":
         raise LocalizationError(f"loss must be 'squared' or 'huber', got {loss!r}")
-    start = time.perf_counter()
     p, info = optimize(problem, tau0, delta0, **options)
     tol = float(options.get("tol", 1e-5))
     for _ in range(int(refine_on_stall)):
@@ -452,6 +463,28 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         problem, p, info = _hold_x0(problem, p, info, options)
     elapsed = time.perf_counter() - start
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+
+
+def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs):
+    """Fit at each smoothing width of ``widths`` in turn, each from the previous fit; returns the last fit's
+    ``(tau, delta)`` (a stage that diverged passes its start on)."""
+    import dataclasses
+
+    if trace is None or reference is not None:
+        raise LocalizationError("continuation re-smooths the trace: pass the trace, not a prepared reference")
+    try:
+        widths = [float(w) for w in widths]
+    except (TypeError, ValueError):
+        raise LocalizationError(f"continuation must be smoothing widths in samples, got {widths!r}") from None
+    if not all(np.isfinite(w) and w > 0 for w in widths):
+        raise LocalizationError(f"continuation widths must be numbers > 0 (samples), got {widths}")
+    tau, delta = tau0, delta0
+    for w in widths:
+        sc = scenario.replace(measurement=dataclasses.replace(scenario.measurement, smoothing_sigma=w))
+        res = localize(sc, trace, tau, delta, refine_on_stall=0, **kwargs)
+        if res.trajectory is not None and np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.delta)):
+            tau, delta = res.tau, res.delta
+    return tau, delta
 
 
 def _polish(problem: LocalizationProblem, p: np.ndarray, info: dict, substeps: int, options: dict):

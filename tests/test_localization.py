@@ -253,3 +253,14 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
         e[k] = 1e-5
         assert pb.cost(p + e) > J and pb.cost(p - e) > J
         assert abs((pb.cost(p + e) - pb.cost(p - e)) / 2e-5) < 1e-3
+
+
+def test_continuation_in_the_smoothing_escapes_the_start(ledge):
+    """Stress study, seed 1003 (sigma = 0.1 rad): the plain fit from tau0 = (0.270, 0.350) leaves tau_1 at
+    +25.9 ms, near its start; fitting the trace smoothed with sigma_G = 15 samples first brings it within 5 ms."""
+    sc, trace, delta0 = _stress_case(ledge, 1003)
+    res = localize(sc, trace, [0.270, 0.350], delta0, continuation=(15,))
+    assert res.converged and abs(res.tau[0] - 0.247) < 5e-3
+    assert not np.allclose(res.tau0, [0.270, 0.350])  # the final fit started from the smoothed fit
+    with pytest.raises(LocalizationError, match="continuation widths must be numbers > 0"):
+        localize(sc, trace, [0.270, 0.350], delta0, continuation=(0,))
