@@ -27,13 +27,15 @@ SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 
 
 def trial(job):
-    sigma, seed = job
+    """One trial: ``job = (sigma, seed)`` or ``(sigma, seed, continuation)`` (smoothing widths fitted first)."""
+    sigma, seed, *rest = job
+    continuation = tuple(rest[0]) if rest else ()
     sc = featloc.load_scenario(SCENARIO)
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=sigma, seed=seed)
     if sigma > 0:
         sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
-    res = featloc.localize(sc, trace, [0.270, 0.350], delta0)
+    res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation)
     return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
             "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
             "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s}

@@ -9,6 +9,7 @@ checks, and the bias/SD of the converged estimates; writes ``stress_study.json``
 Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present.
 
     python examples/stress_study.py [--trials 100] [--sigmas 0.1,0.15,0.2] [--workers 1] [--out stress_study]
+                                    [--continuation 15]
 """
 
 from __future__ import annotations
@@ -38,9 +39,9 @@ def trial_path(out: Path, sigma: float, seed: int) -> Path:
 
 def run_trial(job) -> dict:
     """One trial, saved at once so that an interrupted study resumes where it stopped."""
-    sigma, seed, out = job
+    sigma, seed, out, continuation = job
     try:
-        row = trial((sigma, seed))
+        row = trial((sigma, seed, continuation))
     except Exception as exc:  # an exception is a failure of the study, recorded rather than hidden
         row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
                "exception": True, "tau": [], "tau_std": [], "iterations": 0}
@@ -74,10 +75,14 @@ def main() -> None:
     ap.add_argument("--sigmas", default="0.1,0.15,0.2")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="stress_study")
+    ap.add_argument("--continuation", default="",
+                    help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
+                         "continuation); use a fresh --out for each setting")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     out = Path(args.out)
     sigmas = [float(s) for s in args.sigmas.split(",")]
+    continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
     rows, todo = [], []
     for s in sigmas:
         for k in range(args.trials):
@@ -85,7 +90,7 @@ def main() -> None:
             if path.exists():
                 rows.append(json.loads(path.read_text()))
             else:
-                todo.append((s, 1000 + k, str(out)))
+                todo.append((s, 1000 + k, str(out), continuation))
     with ProcessPoolExecutor(max_workers=args.workers) as pool:
         rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc="stress study", quiet=args.quiet))
     summary = []
