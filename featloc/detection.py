@@ -586,9 +586,9 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     larger one).  A backward pass, from the largest K down, then refits a candidate from the fits with one or
     two impulses more, those removed (:func:`reduced_starts`), when that start already costs less than the
     candidate's fit: a larger model that found the true corners plus spurious ones seeds the true model.
-    ``patience``: the forward pass stops once that many consecutive orders failed to lower the best BIC
-    (stepwise selection's usual stopping rule; the larger orders are then not fitted and not in the table);
-    ``None`` fits every candidate.
+    ``patience``: the forward pass stops once that many orders above the best-BIC one have fitted the data
+    better but lost on BIC (stepwise selection's stopping rule; fits worse than the best one, i.e. failed, do
+    not count; the larger orders are then not fitted and not in the table); ``None`` fits every candidate.
     ``detection``: a :class:`DetectionResult` to reuse (its relaxation); otherwise one is computed without
     localization.
     """
@@ -634,9 +634,13 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     for seq in seqs:
         K = len(seq) - 1
         if patience is not None and fitted and K > len(fitted[-1]) - 1:
-            best_K = min((rows[s] for s in fitted), key=lambda c: c.bic).K
-            if K - 1 - best_K >= patience:
-                break  # the last `patience` orders all failed to improve on the best BIC: stop growing
+            best = min((rows[s] for s in fitted), key=lambda c: c.bic)
+            # orders above the best that fit the data better yet lose on BIC: the sign of over-fitting.  An
+            # order whose fit is worse than the best's (a failed fit: a larger model nests the smaller one
+            # closely) says nothing about the orders above it, so it does not count.
+            overfit = {len(s) - 1 for s in fitted if len(s) - 1 > best.K and rows[s].rss < best.rss}
+            if len(overfit) >= patience:
+                break
         fitted.append(seq)
         starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}
         prev = best_fit(K - 1) if K else None
