@@ -568,6 +568,15 @@ def residual_peak(result: LocalizationResult, reference, *, guard: float = 0.005
     return float(t[keep][np.argmax(energy[keep])])
 
 
+def stop_growing(table: list[Candidate], patience: int) -> bool:
+    """The forward pass's stopping rule: ``patience`` orders above the best-BIC candidate have fitted the data
+    better (lower RSS) yet lost on BIC, the sign of over-fitting.  An order whose fit is worse than the best's
+    (a failed fit: a larger model nests the smaller one closely) says nothing about the orders above it, so it
+    does not count."""
+    best = min(table, key=lambda c: c.bic)
+    return len({c.K for c in table if c.K > best.K and c.rss < best.rss}) >= patience
+
+
 def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, *, detection=None,
                        substeps: int = 1, tol: float = 1e-4, max_iter: int = 25, patience: int | None = 2,
                        **detect_options) -> ModelOrderResult:
@@ -634,12 +643,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     for seq in seqs:
         K = len(seq) - 1
         if patience is not None and fitted and K > len(fitted[-1]) - 1:
-            best = min((rows[s] for s in fitted), key=lambda c: c.bic)
-            # orders above the best that fit the data better yet lose on BIC: the sign of over-fitting.  An
-            # order whose fit is worse than the best's (a failed fit: a larger model nests the smaller one
-            # closely) says nothing about the orders above it, so it does not count.
-            overfit = {len(s) - 1 for s in fitted if len(s) - 1 > best.K and rows[s].rss < best.rss}
-            if len(overfit) >= patience:
+            if stop_growing([rows[s] for s in fitted], patience):
                 break
         fitted.append(seq)
         starts = {"spread": _spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}

@@ -217,12 +217,18 @@ def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
     assert res.to_dict()["schedule_times"] == res.schedule_times.tolist()
 
 
-def test_model_order_stops_after_orders_that_do_not_improve(open_ledge, flat_only):
-    """patience=1: on a featureless trace the forward pass stops after one order that is worse than K = 0, so
-    the table holds K = 0 and 1 only; patience=None fits every candidate."""
-    det_flat, flat_trace = flat_only
-    short = select_model_order(open_ledge, flat_trace, detection=det_flat, max_iter=4, patience=1)
-    assert [c.K for c in short.table] == [0, 1] and short.choice.K == 0
-    full = select_model_order(open_ledge, flat_trace, detection=det_flat, max_iter=4, patience=None)
-    assert [c.K for c in full.table] == [0, 1, 2]
-    assert full.table[0].rss == pytest.approx(short.table[0].rss)
+def test_model_order_stops_after_orders_that_only_overfit():
+    """The forward pass stops after ``patience`` orders that fit better than the best yet lose on BIC; a failed
+    fit (worse than the best's) does not count, so a trace whose K = 1 and 2 fits failed still gets K = 4 tried
+    (the model-order study saw three such 4-corner traces chosen as K = 0 under a plain count)."""
+    from featloc.detection import Candidate, stop_growing
+
+    def row(K, rss, bic):
+        return Candidate(("flat",) * (K + 1), K, rss / 2, rss, 4 * K, bic, True, np.zeros(K))
+
+    overfit = [row(0, 100.0, 10.0), row(1, 90.0, 12.0), row(2, 85.0, 15.0)]
+    assert stop_growing(overfit, 2) and not stop_growing(overfit[:2], 2) and stop_growing(overfit[:2], 1)
+    failed = [row(0, 3844.0, 67.0), row(1, 3948.0, 89.9), row(2, 3945.0, 109.2)]
+    assert not stop_growing(failed, 2) and not stop_growing(failed, 1)
+    assert stop_growing([row(0, 100.0, 10.0), row(1, 120.0, 30.0), row(2, 80.0, 5.0), row(3, 79.0, 9.0),
+                         row(4, 78.0, 13.0)], 2)  # counted above the best (K = 2) only
