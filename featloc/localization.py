@@ -495,17 +495,27 @@ def _polish(problem: LocalizationProblem, p: np.ndarray, info: dict, substeps: i
     fine = dataclasses.replace(problem, grid=refine_grid(np.asarray(problem.reference.samples.t, float), substeps),
                                x0=np.array(problem.initial_state(p), float))
     tau, delta = problem.split(p)
+    p2, info2 = optimize(fine, tau, delta, **_follow_up_options(options))
+    return fine, p2, _follow_up(info, info2, f"{info2['reason']} (after refining to {substeps} RK4 steps per "
+                                             "sample on a stall)")
+
+
+def _follow_up_options(options: dict) -> dict:
+    """Options of a short follow-up run from where an optimization stopped (a polish or the x0-held finish):
+    the fixed first-order phase is over, and it is a finish, not a second run (at most 20 iterations)."""
     opts = dict(options)
     if opts.get("steepest_descent_iterations") is not None:
-        opts["steepest_descent_iterations"] = 0  # the fixed first-order phase is over
-    opts["max_iter"] = min(int(opts.get("max_iter", 60)), 20)  # a polish, not a second run
-    p2, info2 = optimize(fine, tau, delta, **opts)
-    # the stalled point opens the fine history (re-evaluated on the fine grid), so the coarse one drops it
-    n_coarse = len(info["history"]["cost"]) - 1
-    hist = {k: info["history"][k][:n_coarse] + list(v) for k, v in info2["history"].items()}
-    merged = {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"],
-              "reason": f"{info2['reason']} (after refining to {substeps} RK4 steps per sample on a stall)"}
-    return fine, p2, merged
+        opts["steepest_descent_iterations"] = 0
+    opts["max_iter"] = min(int(opts.get("max_iter", 60)), 20)
+    return opts
+
+
+def _follow_up(info: dict, info2: dict, reason: str) -> dict:
+    """``info2`` of a follow-up run continuing ``info``'s history: the point where the first run stopped opens
+    the follow-up's history (re-evaluated there), so the first history drops it."""
+    n_first = len(info["history"]["cost"]) - 1
+    hist = {k: info["history"][k][:n_first] + list(v) for k, v in info2["history"].items()}
+    return {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"], "reason": reason}
 
 
 def _hold_x0(problem: LocalizationProblem, p: np.ndarray, info: dict, options: dict):
@@ -520,21 +530,15 @@ def _hold_x0(problem: LocalizationProblem, p: np.ndarray, info: dict, options: d
 
     held = dataclasses.replace(problem, estimate_x0=False, x0=np.array(problem.initial_state(p), float))
     tau, delta = problem.split(p)
-    opts = dict(options)
-    opts["steepest_descent_iterations"] = None if opts.get("steepest_descent_iterations") is None else 0
-    opts["max_iter"] = min(int(opts.get("max_iter", 60)), 20)
     try:
-        p2, info2 = optimize(held, tau, delta, **opts)
+        p2, info2 = optimize(held, tau, delta, **_follow_up_options(options))
     except (LocalizationError, ValueError):
         return problem, p, info
     if not info2["converged"]:
         return problem, p, info
-    n_joint = len(info["history"]["cost"]) - 1
-    hist = {k: info["history"][k][:n_joint] + list(v) for k, v in info2["history"].items()}
     reason = (f"{info2['reason']} in (tau, delta) with x0 held at its fit, after the joint fit with x0 stopped "
               f"({info['reason']}) at |DJ| = {info['history']['grad_norm'][-1]:.3g} along x0")
-    return held, p2, {**info2, "history": hist, "iterations": info["iterations"] + info2["iterations"],
-                      "reason": reason}
+    return held, p2, _follow_up(info, info2, reason)
 
 
 def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> LocalizationProblem:
