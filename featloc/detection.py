@@ -670,7 +670,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
             continue
         if seq not in fits or score < fits[seq].cost:
             fit(seq, tau0, delta0)
-    table = [rows[s] for s in fitted if s in rows]
+    table = [rows[s] for s in fitted]  # every fitted sequence has a row (its first fit always writes one)
     choice = min(table, key=lambda c: c.bic)
     return ModelOrderResult(table, choice, float(n_eff))
 
