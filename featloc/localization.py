@@ -371,24 +371,26 @@ def _collapsed(tau: np.ndarray, t0: float, tf: float, margin: float) -> str:
             "the segment between them (a sequence with fewer features may fit)")
 
 
-def contact_point(tip_xz, n_before, n_after, radius: float) -> np.ndarray:
+def contact_point(tip_xz, n_before, n_after, radius: float, tip_after_xz=None) -> np.ndarray:
     """Surface point of a tip of ``radius`` centred at ``tip_xz`` ((x, z)) between segments of unit normals
     ``n_before`` and ``n_after`` ((x, z) or (x, y, z)): the intersection of the two surface lines, each the
     tip-centre line moved by ``radius`` against its normal; for parallel segments (a friction boundary) the point
-    under the tip, ``c - r n``."""
+    under the tip, ``c - r n``.  ``tip_after_xz``: the centre on the second line, when it is not the same
+    point (the end of a roll)."""
     c = np.asarray(tip_xz, float)[:2]
+    c2 = c if tip_after_xz is None else np.asarray(tip_after_xz, float)[:2]
     n1 = np.asarray(n_before, float)[[0, -1]]
     n2 = np.asarray(n_after, float)[[0, -1]]
     N = np.vstack((n1, n2))
     if abs(np.linalg.det(N)) < 1e-9:
-        return c - radius * n1
-    return np.linalg.solve(N, np.array([n1 @ c - radius, n2 @ c - radius]))
+        return 0.5 * (c + c2) - radius * n1
+    return np.linalg.solve(N, np.array([n1 @ c - radius, n2 @ c2 - radius]))
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             continuation=(), **options) -> LocalizationResult:
+             continuation=(), roll: bool = False, **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -415,10 +417,21 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     (0.270, 0.350) the plain fit left tau_1 21-26 ms late, near its start, on 5 of 6 seeds, while
     ``continuation=(15,)`` gave -9.3 .. +10.0 ms on 5 of them and -20 ms on the sixth; tau_2 came out no
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
+
+    ``roll``: model the round tip rolling over each convex corner, as a chamfer (:mod:`featloc.rolling`; needs
+    ``[robot] tip_radius > 0``).  ``tau0`` (and ``delta0``) are still one per corner of ``sequence``; a convex
+    corner's two kinks start ``r theta / (4 |u|)`` either side of its ``tau0``, each with half its delta.  The
+    result's sequence, tau and delta are the chamfered ones; its features are one per corner (a chamfered
+    corner's time is when the tip centre crosses the corner's bisector).
     """
     from .measurement import make_reference
 
     start = time.perf_counter()
+    if roll:
+        return _localize_rolled(scenario, trace, tau0, delta0, reference=reference, sequence=sequence,
+                                weights=weights, substeps=substeps, delta_window=delta_window,
+                                estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
+                                refine_on_stall=refine_on_stall, continuation=continuation, **options)
     if continuation:
         tau0, delta0 = _continuation(scenario, trace, tau0, delta0, continuation, reference=reference,
                                      sequence=sequence, weights=weights, substeps=substeps,
@@ -463,6 +476,50 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         problem, p, info = _hold_x0(problem, p, info, options)
     elapsed = time.perf_counter() - start
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+
+
+def _localize_rolled(scenario, trace, tau0, delta0, *, reference, sequence, delta_window, **kwargs):
+    """:func:`localize` with a chamfer at each convex corner (see its ``roll``)."""
+    from .measurement import make_reference
+    from .rolling import split_times, turn_angle, with_rolls
+
+    robot = scenario.robot
+    if reference is None:
+        reference = make_reference(trace, robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
+                                   measured_joints=scenario.measurement.measured_joints)
+    seq = tuple(sequence if sequence is not None else (scenario.sequence or ()))
+    try:
+        tau0 = check_times(tau0, reference.t0, reference.tf, len(seq) - 1)
+    except ValueError as exc:
+        raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(seq)}, horizon of the trace "
+                                f"{reference.t0:g} .. {reference.tf:g} s)") from None
+    n = robot.nv
+    directions, speeds = [], []
+    for k, t in enumerate(tau0):
+        x = np.asarray(reference(t), float)
+        u = robot.tip_jacobian(x[:n]) @ x[n:]
+        directions.append(float(scenario.modes[seq[k]].tangent @ u))
+        speeds.append(float(np.hypot(u[0], u[2])))
+    rolled = with_rolls(scenario, seq, directions)
+    dt = float(np.median(np.diff(reference.samples.t)))
+    window = delta_window or 5 * dt
+    if not any(rolled.rolled):
+        return localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq, delta_window=window,
+                        **kwargs)
+    gaps = np.diff(np.concatenate(([reference.t0], tau0, [reference.tf])))
+    half = []
+    for k, convex in enumerate(rolled.rolled):
+        modes = scenario.modes
+        h = robot.tip_radius * turn_angle(modes[seq[k]], modes[seq[k + 1]]) / (4 * max(speeds[k], 1e-6))
+        half.append(min(h, 0.4 * gaps[k], 0.4 * gaps[k + 1]) if convex else 0.0)
+    tau_r = split_times(rolled, tau0, half)
+    corner_delta = (initial_delta(reference, tau0, window) if delta0 is None
+                    else np.asarray(delta0, float).reshape(len(tau0), -1))
+    delta_r = []
+    for k, convex in enumerate(rolled.rolled):
+        delta_r += [0.5 * corner_delta[k]] * 2 if convex else [corner_delta[k]]  # each kink turns half
+    return localize(rolled.scenario, trace, tau_r, np.array(delta_r), reference=reference,
+                    sequence=rolled.sequence, delta_window=window, **kwargs)
 
 
 def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs):
@@ -560,6 +617,56 @@ def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> Loc
     return dataclasses.replace(problem, huber=c)
 
 
+def _features(robot, problem: LocalizationProblem, traj: HybridTrajectory, tau: np.ndarray,
+              cov: np.ndarray) -> list[Feature]:
+    """One feature per corner: at an impulse time, or for a chamfered corner (:mod:`featloc.rolling`) from both
+    its kinks (the edge is where the two faces' lines through the contact points at both meet, its time the
+    crossing of the corner's bisector, its variance that of the kinks' mean time)."""
+    from .rolling import is_roll
+
+    modes, seq, nv = problem.system.modes, problem.sequence, robot.nv
+    r = float(robot.tip_radius)
+    feats = []
+    k = 0
+    while k < problem.K:
+        if is_roll(seq[k + 1]) and k + 1 < problem.K:
+            c_in = robot.tip_position(traj.x_minus[k][:nv])[[0, 2]]
+            c_out = robot.tip_position(traj.x_minus[k + 1][:nv])[[0, 2]]
+            pos = contact_point(c_in, modes[k].normal, modes[k + 2].normal, r, c_out)
+            t, x = _bisector_crossing(robot, traj, tau[k], tau[k + 1], pos, modes[k].tangent + modes[k + 2].tangent)
+            var = 0.25 * (cov[k, k] + 2 * cov[k, k + 1] + cov[k + 1, k + 1])
+            sd, to, span = float(np.sqrt(var)) if var >= 0 else np.nan, seq[k + 2], 2
+        else:
+            t, x = float(tau[k]), np.concatenate((traj.x_minus[k][:nv], traj.x_plus[k][nv:]))
+            pos = None
+            sd, to, span = float(np.sqrt(cov[k, k])) if cov[k, k] >= 0 else np.nan, seq[k + 1], 1
+        q = x[:nv].copy()
+        tip = robot.tip_position(q)
+        if pos is None:
+            pos = contact_point(tip[[0, 2]], modes[k].normal, modes[k + 1].normal, r)
+        v_tip = robot.tip_jacobian(q) @ x[nv:]
+        feats.append(Feature(len(feats), t, sd, pos, np.abs(v_tip[[0, 2]]) * sd, tip, q, seq[k], to))
+        k += span
+    return feats
+
+
+def _bisector_crossing(robot, traj: HybridTrajectory, t_in: float, t_out: float, corner: np.ndarray,
+                       across: np.ndarray, n_points: int = 201) -> tuple[float, np.ndarray]:
+    """(t, x(t)) where the tip centre crosses the line through ``corner`` normal to ``across`` (x, y, z),
+    between ``t_in`` and ``t_out`` (the middle of the span when it does not cross)."""
+    t = np.linspace(t_in, t_out, n_points)[1:-1]
+    X = traj.states(t)
+    m = np.asarray(across, float)[[0, 2]]
+    g = np.array([(robot.tip_position(x[:robot.nv])[[0, 2]] - corner) @ m for x in X])
+    j = np.flatnonzero(np.sign(g[:-1]) != np.sign(g[1:]))
+    if j.size == 0:
+        tc = 0.5 * (t_in + t_out)
+    else:
+        i = j[0]
+        tc = float(t[i] - g[i] * (t[i + 1] - t[i]) / (g[i + 1] - g[i]))
+    return tc, traj.states(np.array([tc]))[0]
+
+
 def _integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationProblem, t: np.ndarray) -> float:
     """Mean integrated autocorrelation time ``1 + 2 sum_k rho_k`` of the weighted residuals at the samples,
     summed up to the first non-positive autocorrelation (a standard truncation for positive correlation)."""
@@ -590,24 +697,14 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
     # integrated autocorrelation time (1 for white residuals), the usual correction for correlated errors.
     tau_int = _integrated_autocorrelation(traj, problem, t_samples) if traj is not None else 1.0
     std = np.full(p.size, np.nan)
+    cov = np.full((p.size, p.size), np.nan)
     H = res.hess if res is not None else None
     if H is not None and H.size and np.all(np.isfinite(H)):
         lam = np.linalg.eigvalsh(0.5 * (H + H.T))
         if lam[0] > 0:
-            std = np.sqrt(np.maximum(np.diag(np.linalg.inv(H)) * s2 * tau_int, 0.0))
-    robot = scenario.robot
-    feats = []
-    modes = problem.system.modes
-    for k in range(K):
-        if traj is None:
-            break
-        xm = traj.x_minus[k]
-        q = xm[:robot.nv].copy()
-        tip = robot.tip_position(q)
-        v_tip = robot.tip_jacobian(q) @ traj.x_plus[k][robot.nv:]
-        pos = contact_point(tip[[0, 2]], modes[k].normal, modes[k + 1].normal, float(robot.tip_radius))
-        feats.append(Feature(k, float(tau[k]), float(std[k]), pos, np.abs(v_tip[[0, 2]]) * std[k], tip, q,
-                             problem.sequence[k], problem.sequence[k + 1]))
+            cov = np.linalg.inv(H) * s2 * tau_int
+            std = np.sqrt(np.maximum(np.diag(cov), 0.0))
+    feats = _features(scenario.robot, problem, traj, tau, cov) if traj is not None else []
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
     return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                               int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
