@@ -88,7 +88,10 @@ class ModeDynamics:
 
     @classmethod
     def from_mode(cls, robot, mode, controller: JointPD, contact) -> ModeDynamics:
-        """Build from scenario descriptions (``Mode`` and ``ContactSpec``)."""
+        """Build from scenario descriptions (``Mode`` and ``ContactSpec``); a :class:`FlightDynamics` for a mode
+        without contact."""
+        if not getattr(mode, "contact", True):
+            cls = FlightDynamics
         return cls(robot, np.asarray(mode.tangent, float), np.asarray(mode.normal, float), float(mode.friction),
                    controller, float(contact.friction_smoothing), float(contact.baumgarte), mode.name)
 
@@ -258,6 +261,39 @@ class ModeDynamics:
                 T[:, :n, k] = (dqp - A[n:, :n]) / hk
                 T[:, n:, k] = (dvp - A[n:, n:]) / hk
         return 0.5 * (T + T.transpose(0, 2, 1))
+
+
+@dataclass(frozen=True, eq=False)
+class FlightDynamics(ModeDynamics):
+    """The tip off the surface (a flight after a convex corner): the unconstrained arm under its controller,
+    ``a = M^-1 (tau_c - D v - h)`` by Pinocchio's ABA, ``D1 f`` from its analytic ABA derivatives.  ``tangent``
+    and ``normal`` are the face the tip left (for reports and the plastic impact of a landing from it)."""
+
+    def _solve(self, ws: DynamicsWorkspace, q: np.ndarray, v: np.ndarray, t: float, inverse: bool = True):
+        model, data = self.robot.model, ws.data
+        ctrl = self.controller
+        qd, _ = ws.desired(ctrl.desired, t)
+        tau = ctrl.kp * (qd - q) - self.velocity_gain * v
+        if ctrl.gravity_compensation:
+            tau = tau + pin.computeGeneralizedGravity(model, data, q)
+        return pin.aba(model, data, q, v, tau), 0.0
+
+    def _accel_jacobians(self, ws: DynamicsWorkspace, q, v, t):
+        model, data = self.robot.model, ws.data
+        ctrl = self.controller
+        a, _ = self._solve(ws, q, v, t)
+        qd, qd_dot = ws.desired(ctrl.desired, t)
+        tau = ctrl.kp * (qd - q) - self.velocity_gain * v
+        dtau_dq = -np.diag(ctrl.kp)
+        if ctrl.gravity_compensation:
+            tau = tau + pin.computeGeneralizedGravity(model, data, q)
+            dtau_dq = dtau_dq + pin.computeGeneralizedGravityDerivatives(model, data, q)
+        ddq_dq, ddq_dv, Minv = pin.computeABADerivatives(model, data, q, v, tau)
+        Minv = Minv.copy()
+        Minv[ws.lower] = Minv.T[ws.lower]
+        # the controller's torque depends on (q, v, t): chain through d a / d tau = M^-1
+        return (a, ddq_dq + Minv @ dtau_dq, ddq_dv - Minv * self.velocity_gain[None, :],
+                Minv @ (ctrl.kp * qd_dot))
 
 
 @dataclass(eq=False)

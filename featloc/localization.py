@@ -390,7 +390,7 @@ def contact_point(tip_xz, n_before, n_after, radius: float, tip_after_xz=None) -
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             continuation=(), roll: bool = False, **options) -> LocalizationResult:
+             continuation=(), convex: str | None = None, **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -418,17 +418,19 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     ``continuation=(15,)`` gave -9.3 .. +10.0 ms on 5 of them and -20 ms on the sixth; tau_2 came out no
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
 
-    ``roll``: model the round tip rolling over each convex corner, as a chamfer (:mod:`featloc.rolling`; needs
-    ``[robot] tip_radius > 0``).  ``tau0`` (and ``delta0``) are still one per corner of ``sequence``; a convex
-    corner's two kinks start ``r theta / (4 |u|)`` either side of its ``tau0``, each with half its delta.  The
-    result's sequence, tau and delta are the chamfered ones; its features are one per corner (a chamfered
-    corner's time is when the tip centre crosses the corner's bisector).
+    ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper).  ``None``: a kink,
+    as the paper.  ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
+    half the turn, ``r theta / (4 |u|)`` either side of the corner's ``tau0``, each starting with half its
+    delta.  ``"flight"``: the tip leaving the surface there and landing on the next face (same start).
+    ``"auto"``: both, keeping the converged fit of lower cost (they have as many parameters).  ``tau0`` and
+    ``delta0`` are still one per corner of ``sequence``; the result's sequence, tau and delta are the expanded
+    ones, its features one per corner (such a corner's time is when the tip centre crosses its bisector).
     """
     from .measurement import make_reference
 
     start = time.perf_counter()
-    if roll:
-        return _localize_rolled(scenario, trace, tau0, delta0, reference=reference, sequence=sequence,
+    if convex is not None:
+        return _localize_convex(scenario, trace, tau0, delta0, convex, reference=reference, sequence=sequence,
                                 weights=weights, substeps=substeps, delta_window=delta_window,
                                 estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
                                 refine_on_stall=refine_on_stall, continuation=continuation, **options)
@@ -478,10 +480,13 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
 
 
-def _localize_rolled(scenario, trace, tau0, delta0, *, reference, sequence, delta_window, **kwargs):
-    """:func:`localize` with a chamfer at each convex corner (see its ``roll``)."""
+def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequence, delta_window, **kwargs):
+    """:func:`localize` with a chamfer or a flight at each convex corner (see its ``convex``)."""
     from .measurement import make_reference
-    from .rolling import split_times, turn_angle, with_rolls
+    from .rolling import KINDS, split_times, turn_angle, with_rolls
+
+    if convex not in (*KINDS, "auto"):
+        raise LocalizationError(f"convex must be None, 'auto' or one of {KINDS}, got {convex!r}")
 
     robot = scenario.robot
     if reference is None:
@@ -500,26 +505,71 @@ def _localize_rolled(scenario, trace, tau0, delta0, *, reference, sequence, delt
         u = robot.tip_jacobian(x[:n]) @ x[n:]
         directions.append(float(scenario.modes[seq[k]].tangent @ u))
         speeds.append(float(np.hypot(u[0], u[2])))
-    rolled = with_rolls(scenario, seq, directions)
     dt = float(np.median(np.diff(reference.samples.t)))
     window = delta_window or 5 * dt
-    if not any(rolled.rolled):
-        return localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq, delta_window=window,
-                        **kwargs)
-    gaps = np.diff(np.concatenate(([reference.t0], tau0, [reference.tf])))
-    half = []
-    for k, convex in enumerate(rolled.rolled):
-        modes = scenario.modes
-        h = robot.tip_radius * turn_angle(modes[seq[k]], modes[seq[k + 1]]) / (4 * max(speeds[k], 1e-6))
-        half.append(min(h, 0.4 * gaps[k], 0.4 * gaps[k + 1]) if convex else 0.0)
-    tau_r = split_times(rolled, tau0, half)
     corner_delta = (initial_delta(reference, tau0, window) if delta0 is None
                     else np.asarray(delta0, float).reshape(len(tau0), -1))
-    delta_r = []
-    for k, convex in enumerate(rolled.rolled):
-        delta_r += [0.5 * corner_delta[k]] * 2 if convex else [corner_delta[k]]  # each kink turns half
-    return localize(rolled.scenario, trace, tau_r, np.array(delta_r), reference=reference,
-                    sequence=rolled.sequence, delta_window=window, **kwargs)
+    gaps = np.diff(np.concatenate(([reference.t0], tau0, [reference.tf])))
+    best = None
+    for kind in (KINDS if convex == "auto" else (convex,)):
+        rolled = with_rolls(scenario, seq, directions, kind)
+        if not any(rolled.rolled):
+            return localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq,
+                            delta_window=window, **kwargs)
+        delta_r = []
+        for k, is_convex in enumerate(rolled.rolled):
+            # a chamfer's kinks each turn half; a flight leaves tangentially and lands with the corner's jump
+            pair = [0.5 * corner_delta[k]] * 2 if kind == "chamfer" else [0 * corner_delta[k], corner_delta[k]]
+            delta_r += pair if is_convex else [corner_delta[k]]
+        delta_r = np.array(delta_r)
+        tau_r = _convex_start(robot, scenario, rolled, reference, tau0, delta_r, speeds, gaps, dt,
+                              kwargs.get("substeps", 2))
+        res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
+                       sequence=rolled.sequence, delta_window=window, **kwargs)
+        if best is None or (res.converged, -res.cost) > (best.converged, -best.cost):
+            best = res
+    return best
+
+
+def _convex_start(robot, scenario, rolled, reference, tau0, delta, speeds, gaps, dt, substeps) -> np.ndarray:
+    """First guess of the expanded impulse times (``delta``, the expanded first guess, is updated in place for
+    a flight's landing): each convex corner's two switches at ``tau0 - a`` and
+    ``tau0 + b``: a chamfer's a quarter roll ``r theta / (4 |u|)`` either side; a flight's lift-off 2 .. 15 ms
+    before and landing 2 .. 40 ms after, the pair of least trajectory cost (a flight's length depends on the
+    arm, not on the radius, and a kink fitted to a flight comes out late: seen +10 ms on the Omni)."""
+    from .rolling import split_times, turn_angle
+
+    seq = rolled.sequence
+    base = [k for k, c in enumerate(rolled.rolled) if c]
+    half = np.zeros(len(tau0))
+    for k in base:
+        turn = robot.tip_radius * turn_angle(scenario.modes[seq[rolled.corner_of_switch.index(k)]],
+                                             rolled.scenario.modes[seq[rolled.corner_of_switch.index(k) + 2]])
+        half[k] = min(max(turn / (4 * max(speeds[k], 1e-6)), 2 * dt), 0.4 * gaps[k], 0.4 * gaps[k + 1])
+    tau_r = split_times(rolled, tau0, half)
+    flights = [j for j, name in enumerate(seq[1:-1]) if name.startswith("flight:")]
+    if not flights:
+        return tau_r
+    problem = build_problem(rolled.scenario, reference, seq, substeps=substeps)
+    for j in flights:  # j: index of the lift-off in tau_r; the landing is j + 1
+        k = rolled.corner_of_switch[j]
+        best = (np.inf,)
+        for before in (0.002, 0.005, 0.01, 0.015):
+            for later in (0.002, 0.005, 0.01, 0.02, 0.03, 0.04):
+                trial = tau_r.copy()
+                trial[j] = tau0[k] - min(before, 0.8 * gaps[k])
+                trial[j + 1] = tau0[k] + min(later, 0.8 * gaps[k + 1])
+                d = delta.copy()
+                d[j + 1] = initial_delta(reference, trial[j + 1:j + 2], 5 * dt)[0]  # the landing's own jump
+                try:
+                    cost = problem.cost(problem.pack(trial, d))
+                except (FloatingPointError, ValueError):  # diverged, or times out of order
+                    continue
+                if cost < best[0]:
+                    best = (cost, trial[j], trial[j + 1], d[j + 1])
+        if np.isfinite(best[0]):
+            tau_r[j], tau_r[j + 1], delta[j + 1] = best[1:]
+    return tau_r
 
 
 def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs):
@@ -619,9 +669,10 @@ def _with_huber(problem: LocalizationProblem, tau0, delta0, scale: float) -> Loc
 
 def _features(robot, problem: LocalizationProblem, traj: HybridTrajectory, tau: np.ndarray,
               cov: np.ndarray) -> list[Feature]:
-    """One feature per corner: at an impulse time, or for a chamfered corner (:mod:`featloc.rolling`) from both
-    its kinks (the edge is where the two faces' lines through the contact points at both meet, its time the
-    crossing of the corner's bisector, its variance that of the kinks' mean time)."""
+    """One feature per corner: at an impulse time, or for a chamfered or flown-over corner
+    (:mod:`featloc.rolling`) from both its switches (the edge is where the two faces' lines through the contact
+    points at both meet, its time the crossing of the corner's bisector, its variance that of the switches' mean
+    time)."""
     from .rolling import is_roll
 
     modes, seq, nv = problem.system.modes, problem.sequence, robot.nv

@@ -28,12 +28,12 @@ import numpy as np
 
 from .scenario import Mode
 
-ROLL_PREFIX = "chamfer:"
+KINDS = ("chamfer", "flight")
 
 
 def is_roll(name: str) -> bool:
-    """Whether a mode name is a chamfer inserted by :func:`with_rolls`."""
-    return name.startswith(ROLL_PREFIX)
+    """Whether a mode name is a convex-corner mode inserted by :func:`with_rolls`."""
+    return name.startswith(tuple(f"{k}:" for k in KINDS))
 
 
 def is_convex(before: Mode, after: Mode, direction: float) -> bool:
@@ -43,12 +43,16 @@ def is_convex(before: Mode, after: Mode, direction: float) -> bool:
     return bool(d_after @ before.normal < -1e-9)
 
 
-def roll_mode(before: Mode, after: Mode) -> Mode:
-    """The chamfer between ``before`` and ``after``: their mean direction, the larger friction."""
-    ta, tb = before.tangent, after.tangent
-    mean = ta + tb
-    angle = math.degrees(math.atan2(mean[2], mean[0]))
-    return Mode(f"{ROLL_PREFIX}{before.name}->{after.name}", angle, max(before.friction, after.friction))
+def roll_mode(before: Mode, after: Mode, kind: str = "chamfer") -> Mode:
+    """The mode between ``before`` and ``after`` over a convex corner: the ``"chamfer"`` at their mean direction
+    with the larger friction, or the ``"flight"`` off the surface (no contact) from ``before``."""
+    name = f"{kind}:{before.name}->{after.name}"
+    if kind == "flight":
+        return Mode(name, before.angle_deg, before.friction, contact=False)
+    if kind != "chamfer":
+        raise ValueError(f"convex-corner model must be one of {KINDS}, got {kind!r}")
+    mean = before.tangent + after.tangent
+    return Mode(name, math.degrees(math.atan2(mean[2], mean[0])), max(before.friction, after.friction))
 
 
 def turn_angle(before: Mode, after: Mode) -> float:
@@ -67,10 +71,11 @@ class RolledSequence:
     rolled: tuple[bool, ...]  # per original corner
 
 
-def with_rolls(scenario, sequence, directions, radius: float | None = None) -> RolledSequence:
-    """Insert a chamfer at each convex corner of ``sequence``.  ``directions[k]`` is the sign of the tip's
-    velocity along the tangent of the segment before corner ``k``; ``radius`` defaults to ``[robot] tip_radius``
-    (no chamfers when it is 0)."""
+def with_rolls(scenario, sequence, directions, kind: str = "chamfer",
+               radius: float | None = None) -> RolledSequence:
+    """Insert a ``kind`` mode (:func:`roll_mode`) at each convex corner of ``sequence``.  ``directions[k]`` is
+    the sign of the tip's velocity along the tangent of the segment before corner ``k``.  A chamfer needs a
+    round tip: with ``radius`` (default ``[robot] tip_radius``) 0 there are none; a flight needs none."""
     sequence = tuple(sequence)
     radius = float(scenario.robot.tip_radius if radius is None else radius)
     if len(directions) != len(sequence) - 1:
@@ -78,10 +83,10 @@ def with_rolls(scenario, sequence, directions, radius: float | None = None) -> R
     modes = dict(scenario.modes)
     seq, owner, rolled = [sequence[0]], [], []
     for k, (a, b) in enumerate(zip(sequence[:-1], sequence[1:])):
-        convex = radius > 0 and is_convex(modes[a], modes[b], directions[k])
+        convex = (radius > 0 or kind == "flight") and is_convex(modes[a], modes[b], directions[k])
         rolled.append(convex)
         if convex:
-            roll = roll_mode(scenario.modes[a], scenario.modes[b])
+            roll = roll_mode(scenario.modes[a], scenario.modes[b], kind)
             modes.setdefault(roll.name, roll)
             seq.append(roll.name)
             owner.append(k)

@@ -105,12 +105,14 @@ class Mode:
 
     The angle is measured from +x towards +z; ``tangent = (cos a, 0, sin a)``, ``normal = (-sin a, 0, cos a)``
     (the tangent rotated by +90° in the x–z plane, pointing away from the surface for a finger above it).
-    ``friction`` is the Coulomb coefficient.
+    ``friction`` is the Coulomb coefficient.  ``contact = False`` is a *flight* off the surface (no constraint;
+    :mod:`featloc.rolling` inserts one after a convex corner), the angle then being the face it left.
     """
 
     name: str
     angle_deg: float
     friction: float = 0.0
+    contact: bool = True
 
     def __post_init__(self):
         sec = f"modes.{self.name}"

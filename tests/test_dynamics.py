@@ -94,3 +94,35 @@ def test_plastic_impulse_removes_normal_velocity(ledge):
         M = np.triu(M) + np.triu(M, 1).T
         v, vp = x[n:], x[n:] + d
         assert vp @ M @ vp <= v @ M @ v + 1e-12
+
+
+@pytest.mark.parametrize("gravity", [True, False])
+def test_flight_mode_is_the_free_arm_and_its_derivatives_match(ledge, gravity):
+    """Off the surface the arm moves under its controller alone (rnea balances the torque, no contact force),
+    and D1f, D2f and D1^2 f match finite differences."""
+    from featloc.dynamics import FlightDynamics
+    from featloc.scenario import Mode
+
+    ctrl = JointPD.from_spec(ledge.controller)
+    ctrl = JointPD(ctrl.kp, ctrl.kd, ctrl.desired, gravity)
+    md = ModeDynamics.from_mode(ledge.robot, Mode("off", 20.0, 0.3, contact=False), ctrl, ledge.contact)
+    assert isinstance(md, FlightDynamics)
+    ws = md.workspace()
+    robot = ledge.robot
+    n = md.nv
+    for x in _states(ledge, 3, seed=13):
+        t = 0.15
+        a = md.f(x, t, ws)[n:]
+        tau = ctrl.kp * (ctrl.desired.q(t) - x[:n]) - md.velocity_gain * x[n:]
+        if gravity:
+            tau = tau + pin.computeGeneralizedGravity(robot.model, robot.model.createData(), x[:n])
+        assert np.allclose(pin.rnea(robot.model, robot.model.createData(), x[:n], x[n:], a), tau, atol=1e-10)
+        assert md.contact_force(x, t, ws) == 0.0
+        f, A, ft = md.derivatives(x, t, ws)
+        A_fd = fd_jacobian(lambda y: md.f(y, t, ws), x, 1e-6)
+        assert np.max(np.abs(A - A_fd)) < 1e-6 * np.max(np.abs(A))
+        ft_fd = (md.f(x, t + 1e-6, ws) - md.f(x, t - 1e-6, ws)) / 2e-6
+        assert np.max(np.abs(ft - ft_fd)) < 1e-6 * max(np.max(np.abs(ft)), 1.0)
+    T_fd = fd_jacobian(lambda y: md.derivatives(y, t, ws)[1][n:], x, 1e-5)
+    T = md.second_derivative(x, t, ws, central=True)
+    assert np.max(np.abs(T - T_fd)) < 1e-6 * np.max(np.abs(T_fd))
