@@ -165,7 +165,16 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     grid = refine_grid(np.asarray(reference.samples.t, float), substeps)
     if weights is None:
         weights = np.asarray(reference.weights, float)
-    x0 = initial_state_guess(system, reference) if estimate_x0 else np.asarray(reference(grid[0]), float).ravel()
+    x0 = np.asarray(reference(grid[0]), float).ravel()
+    if estimate_x0:
+        x0 = initial_state_guess(system, reference)
+    else:
+        # the tip is on the first segment at t0: a spline's velocity there has a normal component (its end is
+        # its least reliable value) that would lift the model's tip off the data (seen 0.7 mm on the Omni)
+        from .hybrid import plastic_impulse
+
+        n = x0.size // 2
+        x0[n:] += plastic_impulse(system.modes[0], x0)
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0)
 
 
