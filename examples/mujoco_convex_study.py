@@ -167,10 +167,10 @@ def convex_corner_analysis(sc, run) -> list[dict]:
     return out
 
 
-def run_study_case(case: Case, out: Path) -> dict:
+def run_study_case(case: Case, out: Path, convex: str = "kink") -> dict:
     start = time.perf_counter()
     sc, _ = load_case_scenario(case, out)
-    res = run_scenario(sc, case.kind, case.robot, from_truth=True, keep_run=True)
+    res = run_scenario(sc, case.kind, case.robot, from_truth=True, keep_run=True, convex=convex)
     run = res.pop("run")
     res.update({"name": case.name, "study": case.study, "tip_radius": float(sc.robot.tip_radius),
                 "planned_force": case.force if case.force is not None else
@@ -211,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=None, metavar="NAME", help="subset of case names")
     ap.add_argument("--out", default="mujoco-convex-study")
     ap.add_argument("--force", action="store_true", help="recompute cases already in DIR/cases")
+    ap.add_argument("--convex", default="kink", choices=("kink", "chamfer", "flight", "auto"),
+                    help="featloc's convex-corner model (default kink: the paper's, whose bias this study measures)")
     args = ap.parse_args(argv)
     out = Path(args.out)
     results = []
@@ -221,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
         if f.exists() and not args.force:
             res = json.loads(f.read_text(encoding="utf-8"))
         else:
-            res = run_study_case(case, out)
+            res = run_study_case(case, out, args.convex)
             atomic_write_text(f, to_json(res))
             print(f"{case.name}: {res['elapsed_s']:.0f} s", flush=True)
         results.append(res)

@@ -26,7 +26,7 @@ from _common import LOCALIZE, ROBOTS, initial_guess, scenario_path  # noqa: E402
 import featloc  # noqa: E402
 from featloc._io import atomic_write_text, to_json  # noqa: E402
 from featloc.mujoco_validation import ContactParams, simulate_mujoco  # noqa: E402
-from featloc.scenario import MeasurementSpec  # noqa: E402
+from featloc.scenario import CONVEX_MODELS, MeasurementSpec  # noqa: E402
 
 KINDS = ("ledge", "bump", "hole", "friction")
 CASES = tuple(f"{k}_{r}" for r in ROBOTS for k in KINDS)
@@ -45,21 +45,24 @@ def _errors(res, truth) -> list[dict]:
 
 
 def run_case(kind: str, robot: str, *, noise: float = 0.0, seed: int = 1, contact: ContactParams | None = None,
-             from_truth: bool = True) -> dict:
+             from_truth: bool = True, convex: str = "auto") -> dict:
     """MuJoCo trace -> featloc detection + localization for one scenario; returns the case's table as a dict.
 
     Per feature: estimated and true time (s), time error (ms), estimated and true surface point (m), position
     error (mm), the standard error featloc reports, and featloc's own (plastic-impact) simulation time of the
     scenario for comparison (how differently the two engines move the tip).  With ``from_truth``, localization
     is also started from MuJoCo's true times + 5 ms (``"from_truth"``): this separates a bias of featloc's
-    model on MuJoCo's physics from a wrong first guess of detection.
+    model on MuJoCo's physics from a wrong first guess of detection.  ``convex``: how featloc models a convex
+    corner (``featloc.localize``'s option; MuJoCo's round tip rolls over it or flies off it).
     """
     sc = featloc.load_scenario(scenario_path(kind, robot))
-    return run_scenario(sc, kind, robot, noise=noise, seed=seed, contact=contact, from_truth=from_truth)
+    return run_scenario(sc, kind, robot, noise=noise, seed=seed, contact=contact, from_truth=from_truth,
+                        convex=convex)
 
 
 def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1,
-                 contact: ContactParams | None = None, from_truth: bool = True, keep_run: bool = False) -> dict:
+                 contact: ContactParams | None = None, from_truth: bool = True, keep_run: bool = False,
+                 convex: str = "auto") -> dict:
     """:func:`run_case` for a loaded scenario ``sc`` (e.g. a variant of a surface scenario); with ``keep_run``
     the :class:`featloc.mujoco_validation.MujocoRun` is returned too, as ``"run"`` (not JSON)."""
     start = time.perf_counter()
@@ -71,18 +74,18 @@ def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1
 
     det = detect(sc, run.trace, localize_result=False)
     tau0, delta0, origin = initial_guess(sc, run.trace, det)
-    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
+    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, convex=convex, **LOCALIZE)
     truth = run.truth
     features = _errors(res, truth)
     for k, f in enumerate(features):
         f["featloc_sim_tau"] = float(sc.simulation.tau[k]) if k < len(sc.simulation.tau) else float("nan")
     extra = {}
     if from_truth and np.all(np.isfinite(truth.tau)):
-        res_t = featloc.localize(sc, run.trace, truth.tau + 0.005, sequence=sc.sequence, **LOCALIZE)
+        res_t = featloc.localize(sc, run.trace, truth.tau + 0.005, sequence=sc.sequence, convex=convex, **LOCALIZE)
         extra = {"from_truth": {"converged": bool(res_t.converged), "reason": res_t.reason,
                                 "iterations": int(res_t.iterations), "features": _errors(res_t, truth)}}
     return {"case": f"{kind}_{robot}", "kind": kind, "robot": robot, "noise": noise, "seed": seed,
-            "sequence": list(det.sequence), "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
+            "convex_model": convex, "sequence": list(det.sequence), "fitted_sequence": list(res.sequence), "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
             "converged": bool(res.converged), "reason": res.reason, "iterations": int(res.iterations),
             "cost": float(res.cost), "grad_norm": float(res.grad_norm),
             "mujoco": run.diagnostics(), "truth": truth.to_dict(), "features": features,
@@ -136,6 +139,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=list(CASES), choices=CASES, metavar="KIND_ROBOT",
                     help=f"subset of {' '.join(CASES)}")
     ap.add_argument("--out", default="mujoco-validation", help="folder for results.json")
+    ap.add_argument("--convex", default="auto", choices=CONVEX_MODELS,
+                    help="featloc's model of a convex corner (default auto: a chamfer or a flight, the better fit; "
+                         "kink: the paper's)")
     ap.add_argument("--no-from-truth", action="store_true",
                     help="skip the second localization from the true times + 5 ms (about halves the run time)")
     args = ap.parse_args(argv)
@@ -143,13 +149,15 @@ def main(argv: list[str] | None = None) -> int:
     cases = []
     for name in args.cases:
         kind, robot = name.split("_", 1)
-        case = run_case(kind, robot, noise=args.noise, seed=args.seed, from_truth=not args.no_from_truth)
+        case = run_case(kind, robot, noise=args.noise, seed=args.seed, from_truth=not args.no_from_truth,
+                        convex=args.convex)
         cases.append(case)
         print(format_case(case), flush=True)
         print()
     print(summary_table(cases))
     out = Path(args.out)
-    doc = {"noise": args.noise, "seed": args.seed, "contact": ContactParams().__dict__, "cases": cases,
+    doc = {"noise": args.noise, "seed": args.seed, "convex": args.convex, "contact": ContactParams().__dict__,
+           "cases": cases,
            "elapsed_s": time.perf_counter() - start}
     atomic_write_text(out / "results.json", to_json(doc))
     print(f"wrote {out / 'results.json'} in {time.perf_counter() - start:.1f} s")

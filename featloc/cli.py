@@ -81,7 +81,7 @@ def cmd_localize(args) -> int:
     from .measurement import read_trace
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = with_convex(load_scenario(args.scenario), args)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
                    max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations, loss=args.loss)
@@ -95,6 +95,21 @@ def cmd_localize(args) -> int:
         plot_localization(res, args.plot, trace=trace, robot=sc.robot)
         print(f"wrote {args.plot}")
     return exit_status(res, "localize")
+
+
+def add_convex_argument(parser) -> None:
+    """``--convex``: override the scenario's ``[features] convex`` (see :func:`with_convex`)."""
+    from .scenario import CONVEX_MODELS
+
+    parser.add_argument("--convex", choices=CONVEX_MODELS, default=None,
+                        help="how the tip crosses a convex corner: a kink (the paper), a round tip's roll as a "
+                             "chamfer, a flight, or auto (chamfer or flight, the better fit); default: the "
+                             "scenario's [features] convex")
+
+
+def with_convex(scenario, args):
+    """The scenario with ``--convex`` applied, if given."""
+    return scenario if getattr(args, "convex", None) is None else scenario.replace(convex=args.convex)
 
 
 def add_trace_arguments(parser) -> None:
@@ -189,6 +204,7 @@ def build_parser() -> argparse.ArgumentParser:
                      help="running cost: the paper's squared error, or robust pseudo-Huber for traces with outliers")
     loc.add_argument("--sd-iterations", type=int, default=None,
                      help="fixed number of steepest-descent iterations before Newton (default: automatic)")
+    add_convex_argument(loc)
     loc.add_argument("--json", default=None)
     loc.add_argument("--plot", default=None)
     loc.set_defaults(func=cmd_localize)

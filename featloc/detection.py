@@ -681,11 +681,11 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
 
 def cmd_detect(args) -> int:
-    from .cli import _write_result, exit_status, print_summary
+    from .cli import _write_result, exit_status, print_summary, with_convex
     from .measurement import read_trace
     from .scenario import load_scenario
 
-    sc = load_scenario(args.scenario)
+    sc = with_convex(load_scenario(args.scenario), args)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
     rel = res.relaxation
@@ -739,11 +739,12 @@ def plot_detection(result: DetectionResult, path):
 
 
 def register_cli(subparsers) -> None:
-    from .cli import add_trace_arguments
+    from .cli import add_convex_argument, add_trace_arguments
 
     d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
     d.add_argument("scenario")
     add_trace_arguments(d)
+    add_convex_argument(d)
     d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
     d.add_argument("--max-passes", type=int, default=1,
                    help="warm-start linearization passes of the relaxation (before its Gauss-Newton phase)")

@@ -427,8 +427,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     ``continuation=(15,)`` gave -9.3 .. +10.0 ms on 5 of them and -20 ms on the sixth; tau_2 came out no
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
 
-    ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper).  ``None``: a kink,
-    as the paper.  ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
+    ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper), by default the
+    scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
     half the turn, ``r theta / (4 |u|)`` either side of the corner's ``tau0``, each starting with half its
     delta.  ``"flight"``: the tip leaving the surface there and landing on the next face (same start).
     ``"auto"``: both, keeping the converged fit of lower cost (they have as many parameters).  ``tau0`` and
@@ -438,7 +438,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     from .measurement import make_reference
 
     start = time.perf_counter()
-    if convex is not None:
+    convex = getattr(scenario, "convex", "kink") if convex is None else convex
+    if convex != "kink":
         return _localize_convex(scenario, trace, tau0, delta0, convex, reference=reference, sequence=sequence,
                                 weights=weights, substeps=substeps, delta_window=delta_window,
                                 estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
@@ -494,8 +495,9 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
     from .measurement import make_reference
     from .rolling import KINDS, split_times, turn_angle, with_rolls
 
+    start = time.perf_counter()
     if convex not in (*KINDS, "auto"):
-        raise LocalizationError(f"convex must be None, 'auto' or one of {KINDS}, got {convex!r}")
+        raise LocalizationError(f"convex must be 'kink', 'auto' or one of {KINDS}, got {convex!r}")
 
     robot = scenario.robot
     if reference is None:
@@ -524,7 +526,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
         rolled = with_rolls(scenario, seq, directions, kind)
         if not any(rolled.rolled):
             return localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq,
-                            delta_window=window, **kwargs)
+                            delta_window=window, convex="kink", **kwargs)
         delta_r = []
         for k, is_convex in enumerate(rolled.rolled):
             # a chamfer's kinks each turn half; a flight leaves tangentially and lands with the corner's jump
@@ -534,9 +536,10 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
         tau_r = _convex_start(robot, scenario, rolled, reference, tau0, delta_r, speeds, gaps, dt,
                               kwargs.get("substeps", 2))
         res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
-                       sequence=rolled.sequence, delta_window=window, **kwargs)
+                       sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
         if best is None or (res.converged, -res.cost) > (best.converged, -best.cost):
             best = res
+    best.elapsed_s = time.perf_counter() - start
     return best
 
 
@@ -597,7 +600,7 @@ def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs)
     tau, delta = tau0, delta0
     for w in widths:
         sc = scenario.replace(measurement=dataclasses.replace(scenario.measurement, smoothing_sigma=w))
-        res = localize(sc, trace, tau, delta, refine_on_stall=0, **kwargs)
+        res = localize(sc, trace, tau, delta, refine_on_stall=0, convex="kink", **kwargs)
         if res.trajectory is not None and np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.delta)):
             tau, delta = res.tau, res.delta
     return tau, delta

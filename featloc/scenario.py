@@ -99,6 +99,9 @@ def _fmt_names(names: Sequence[str]) -> str:
 # --------------------------------------------------------------------------------------------------------
 
 
+CONVEX_MODELS = ("kink", "chamfer", "flight", "auto")  # how a convex corner is crossed (featloc.rolling)
+
+
 @dataclass(frozen=True)
 class Mode:
     """A surface-segment type: the tip slides along a straight line at ``angle_deg`` in the world x–z plane.
@@ -389,6 +392,7 @@ class Scenario:
     simulation: SimulationSpec = SimulationSpec()
     source: str | None = None  # where the scenario came from, for messages (defaults to path)
     relaxation: Mapping[str, object] = dataclasses.field(default_factory=lambda: MappingProxyType({}))  # detect()
+    convex: str = "kink"  # [features] convex: how the tip crosses a convex corner (featloc.rolling)
 
     def __post_init__(self):
         src = self._src()
@@ -422,6 +426,9 @@ class Scenario:
         if not isinstance(self.default, str) or self.default not in modes:
             raise ScenarioError(f"[features] default: {self.default!r} is not a mode"
                                 f"{_suggest(str(self.default), modes)}; modes: {_fmt_names(list(modes))}")
+        if self.convex not in CONVEX_MODELS:
+            raise ScenarioError(f"[features] convex: expected one of {_fmt_names(list(CONVEX_MODELS))}, got "
+                                f"{self.convex!r}")
         if self.sequence is not None:
             seq = self.sequence
             if isinstance(seq, str):
@@ -524,7 +531,7 @@ _ALLOWED: dict[str | None, tuple[str, ...]] = {
     "robot": ("urdf", "tip_frame", "tip_radius", "locked_joints", "damping", "measured_relative_to"),
     "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
     "mode": ("angle_deg", "friction"),
-    "features": ("sequence", "default"),
+    "features": ("sequence", "default", "convex"),
     "contact": ("friction_smoothing", "baumgarte"),
     "measurement": ("smoothing_sigma", "measured_joints"),
     "simulation": ("t0", "tf", "dt", "tau", "q0", "noise", "seed"),
@@ -759,6 +766,7 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
     r.keys(f, sec)
     sequence = r.strings(f, sec, "sequence", None)
     default = r.string(f, sec, "default")
+    convex = r.string(f, sec, "convex", "kink")
 
     # optional tables
     try:
@@ -810,7 +818,7 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
     return Scenario(name=name, path=None if path is None else Path(path), robot=robot, controller=controller,
                     modes=modes, sequence=None if sequence is None else tuple(sequence), default=default,
                     contact=contact, measurement=measurement, simulation=simulation, source=source,
-                    relaxation=MappingProxyType(relaxation))
+                    relaxation=MappingProxyType(relaxation), convex=convex)
 
 
 def load_scenario(path: str | Path) -> Scenario:

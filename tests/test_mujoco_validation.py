@@ -61,28 +61,32 @@ def test_surface_chains_are_convex():
         assert np.all(np.diff(slopes) <= 1e-12)
 
 
-def test_ledge_finger3r_regression():
-    """MuJoCo ledge trace (noise-free) -> featloc detection + localization within 3 ms / 1 mm of MuJoCo's truth
-    at the concave foot, and within the measured 4 ms / 1 mm at the convex top, where MuJoCo's sphere rolls
-    over the edge for ~25 ms instead of featloc's instantaneous impact (docs/mujoco.md)."""
+@pytest.mark.parametrize("robot, model", [("finger3r", "chamfer"), ("omni", "flight")])
+def test_ledge_regression(robot, model):
+    """MuJoCo ledge trace (noise-free) -> featloc detection + localization with ``convex="auto"`` within the
+    issue's 3 ms / 1 mm of MuJoCo's truth at both corners.  At the convex top the finger's 8 mm sphere rolls over
+    the edge (fitted as a chamfer) and the Omni's tip flies off it (fitted as a flight); with the paper's kink
+    the errors there were -3.2 ms (finger) and +10.3 ms / 2.2 mm (Omni), see docs/mujoco.md."""
     from _common import LOCALIZE, initial_guess, scenario_path
 
     from featloc.detection import detect
 
-    sc = featloc.load_scenario(scenario_path("ledge", "finger3r"))
+    sc = featloc.load_scenario(scenario_path("ledge", robot))
     run = mv.simulate_mujoco(sc)
     d = run.diagnostics()
     assert d["max_penetration_mm"] < 0.1
     assert np.all(np.isfinite(run.truth.tau))
-    # the normal force at the samples: the finger presses with ~0.2-0.5 N while sliding (planned 0.3 N)
     assert run.normal_force.shape == run.trace.t.shape
-    assert 0.1 < np.median(run.normal_force[run.trace.t > 0.005]) < 1.0
+    if robot == "finger3r":  # the finger presses with ~0.2-0.5 N while sliding (planned 0.3 N)
+        assert 0.1 < np.median(run.normal_force[run.trace.t > 0.005]) < 1.0
     det = detect(sc, run.trace, localize_result=False)
     tau0, delta0, _ = initial_guess(sc, run.trace, det)
-    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, **LOCALIZE)
-    assert res.converged
+    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, convex="auto", **LOCALIZE)
+    assert res.converged, res.reason
+    assert res.sequence[2].startswith(model + ":")
+    assert len(res.features) == 2 and res.tau.size == 3
     tau_err = np.array([f.time for f in res.features]) - run.truth.tau
     pos_err = np.array([np.linalg.norm(f.position - p) for f, p in zip(res.features, run.truth.positions,
                                                                           strict=True)])
-    assert abs(tau_err[0]) <= 3e-3 and pos_err[0] <= 1e-3
-    assert abs(tau_err[1]) <= 4e-3 and pos_err[1] <= 1e-3
+    assert np.all(np.abs(tau_err) <= 3e-3), tau_err
+    assert np.all(pos_err <= 1e-3), pos_err
