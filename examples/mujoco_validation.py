@@ -85,7 +85,8 @@ def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1
         extra = {"from_truth": {"converged": bool(res_t.converged), "reason": res_t.reason,
                                 "iterations": int(res_t.iterations), "features": _errors(res_t, truth)}}
     return {"case": f"{kind}_{robot}", "kind": kind, "robot": robot, "noise": noise, "seed": seed,
-            "convex_model": convex, "sequence": list(det.sequence), "fitted_sequence": list(res.sequence), "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
+            "convex_model": convex, "sequence": list(det.sequence), "fitted_sequence": list(res.sequence),
+            "tau0": np.asarray(tau0).tolist(), "first_guess": origin,
             "converged": bool(res.converged), "reason": res.reason, "iterations": int(res.iterations),
             "cost": float(res.cost), "grad_norm": float(res.grad_norm),
             "mujoco": run.diagnostics(), "truth": truth.to_dict(), "features": features,

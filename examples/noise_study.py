@@ -6,6 +6,10 @@ count, the bias and SD of each tau estimate, and the mean standard error the Hes
 against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
 
     python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]
+                                   [--continuation 15]
+
+Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present (the stress
+study writes the same files, so the two can share a folder).
 """
 
 from __future__ import annotations
@@ -41,18 +45,57 @@ def trial(job):
             "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s}
 
 
+def trial_path(out: Path, sigma: float, seed: int) -> Path:
+    return out / "trials" / f"{sigma:g}_{seed}.json"
+
+
+def run_trial(job) -> dict:
+    """One trial ``(sigma, seed, out, continuation)``, saved at once so that an interrupted study resumes where
+    it stopped; an exception is recorded as a failed trial (a failure of the study, not hidden)."""
+    sigma, seed, out, continuation = job
+    try:
+        row = trial((sigma, seed, continuation))
+    except Exception as exc:
+        row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
+               "exception": True, "tau": [], "tau_std": [], "iterations": 0}
+    atomic_write_text(trial_path(Path(out), sigma, seed), json.dumps(row))
+    return row
+
+
+def run_trials(sigmas, trials: int, out: Path, continuation, workers: int, desc: str, quiet: bool,
+               noise_free_once: bool = False) -> list[dict]:
+    """Every trial of the study, run or read back: seeds 1000, 1001, ... per sigma (one at sigma 0 when
+    ``noise_free_once``: a noise-free trace is the same for every seed)."""
+    rows, todo = [], []
+    for s in sigmas:
+        for k in range(1 if noise_free_once and s == 0 else trials):
+            path = trial_path(out, s, 1000 + k)
+            if path.exists():
+                rows.append(json.loads(path.read_text()))
+            else:
+                todo.append((s, 1000 + k, str(out), continuation))
+    with ProcessPoolExecutor(max_workers=workers) as pool:
+        rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc=desc, quiet=quiet))
+    return rows
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--trials", type=int, default=30)
     ap.add_argument("--sigmas", default="0,0.02,0.04,0.06,0.08,0.1")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="noise_study")
+    ap.add_argument("--continuation", default="",
+                    help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
+                         "continuation); use a fresh --out for each setting")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     sigmas = [float(s) for s in args.sigmas.split(",")]
-    jobs = [(s, 1000 + k) for s in sigmas for k in range(args.trials if s > 0 else 1)]
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        rows = list(progress(pool.map(trial, jobs), total=len(jobs), desc="noise study", quiet=args.quiet))
+    continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
+    out = Path(args.out)
+    rows = run_trials(sigmas, args.trials, out, continuation, args.workers, "noise study", args.quiet,
+                      noise_free_once=True)
+    rows = [r for r in rows if r["sigma"] in sigmas]
     sd_mc, se_h = [], []
     print(f"{'sigma':>6} {'conv':>6} {'iter':>5} | " + " | ".join(
         f"tau{k + 1}: bias [ms]  SD [ms]  Hessian SE [ms]" for k in range(2)))
@@ -77,7 +120,6 @@ def main() -> None:
         resid = sd_mc[ok, k] - slope * s[ok]
         r2 = 1 - resid @ resid / max(((sd_mc[ok, k] - sd_mc[ok, k].mean()) ** 2).sum(), 1e-300)
         print(f"tau{k + 1}: SD = {slope * 1e3:.3f} ms per rad of noise (line through the origin, R^2 = {r2:.3f})")
-    out = Path(args.out)
     plot_noise_study(s, sd_mc, se_h, out / "fig9_noise_study.png")
     atomic_write_text(out / "noise_study.json", json.dumps({"trials": rows, "sigmas": sigmas,
                                                             "tau_sd": sd_mc.tolist(),

@@ -19,34 +19,16 @@ import json
 import math
 import sys
 from collections import Counter
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from featloc._io import atomic_write_text
-from featloc.report import progress
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from noise_study import trial  # noqa: E402  (the same trial, so the two studies agree by construction)
+from noise_study import run_trials  # noqa: E402  (the same trials and files, so the two studies agree)
 
 HORIZON = (0.0, 0.38)
-
-
-def trial_path(out: Path, sigma: float, seed: int) -> Path:
-    return out / "trials" / f"{sigma:g}_{seed}.json"
-
-
-def run_trial(job) -> dict:
-    """One trial, saved at once so that an interrupted study resumes where it stopped."""
-    sigma, seed, out, continuation = job
-    try:
-        row = trial((sigma, seed, continuation))
-    except Exception as exc:  # an exception is a failure of the study, recorded rather than hidden
-        row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
-               "exception": True, "tau": [], "tau_std": [], "iterations": 0}
-    atomic_write_text(trial_path(Path(out), sigma, seed), json.dumps(row))
-    return row
 
 
 def checks(row: dict) -> list[str]:
@@ -83,16 +65,7 @@ def main() -> None:
     out = Path(args.out)
     sigmas = [float(s) for s in args.sigmas.split(",")]
     continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
-    rows, todo = [], []
-    for s in sigmas:
-        for k in range(args.trials):
-            path = trial_path(out, s, 1000 + k)
-            if path.exists():
-                rows.append(json.loads(path.read_text()))
-            else:
-                todo.append((s, 1000 + k, str(out), continuation))
-    with ProcessPoolExecutor(max_workers=args.workers) as pool:
-        rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc="stress study", quiet=args.quiet))
+    rows = run_trials(sigmas, args.trials, out, continuation, args.workers, "stress study", args.quiet)
     summary = []
     for s in sigmas:
         sel = [r for r in rows if r["sigma"] == s]

@@ -428,9 +428,10 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
 
     ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper), by default the
-    scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
-    half the turn, ``r theta / (4 |u|)`` either side of the corner's ``tau0``, each starting with half its
-    delta.  ``"flight"``: the tip leaving the surface there and landing on the next face (same start).
+    scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  ``"chamfer"``: a round
+    tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of half the turn, ``r theta / (4 |u|)``
+    either side of the corner's ``tau0``, each starting with half its delta.  ``"flight"``: the tip leaving the
+    surface there and landing on the next face (the pair of times scored by cost, see :func:`_convex_start`).
     ``"auto"``: both, keeping the converged fit of lower cost (they have as many parameters).  ``tau0`` and
     ``delta0`` are still one per corner of ``sequence``; the result's sequence, tau and delta are the expanded
     ones, its features one per corner (such a corner's time is when the tip centre crosses its bisector).
@@ -493,7 +494,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
 def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequence, delta_window, **kwargs):
     """:func:`localize` with a chamfer or a flight at each convex corner (see its ``convex``)."""
     from .measurement import make_reference
-    from .rolling import KINDS, split_times, turn_angle, with_rolls
+    from .rolling import KINDS, with_rolls
 
     start = time.perf_counter()
     if convex not in (*KINDS, "auto"):

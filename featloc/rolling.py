@@ -82,7 +82,7 @@ def with_rolls(scenario, sequence, directions, kind: str = "chamfer",
         raise ValueError(f"need one direction per corner ({len(sequence) - 1}), got {len(directions)}")
     modes = dict(scenario.modes)
     seq, owner, rolled = [sequence[0]], [], []
-    for k, (a, b) in enumerate(zip(sequence[:-1], sequence[1:])):
+    for k, (a, b) in enumerate(zip(sequence[:-1], sequence[1:], strict=True)):
         convex = (radius > 0 or kind == "flight") and is_convex(modes[a], modes[b], directions[k])
         rolled.append(convex)
         if convex:

@@ -119,7 +119,7 @@ def test_flight_mode_is_the_free_arm_and_its_derivatives_match(ledge, gravity):
         assert np.allclose(pin.rnea(robot.model, robot.model.createData(), x[:n], x[n:], a), tau, atol=1e-10)
         assert md.contact_force(x, t, ws) == 0.0
         f, A, ft = md.derivatives(x, t, ws)
-        A_fd = fd_jacobian(lambda y: md.f(y, t, ws), x, 1e-6)
+        A_fd = fd_jacobian(lambda y, t=t: md.f(y, t, ws), x, 1e-6)
         assert np.max(np.abs(A - A_fd)) < 1e-6 * np.max(np.abs(A))
         ft_fd = (md.f(x, t + 1e-6, ws) - md.f(x, t - 1e-6, ws)) / 2e-6
         assert np.max(np.abs(ft - ft_fd)) < 1e-6 * max(np.max(np.abs(ft)), 1.0)

@@ -8,7 +8,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-import featloc
 from featloc.cli import with_convex
 from featloc.localization import LocalizationError, contact_point, localize
 from featloc.rolling import is_convex, is_roll, roll_mode, turn_angle, with_rolls
