@@ -621,8 +621,10 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
     def fit(seq, tau0, delta0) -> None:
         K = len(seq) - 1
+        # the order is chosen on the paper's kink model (one time per corner, as the starts it seeds); a convex
+        # corner model ([features] convex) refines the chosen hypothesis afterwards
         res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
-                       tol=tol, max_iter=max_iter)
+                       tol=tol, max_iter=max_iter, convex="kink")
         if seq in fits and not res.cost < fits[seq].cost:
             return  # a refit that found nothing better keeps the earlier fit
         rss = 2.0 * res.cost / dt
