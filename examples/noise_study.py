@@ -6,7 +6,7 @@ count, the bias and SD of each tau estimate, and the mean standard error the Hes
 against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
 
     python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]
-                                   [--continuation 15]
+                                   [--continuation 15] [--velocity-weight 0]
 
 Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present (the stress
 study writes the same files, so the two can share a folder).
@@ -31,18 +31,21 @@ SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 
 
 def trial(job):
-    """One trial: ``job = (sigma, seed)`` or ``(sigma, seed, continuation)`` (smoothing widths fitted first)."""
+    """One trial: ``job = (sigma, seed)``, ``(sigma, seed, continuation)`` (smoothing widths fitted first) or
+    ``(sigma, seed, continuation, velocity_weight)`` (Q on qdot relative to q; 1 is the paper's Q = I)."""
     sigma, seed, *rest = job
     continuation = tuple(rest[0]) if rest else ()
+    velocity_weight = float(rest[1]) if len(rest) > 1 else 1.0
     sc = featloc.load_scenario(SCENARIO)
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=sigma, seed=seed)
-    if sigma > 0:
-        sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0 if sigma > 0 else 0.0,
+                                                velocity_weight=velocity_weight))
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
     res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation)
     return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
             "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
-            "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s}
+            "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s, "continuation": list(continuation),
+            "velocity_weight": velocity_weight}
 
 
 def trial_path(out: Path, sigma: float, seed: int) -> Path:
@@ -50,11 +53,11 @@ def trial_path(out: Path, sigma: float, seed: int) -> Path:
 
 
 def run_trial(job) -> dict:
-    """One trial ``(sigma, seed, out, continuation)``, saved at once so that an interrupted study resumes where
-    it stopped; an exception is recorded as a failed trial (a failure of the study, not hidden)."""
-    sigma, seed, out, continuation = job
+    """One trial ``(sigma, seed, out, continuation, velocity_weight)``, saved at once so that an interrupted study
+    resumes where it stopped; an exception is recorded as a failed trial (a failure of the study, not hidden)."""
+    sigma, seed, out, continuation, velocity_weight = job
     try:
-        row = trial((sigma, seed, continuation))
+        row = trial((sigma, seed, continuation, velocity_weight))
     except Exception as exc:
         row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
                "exception": True, "tau": [], "tau_std": [], "iterations": 0}
@@ -63,7 +66,7 @@ def run_trial(job) -> dict:
 
 
 def run_trials(sigmas, trials: int, out: Path, continuation, workers: int, desc: str, quiet: bool,
-               noise_free_once: bool = False) -> list[dict]:
+               noise_free_once: bool = False, velocity_weight: float = 1.0) -> list[dict]:
     """Every trial of the study, run or read back: seeds 1000, 1001, ... per sigma (one at sigma 0 when
     ``noise_free_once``: a noise-free trace is the same for every seed)."""
     rows, todo = [], []
@@ -73,7 +76,7 @@ def run_trials(sigmas, trials: int, out: Path, continuation, workers: int, desc:
             if path.exists():
                 rows.append(json.loads(path.read_text()))
             else:
-                todo.append((s, 1000 + k, str(out), continuation))
+                todo.append((s, 1000 + k, str(out), continuation, velocity_weight))
     with ProcessPoolExecutor(max_workers=workers) as pool:
         rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc=desc, quiet=quiet))
     return rows
@@ -88,13 +91,16 @@ def main() -> None:
     ap.add_argument("--continuation", default="",
                     help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
                          "continuation); use a fresh --out for each setting")
+    ap.add_argument("--velocity-weight", type=float, default=1.0,
+                    help="Q on qdot relative to q (default 1: the paper's Q = I; 0: positions only); use a fresh "
+                         "--out for each setting")
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     sigmas = [float(s) for s in args.sigmas.split(",")]
     continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
     out = Path(args.out)
     rows = run_trials(sigmas, args.trials, out, continuation, args.workers, "noise study", args.quiet,
-                      noise_free_once=True)
+                      noise_free_once=True, velocity_weight=args.velocity_weight)
     rows = [r for r in rows if r["sigma"] in sigmas]
     sd_mc, se_h = [], []
     print(f"{'sigma':>6} {'conv':>6} {'iter':>5} | " + " | ".join(

@@ -360,10 +360,9 @@ def refine_start(scenario, reference, sequence, tau, candidates, *, max_moves: i
 
 
 def _reference(scenario, trace):
-    from .measurement import make_reference
+    from .measurement import scenario_reference
 
-    return make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
-                          measured_joints=scenario.measurement.measured_joints)
+    return scenario_reference(scenario, trace)
 
 
 _RELAX_KEYS = ("modes", "Q", "R", "max_passes", "max_iter", "inner_max_iter", "tol", "gtol", "inner_tol",

@@ -436,7 +436,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     ``delta0`` are still one per corner of ``sequence``; the result's sequence, tau and delta are the expanded
     ones, its features one per corner (such a corner's time is when the tip centre crosses its bisector).
     """
-    from .measurement import make_reference
+    from .measurement import scenario_reference
 
     start = time.perf_counter()
     convex = getattr(scenario, "convex", "kink") if convex is None else convex
@@ -450,8 +450,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
                                      sequence=sequence, weights=weights, substeps=substeps,
                                      estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale, **options)
     if reference is None:
-        reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
-                                   measured_joints=scenario.measurement.measured_joints)
+        reference = scenario_reference(scenario, trace)
     if estimate_x0 is None:
         estimate_x0 = scenario.measurement.smoothing_sigma > 0
     problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
@@ -493,7 +492,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
 
 def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequence, delta_window, **kwargs):
     """:func:`localize` with a chamfer or a flight at each convex corner (see its ``convex``)."""
-    from .measurement import make_reference
+    from .measurement import scenario_reference
     from .rolling import KINDS, with_rolls
 
     start = time.perf_counter()
@@ -502,8 +501,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
 
     robot = scenario.robot
     if reference is None:
-        reference = make_reference(trace, robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
-                                   measured_joints=scenario.measurement.measured_joints)
+        reference = scenario_reference(scenario, trace)
     seq = tuple(sequence if sequence is not None else (scenario.sequence or ()))
     try:
         tau0 = check_times(tau0, reference.t0, reference.tf, len(seq) - 1)

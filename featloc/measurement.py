@@ -627,7 +627,8 @@ def _align_to_robot(trace: Trace, robot: Robot) -> Trace:
 
 
 def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma: float = 0.0,
-                   measured_joints: Sequence[str] = (), spline_degree: int = 5) -> Reference:
+                   measured_joints: Sequence[str] = (), spline_degree: int = 5,
+                   velocity_weight: float = 1.0) -> Reference:
     """Build the continuous reference from a measured trace (paper Sec. III).
 
     1. With ``robot``: align the columns to ``robot.joint_names`` and convert the measured angles to model
@@ -636,8 +637,11 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
        (``scipy.ndimage.gaussian_filter1d``, ``mode="nearest"``); the paper uses 5.
     3. Interpolating spline of degree ``spline_degree`` (5 or 3) through the result; see :class:`Reference`.
 
-    ``measured_joints`` (names) selects the joints whose ``q`` and ``qdot`` enter the cost (weight 1); the
-    others get weight 0.  Empty means all joints are measured.
+    ``measured_joints`` (names) selects the joints whose ``q`` and ``qdot`` enter the cost (weight 1 on ``q``,
+    ``velocity_weight`` on ``qdot``); the others get weight 0.  Empty means all joints are measured.
+    ``velocity_weight`` 1 is the paper's ``Q = I``.  The reference's ``qdot`` is not measured but the spline's
+    derivative, and across an impulse its error is of the size of the jump (the position's is ``dt`` times
+    that): on the clean Section III trace it alone put tau_2 0.19 ms early, 0.04 ms with weight 0.
     """
     if not isinstance(trace, Trace):
         raise TypeError(f"make_reference expects a Trace, got {type(trace).__name__}")
@@ -665,4 +669,14 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
         m = np.array([1.0 if n in measured else 0.0 for n in names])
     else:
         m = np.ones(len(names))
-    return Reference(samples, np.concatenate([m, m]), spline_degree=spline_degree)
+    vw = float(velocity_weight)
+    if not math.isfinite(vw) or vw < 0:
+        raise ValueError(f"velocity_weight must be a finite number >= 0, got {velocity_weight}")
+    return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree)
+
+
+def scenario_reference(scenario, trace: Trace) -> Reference:
+    """:func:`make_reference` with the scenario's robot and ``[measurement]`` settings."""
+    ms = scenario.measurement
+    return make_reference(trace, scenario.robot, smoothing_sigma=ms.smoothing_sigma,
+                          measured_joints=ms.measured_joints, velocity_weight=ms.velocity_weight)

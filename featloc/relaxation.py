@@ -567,14 +567,13 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
     squared Newton decrement in the Gauss-Newton metric: zero exactly at a stationary point), or when the
     exact projected gradient (infinity norm, scaled variables; ``grad_norm``) is at most ``gtol``.
     """
-    from .measurement import make_reference
+    from .measurement import scenario_reference
 
     start = time.perf_counter()
     if reference is None:
         if trace is None:
             raise RelaxationError("give a trace or a reference")
-        reference = make_reference(trace, scenario.robot, smoothing_sigma=scenario.measurement.smoothing_sigma,
-                                   measured_joints=scenario.measurement.measured_joints)
+        reference = scenario_reference(scenario, trace)
     for name, value in (("max_passes", max_passes), ("max_iter", max_iter)):
         if int(value) != value or value < 0:
             raise RelaxationError(f"{name} must be an integer >= 0, got {value}")

@@ -303,6 +303,7 @@ class MeasurementSpec:
 
     smoothing_sigma: float = 0.0  # Gaussian filter sigma in samples (0 = none)
     measured_joints: tuple[str, ...] = ()  # empty = all joints measured
+    velocity_weight: float = 1.0  # Q on qdot relative to q (the paper's Q = I: 1)
 
     def __post_init__(self):
         s = self.smoothing_sigma
@@ -318,8 +319,12 @@ class MeasurementSpec:
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
             raise ScenarioError(f"[measurement] measured_joints: duplicate joint(s) {_fmt_names(dup)}")
+        vw = self.velocity_weight
+        if not _is_number(vw) or not math.isfinite(vw) or vw < 0:
+            raise ScenarioError(f"[measurement] velocity_weight: expected a finite number >= 0, got {vw!r}")
         object.__setattr__(self, "smoothing_sigma", float(s))
         object.__setattr__(self, "measured_joints", names)
+        object.__setattr__(self, "velocity_weight", float(vw))
 
 
 @dataclass(frozen=True, eq=False)
@@ -533,7 +538,7 @@ _ALLOWED: dict[str | None, tuple[str, ...]] = {
     "mode": ("angle_deg", "friction"),
     "features": ("sequence", "default", "convex"),
     "contact": ("friction_smoothing", "baumgarte"),
-    "measurement": ("smoothing_sigma", "measured_joints"),
+    "measurement": ("smoothing_sigma", "measured_joints", "velocity_weight"),
     "simulation": ("t0", "tf", "dt", "tau", "q0", "noise", "seed"),
 }
 
@@ -779,7 +784,8 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
         ms = r.table(d, sec)
         r.keys(ms, sec)
         measurement = MeasurementSpec(r.number(ms, sec, "smoothing_sigma", 0.0, " (samples)"),
-                                      tuple(r.strings(ms, sec, "measured_joints", [])))
+                                      tuple(r.strings(ms, sec, "measured_joints", [])),
+                                      r.number(ms, sec, "velocity_weight", 1.0))
         sec = "simulation"
         sm = r.table(d, sec)
         r.keys(sm, sec)
