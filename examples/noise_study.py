@@ -6,7 +6,7 @@ count, the bias and SD of each tau estimate, and the mean standard error the Hes
 against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
 
     python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]
-                                   [--continuation 15] [--velocity-weight 0]
+                                   [--continuation 15] [--velocity-weight 0] [--tol 1e-6]
 
 Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present (the stress
 study writes the same files, so the two can share a folder).
@@ -31,21 +31,24 @@ SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 
 
 def trial(job):
-    """One trial: ``job = (sigma, seed)``, ``(sigma, seed, continuation)`` (smoothing widths fitted first) or
-    ``(sigma, seed, continuation, velocity_weight)`` (Q on qdot relative to q; 1 is the paper's Q = I)."""
+    """One trial: ``job = (sigma, seed)`` or ``(sigma, seed, options)`` with ``options`` (a dict) holding
+    ``continuation`` (smoothing widths fitted first), ``velocity_weight`` (Q on qdot relative to q; 1 is the
+    paper's Q = I) and ``tol`` (the |DJ| tolerance)."""
     sigma, seed, *rest = job
-    continuation = tuple(rest[0]) if rest else ()
-    velocity_weight = float(rest[1]) if len(rest) > 1 else 1.0
+    options = dict(rest[0]) if rest else {}
+    continuation = tuple(options.get("continuation", ()))
+    velocity_weight = float(options.get("velocity_weight", 1.0))
+    tol = float(options.get("tol", 1e-5))
     sc = featloc.load_scenario(SCENARIO)
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=sigma, seed=seed)
     sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0 if sigma > 0 else 0.0,
                                                 velocity_weight=velocity_weight))
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
-    res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation)
+    res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation, tol=tol)
     return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
             "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
-            "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s, "continuation": list(continuation),
-            "velocity_weight": velocity_weight}
+            "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s, "options": {
+                "continuation": list(continuation), "velocity_weight": velocity_weight, "tol": tol}}
 
 
 def trial_path(out: Path, sigma: float, seed: int) -> Path:
@@ -53,11 +56,11 @@ def trial_path(out: Path, sigma: float, seed: int) -> Path:
 
 
 def run_trial(job) -> dict:
-    """One trial ``(sigma, seed, out, continuation, velocity_weight)``, saved at once so that an interrupted study
-    resumes where it stopped; an exception is recorded as a failed trial (a failure of the study, not hidden)."""
-    sigma, seed, out, continuation, velocity_weight = job
+    """One trial ``(sigma, seed, out, options)``, saved at once so that an interrupted study resumes where it
+    stopped; an exception is recorded as a failed trial (a failure of the study, not hidden)."""
+    sigma, seed, out, options = job
     try:
-        row = trial((sigma, seed, continuation, velocity_weight))
+        row = trial((sigma, seed, options))
     except Exception as exc:
         row = {"sigma": sigma, "seed": seed, "converged": False, "reason": f"exception: {exc!r}",
                "exception": True, "tau": [], "tau_std": [], "iterations": 0}
@@ -65,10 +68,10 @@ def run_trial(job) -> dict:
     return row
 
 
-def run_trials(sigmas, trials: int, out: Path, continuation, workers: int, desc: str, quiet: bool,
-               noise_free_once: bool = False, velocity_weight: float = 1.0) -> list[dict]:
+def run_trials(sigmas, trials: int, out: Path, options: dict, workers: int, desc: str, quiet: bool,
+               noise_free_once: bool = False) -> list[dict]:
     """Every trial of the study, run or read back: seeds 1000, 1001, ... per sigma (one at sigma 0 when
-    ``noise_free_once``: a noise-free trace is the same for every seed)."""
+    ``noise_free_once``: a noise-free trace is the same for every seed).  ``options``: see :func:`trial`."""
     rows, todo = [], []
     for s in sigmas:
         for k in range(1 if noise_free_once and s == 0 else trials):
@@ -76,10 +79,27 @@ def run_trials(sigmas, trials: int, out: Path, continuation, workers: int, desc:
             if path.exists():
                 rows.append(json.loads(path.read_text()))
             else:
-                todo.append((s, 1000 + k, str(out), continuation, velocity_weight))
+                todo.append((s, 1000 + k, str(out), options))
     with ProcessPoolExecutor(max_workers=workers) as pool:
         rows += list(progress(pool.map(run_trial, todo), total=len(todo), desc=desc, quiet=quiet))
     return rows
+
+
+def study_options(args) -> dict:
+    """The trial options from the command line (shared by this study and the stress study)."""
+    return {"continuation": [float(w) for w in args.continuation.split(",")] if args.continuation else [],
+            "velocity_weight": args.velocity_weight, "tol": args.tol}
+
+
+def add_study_arguments(ap) -> None:
+    ap.add_argument("--continuation", default="",
+                    help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
+                         "continuation); use a fresh --out for each setting")
+    ap.add_argument("--velocity-weight", type=float, default=1.0,
+                    help="Q on qdot relative to q (default 1: the paper's Q = I; 0: positions only); use a fresh "
+                         "--out for each setting")
+    ap.add_argument("--tol", type=float, default=1e-5,
+                    help="|DJ| tolerance (default 1e-5; positions only make J and DJ smaller: use 1e-6 there)")
 
 
 def main() -> None:
@@ -88,19 +108,13 @@ def main() -> None:
     ap.add_argument("--sigmas", default="0,0.02,0.04,0.06,0.08,0.1")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", default="noise_study")
-    ap.add_argument("--continuation", default="",
-                    help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
-                         "continuation); use a fresh --out for each setting")
-    ap.add_argument("--velocity-weight", type=float, default=1.0,
-                    help="Q on qdot relative to q (default 1: the paper's Q = I; 0: positions only); use a fresh "
-                         "--out for each setting")
+    add_study_arguments(ap)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     sigmas = [float(s) for s in args.sigmas.split(",")]
-    continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
     out = Path(args.out)
-    rows = run_trials(sigmas, args.trials, out, continuation, args.workers, "noise study", args.quiet,
-                      noise_free_once=True, velocity_weight=args.velocity_weight)
+    rows = run_trials(sigmas, args.trials, out, study_options(args), args.workers, "noise study", args.quiet,
+                      noise_free_once=True)
     rows = [r for r in rows if r["sigma"] in sigmas]
     sd_mc, se_h = [], []
     print(f"{'sigma':>6} {'conv':>6} {'iter':>5} | " + " | ".join(

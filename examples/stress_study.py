@@ -9,7 +9,7 @@ checks, and the bias/SD of the converged estimates; writes ``stress_study.json``
 Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipped when present.
 
     python examples/stress_study.py [--trials 100] [--sigmas 0.1,0.15,0.2] [--workers 1] [--out stress_study]
-                                    [--continuation 15]
+                                    [--continuation 15] [--velocity-weight 0] [--tol 1e-6]
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ import numpy as np
 from featloc._io import atomic_write_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from noise_study import run_trials  # noqa: E402  (the same trials and files, so the two studies agree)
+from noise_study import add_study_arguments, run_trials, study_options  # noqa: E402  (the same trials and files, so the two studies agree)
 
 HORIZON = (0.0, 0.38)
 
@@ -57,15 +57,12 @@ def main() -> None:
     ap.add_argument("--sigmas", default="0.1,0.15,0.2")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--out", default="stress_study")
-    ap.add_argument("--continuation", default="",
-                    help="smoothing widths (samples, comma-separated) fitted first, coarse to fine (localize's "
-                         "continuation); use a fresh --out for each setting")
+    add_study_arguments(ap)
     ap.add_argument("--quiet", action="store_true")
     args = ap.parse_args()
     out = Path(args.out)
     sigmas = [float(s) for s in args.sigmas.split(",")]
-    continuation = tuple(float(w) for w in args.continuation.split(",")) if args.continuation else ()
-    rows = run_trials(sigmas, args.trials, out, continuation, args.workers, "stress study", args.quiet)
+    rows = run_trials(sigmas, args.trials, out, study_options(args), args.workers, "stress study", args.quiet)
     summary = []
     for s in sigmas:
         sel = [r for r in rows if r["sigma"] == s]

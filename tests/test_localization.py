@@ -11,6 +11,7 @@ from conftest import LEDGE
 from featloc.cli import main
 from featloc.localization import LocalizationError, localize, modified_hessian
 from featloc.measurement import read_trace
+from featloc.scenario import MeasurementSpec
 
 
 @pytest.fixture(scope="module")
@@ -18,6 +19,22 @@ def noise_free_result(ledge, ledge_trace):
     trace, truth = ledge_trace
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
     return localize(ledge, trace, [0.27, 0.35], delta0, substeps=2), truth
+
+
+def test_noise_free_positions_only_reach_the_truth_within_0_1_ms(ledge, ledge_trace):
+    """With Q on the positions only ([measurement] velocity_weight = 0) both impulse times are within the issue's
+    1e-4 s of the truth: with Q = I the spline's velocity across the jump (off by about the jump) leaves tau_2
+    0.19 ms early (test below), the positions' spline error is dt times smaller.  Without the velocity terms J
+    and its gradient are smaller too: at the default tol 1e-5 the run stops with tau_2 1 ms off, so tol is 1e-6
+    (seen: +0.036 ms; 1e-7: +0.005 ms)."""
+    trace, truth = ledge_trace
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=0.0, velocity_weight=0.0))
+    res = localize(sc, trace, [0.27, 0.35], truth.delta + 0.05 * np.sign(truth.delta), substeps=2, tol=1e-6)
+    assert res.converged, res.reason
+    assert res.iterations <= 16
+    assert np.all(np.abs(res.tau - truth.tau) < 1e-4), res.tau - truth.tau
+    assert res.history["method"][-2] == "newton"
+    assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)
 
 
 def test_noise_free_converges_to_truth(noise_free_result):
