@@ -428,13 +428,15 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
 
     ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper), by default the
-    scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  ``"chamfer"``: a round
-    tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of half the turn, ``r theta / (4 |u|)``
-    either side of the corner's ``tau0``, each starting with half its delta.  ``"flight"``: the tip leaving the
-    surface there and landing on the next face (the pair of times scored by cost, see :func:`_convex_start`).
-    ``"auto"``: both, keeping the converged fit of lower cost (they have as many parameters).  ``tau0`` and
-    ``delta0`` are still one per corner of ``sequence``; the result's sequence, tau and delta are the expanded
-    ones, its features one per corner (such a corner's time is when the tip centre crosses its bisector).
+    scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  Otherwise the kink model
+    is fitted first from ``tau0`` (one time per corner of ``sequence``), and each convex corner of that fit is
+    then crossed as ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
+    half the turn, ``r theta / (4 |u|)`` either side of the kink's time, each starting with half its jump; or
+    ``"flight"``: the tip leaving the surface there and landing on the next face (the pair of times scored by
+    cost, see :func:`_convex_start`); or ``"auto"``: both, keeping the converged fit of lower cost (they have
+    as many parameters).  The result's sequence, tau and delta are the expanded ones, its features one per
+    corner (such a corner's time is when the tip centre crosses its bisector); with no convex corner it is the
+    kink fit.
     """
     from .measurement import scenario_reference
 
@@ -508,36 +510,49 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
     except ValueError as exc:
         raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(seq)}, horizon of the trace "
                                 f"{reference.t0:g} .. {reference.tf:g} s)") from None
+    dt = float(np.median(np.diff(reference.samples.t)))
+    window = delta_window or 5 * dt
+    # the kink model first: its fit is the start of the corner models (one time and one jump per corner, where
+    # detection's first guesses may be much rougher), and the answer when no corner is convex
+    kink = localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq, delta_window=window,
+                    convex="kink", **kwargs)
+    bounds = np.concatenate(([reference.t0], kink.tau, [reference.tf]))
+    if kink.trajectory is not None and np.all(np.isfinite(kink.tau)) and np.all(np.isfinite(kink.delta)) \
+            and np.all(np.diff(bounds) > 4 * dt):
+        tau_c, delta_c = np.asarray(kink.tau, float), np.asarray(kink.delta, float)
+    else:
+        tau_c = tau0
+        delta_c = (initial_delta(reference, tau0, window) if delta0 is None
+                   else np.asarray(delta0, float).reshape(len(tau0), -1))
     n = robot.nv
     directions, speeds = [], []
-    for k, t in enumerate(tau0):
+    for k, t in enumerate(tau_c):
         x = np.asarray(reference(t), float)
         u = robot.tip_jacobian(x[:n]) @ x[n:]
         directions.append(float(scenario.modes[seq[k]].tangent @ u))
         speeds.append(float(np.hypot(u[0], u[2])))
-    dt = float(np.median(np.diff(reference.samples.t)))
-    window = delta_window or 5 * dt
-    corner_delta = (initial_delta(reference, tau0, window) if delta0 is None
-                    else np.asarray(delta0, float).reshape(len(tau0), -1))
-    gaps = np.diff(np.concatenate(([reference.t0], tau0, [reference.tf])))
+    gaps = np.diff(np.concatenate(([reference.t0], tau_c, [reference.tf])))
     best = None
     for kind in (KINDS if convex == "auto" else (convex,)):
         rolled = with_rolls(scenario, seq, directions, kind)
         if not any(rolled.rolled):
-            return localize(scenario, trace, tau0, delta0, reference=reference, sequence=seq,
-                            delta_window=window, convex="kink", **kwargs)
+            continue
         delta_r = []
         for k, is_convex in enumerate(rolled.rolled):
             # a chamfer's kinks each turn half; a flight leaves tangentially and lands with the corner's jump
-            pair = [0.5 * corner_delta[k]] * 2 if kind == "chamfer" else [0 * corner_delta[k], corner_delta[k]]
-            delta_r += pair if is_convex else [corner_delta[k]]
+            pair = [0.5 * delta_c[k]] * 2 if kind == "chamfer" else [0 * delta_c[k], delta_c[k]]
+            delta_r += pair if is_convex else [delta_c[k]]
         delta_r = np.array(delta_r)
-        tau_r = _convex_start(robot, scenario, rolled, reference, tau0, delta_r, speeds, gaps, dt,
+        tau_r = _convex_start(robot, scenario, rolled, reference, tau_c, delta_r, speeds, gaps, dt,
                               kwargs.get("substeps", 2))
-        res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
-                       sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
+        try:
+            res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
+                           sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
+        except LocalizationError:  # switches too close to start from (a failed kink fit's times)
+            continue
         if best is None or (res.converged, -res.cost) > (best.converged, -best.cost):
             best = res
+    best = kink if best is None else best
     best.elapsed_s = time.perf_counter() - start
     return best
 
