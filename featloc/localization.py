@@ -543,8 +543,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
             pair = [0.5 * delta_c[k]] * 2 if kind == "chamfer" else [0 * delta_c[k], delta_c[k]]
             delta_r += pair if is_convex else [delta_c[k]]
         delta_r = np.array(delta_r)
-        tau_r = _convex_start(robot, scenario, rolled, reference, tau_c, delta_r, speeds, gaps, dt,
-                              kwargs.get("substeps", 2))
+        tau_r = _convex_start(robot, rolled, reference, tau_c, delta_r, speeds, gaps, dt, kwargs.get("substeps", 2))
         try:
             res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
                            sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
@@ -557,21 +556,20 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
     return best
 
 
-def _convex_start(robot, scenario, rolled, reference, tau0, delta, speeds, gaps, dt, substeps) -> np.ndarray:
-    """First guess of the expanded impulse times (``delta``, the expanded first guess, is updated in place for
-    a flight's landing): each convex corner's two switches at ``tau0 - a`` and
-    ``tau0 + b``: a chamfer's a quarter roll ``r theta / (4 |u|)`` either side; a flight's lift-off 2 .. 15 ms
-    before and landing 2 .. 40 ms after, the pair of least trajectory cost (a flight's length depends on the
-    arm, not on the radius, and a kink fitted to a flight comes out late: seen +10 ms on the Omni)."""
-    from .rolling import split_times, turn_angle
+def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, substeps) -> np.ndarray:
+    """First guess of the expanded impulse times from one time per corner, ``tau0``: a chamfer's two kinks a
+    quarter roll, ``r theta / (4 |u|)``, either side of it; a flight's lift-off 2 .. 15 ms before and landing
+    2 .. 40 ms after it, the pair of least trajectory cost (a flight's length depends on the arm, not on the
+    radius, and a kink fitted to a flight comes out late: seen +10 ms on the Omni).  ``delta``, the expanded
+    first guess of the jumps, is updated in place with the chosen landing's measured jump."""
+    from .rolling import split_times
 
     seq = rolled.sequence
-    base = [k for k, c in enumerate(rolled.rolled) if c]
     half = np.zeros(len(tau0))
-    for k in base:
-        turn = robot.tip_radius * turn_angle(scenario.modes[seq[rolled.corner_of_switch.index(k)]],
-                                             rolled.scenario.modes[seq[rolled.corner_of_switch.index(k) + 2]])
-        half[k] = min(max(turn / (4 * max(speeds[k], 1e-6)), 2 * dt), 0.4 * gaps[k], 0.4 * gaps[k + 1])
+    for k, is_convex in enumerate(rolled.rolled):
+        if is_convex:
+            arc = robot.tip_radius * rolled.turn(k) / max(speeds[k], 1e-6)
+            half[k] = min(max(arc / 4, 2 * dt), 0.4 * gaps[k], 0.4 * gaps[k + 1])
     tau_r = split_times(rolled, tau0, half)
     flights = [j for j, name in enumerate(seq[1:-1]) if name.startswith("flight:")]
     if not flights:

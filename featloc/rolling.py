@@ -69,6 +69,12 @@ class RolledSequence:
     sequence: tuple[str, ...]
     corner_of_switch: tuple[int, ...]
     rolled: tuple[bool, ...]  # per original corner
+    original: tuple[str, ...] = ()  # the sequence before the insertions
+
+    def turn(self, k: int) -> float:
+        """The turn (rad) of the direction of travel at original corner ``k``."""
+        modes = self.scenario.modes
+        return turn_angle(modes[self.original[k]], modes[self.original[k + 1]])
 
 
 def with_rolls(scenario, sequence, directions, kind: str = "chamfer",
@@ -93,7 +99,7 @@ def with_rolls(scenario, sequence, directions, kind: str = "chamfer",
         seq.append(b)
         owner.append(k)
     return RolledSequence(scenario.replace(modes=modes) if any(rolled) else scenario, tuple(seq), tuple(owner),
-                          tuple(rolled))
+                          tuple(rolled), sequence)
 
 
 def split_times(rolled: RolledSequence, tau, half_durations) -> np.ndarray:
