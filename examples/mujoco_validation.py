@@ -119,16 +119,25 @@ def format_case(case: dict) -> str:
     return "\n".join(lines)
 
 
+def convex_model(case: dict) -> str:
+    """The convex-corner model a case's fit used: ``chamfer`` or ``flight`` (from its fitted sequence), else
+    ``kink``."""
+    kinds = {name.split(":", 1)[0] for name in case.get("fitted_sequence", []) if ":" in name}
+    return "+".join(sorted(kinds)) or "kink"
+
+
 def summary_table(cases: list[dict]) -> str:
     """One line per feature over all cases (Markdown), as in ``docs/mujoco.md``."""
-    rows = ["| case | feature | τ error [ms] | ± [ms] | position error [mm] | converged | from truth + 5 ms: "
-            "τ error [ms] | position error [mm] | converged |", "|---|---|---|---|---|---|---|---|---|"]
+    rows = ["| case | convex model | feature | τ error [ms] | ± [ms] | position error [mm] | converged | from "
+            "truth + 5 ms: τ error [ms] | position error [mm] | converged |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for c in cases:
         t = c.get("from_truth", {"features": [], "converged": False})
         for i, f in enumerate(c["features"]):
             g = t["features"][i] if i < len(t["features"]) else {"tau_err_ms": float("nan"), "pos_err_mm": float("nan")}
-            rows.append(f"| {c['case']} | {f['k']}: {f['from']}→{f['to']} | {f['tau_err_ms']:+.2f} | "
-                        f"{f['tau_std_ms']:.2f} | {f['pos_err_mm']:.3f} | {'yes' if c['converged'] else 'no'} | "
+            rows.append(f"| {c['case']} | {convex_model(c)} | {f['k']}: {f['from']}→{f['to']} | "
+                        f"{f['tau_err_ms']:+.2f} | {f['tau_std_ms']:.2f} | {f['pos_err_mm']:.3f} | "
+                        f"{'yes' if c['converged'] else 'no'} | "
                         f"{g['tau_err_ms']:+.2f} | {g['pos_err_mm']:.3f} | {'yes' if t['converged'] else 'no'} |")
     return "\n".join(rows)
 
