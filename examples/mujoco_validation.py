@@ -3,12 +3,14 @@
 For each surface (ledge, bump, hole, friction) and robot (finger3r, omni) the scenario's robot, surface, tip
 sphere, PD controller and desired path are simulated in MuJoCo (``featloc.mujoco_validation``: soft contact,
 Coulomb cone, 0.1 ms steps), the joint angles are sampled at 1 kHz (optionally with seeded Gaussian noise), and
-featloc detects and localizes the features with its rigid hybrid model exactly as the surface examples do
-(``examples/_common.py``: detection, the cost-scored first guess, localization).  The table gives, per
-feature, the time error against MuJoCo's ground truth (the tip centre crossing the corner's bisector line) and
-the distance of the reported surface point from the corner of MuJoCo's surface.  See ``docs/mujoco.md``.
+featloc detects and localizes the features with its rigid hybrid model (``featloc.detect``: detection, the
+cost-scored first guess, localization, the next start when that fit fails; ``--convex`` sets how convex corners
+are modelled, default ``auto``).  The table gives, per feature, the time error against MuJoCo's ground truth
+(the tip centre crossing the corner's bisector line) and the distance of the reported surface point from the
+corner of MuJoCo's surface.  See ``docs/mujoco.md``.
 
     python examples/mujoco_validation.py [--noise 0.002] [--seed 1] [--cases ledge_finger3r ...] [--out DIR]
+                                         [--convex auto]
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import LOCALIZE, ROBOTS, initial_guess, scenario_path  # noqa: E402
+from _common import LOCALIZE, ROBOTS, scenario_path  # noqa: E402
 
 import featloc  # noqa: E402
 from featloc._io import atomic_write_text, to_json  # noqa: E402
@@ -72,9 +74,8 @@ def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1
         sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     from featloc.detection import detect
 
-    det = detect(sc, run.trace, localize_result=False)
-    tau0, delta0, origin = initial_guess(sc, run.trace, det)
-    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, convex=convex, **LOCALIZE)
+    det = detect(sc, run.trace, localize_options={**LOCALIZE, "convex": convex})
+    res, tau0, origin = det.localization, det.start_tau0, det.start
     truth = run.truth
     features = _errors(res, truth)
     for k, f in enumerate(features):

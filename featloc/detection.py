@@ -336,13 +336,16 @@ def refine_start(scenario, reference, sequence, tau, candidates, *, max_moves: i
     candidate times, by the same cost, removes that all-or-nothing choice."""
     cost, tau, delta, _ = _scored_start(scenario, reference, sequence, {"start": tau})
     pool = np.unique(np.round(np.asarray(candidates, float).ravel(), 9))
+    # a move keeps half a sample from the neighbours: the same grid time from two hypotheses can differ in its
+    # last bit, and two impulses 1e-17 s apart are a valid order yet no start (seen on the Omni bump)
+    gap = 0.5 * float(np.median(np.diff(np.asarray(reference.samples.t, float))))
     moves = 0
     for _ in range(2 * tau.size if max_moves is None else max_moves):
         trials = {}
         for j in range(tau.size):
             lo = tau[j - 1] if j else -np.inf
             hi = tau[j + 1] if j + 1 < tau.size else np.inf
-            for c in pool[(pool > lo) & (pool < hi) & (np.abs(pool - tau[j]) > 1e-9)]:
+            for c in pool[(pool > lo + gap) & (pool < hi - gap) & (np.abs(pool - tau[j]) > gap)]:
                 trial = tau.copy()
                 trial[j] = c
                 trials[(j, float(c))] = trial
@@ -431,24 +434,58 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     delta0 = impulse_magnitudes(rel, tau0, impulse_window)
     result = DetectionResult(seq, tau0, delta0, t, rel.weights, rel.v, rel.modes, switches, spikes, rel,
                              sequence_given=given is not None, schedule_times=schedule)
+    starts = {}
     try:
         starts = start_hypotheses(result, reference, len(seq) - 1)
-        result.start_tau0, result.start_delta0, result.start = best_start(scenario, reference, seq, starts)
-        if refine and len(seq) > 1:
-            pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
-                                  + [switches, spikes] + ([] if schedule is None else [schedule]))
-            _, tau_r, delta_r, changed = refine_start(scenario, reference, seq, result.start_tau0, pool)
-            if changed:
-                result.start_tau0, result.start_delta0 = tau_r, delta_r
-                result.start = f"{result.start}, refined per feature"
+        pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
+                              + [switches, spikes] + ([] if schedule is None else [schedule]))
+        result.start_tau0, result.start_delta0, result.start = _refined_start(
+            scenario, reference, seq, starts, pool if refine else None)
     except (DetectionError, ValueError):
         result.start_tau0, result.start_delta0 = tau0, delta0
     if localize_result:
         opts = dict(localize_options or {})
-        result.localization = localize(scenario, trace, result.start_tau0, result.start_delta0, sequence=seq,
-                                       reference=reference, substeps=substeps, **opts)
+
+        def fit(tau, delta):
+            return localize(scenario, trace, tau, delta, sequence=seq, reference=reference, substeps=substeps,
+                            **opts)
+
+        result.localization = fit(result.start_tau0, result.start_delta0)
+        if not result.localization.converged and len(starts) > 1:
+            # the cost-scored start is a heuristic: when its fit fails, the other hypotheses get their turn, in
+            # the order of their cost (seen: the Omni bump's cheapest start led to a stall, the next converged)
+            ranked = []
+            for name, tau in starts.items():
+                try:
+                    ranked.append((_scored_start(scenario, reference, seq, {name: tau})[0], name))
+                except DetectionError:
+                    continue
+            for _, name in sorted(ranked):
+                if name == result.start.split(",")[0]:
+                    continue
+                tau_s, delta_s, label = _refined_start(scenario, reference, seq, {name: starts[name]},
+                                                       pool if refine else None)
+                res = fit(tau_s, delta_s)
+                if res.converged or res.cost < result.localization.cost:
+                    result.localization = res
+                    result.start_tau0, result.start_delta0 = tau_s, delta_s
+                    result.start = f"{label} (the cheaper start's fit did not converge)"
+                if res.converged:
+                    break
     result.elapsed_s = time.perf_counter() - start
     return result
+
+
+def _refined_start(scenario, reference, seq, starts: dict, pool) -> tuple[np.ndarray, np.ndarray, str]:
+    """The cheapest of ``starts`` (:func:`best_start`), refined per feature among ``pool``'s times
+    (:func:`refine_start`) unless ``pool`` is None: ``(tau0, delta0, label)``."""
+    tau, delta, label = best_start(scenario, reference, seq, starts)
+    if pool is not None and len(seq) > 1:
+        _, tau_r, delta_r, changed = refine_start(scenario, reference, seq, tau, pool)
+        if changed:
+            return tau_r, delta_r, f"{label}, refined per feature"
+    return tau, delta, label
+
 
 
 # --------------------------------------------------------------------------------------------------------

@@ -67,7 +67,7 @@ def test_ledge_regression(robot, model):
     issue's 3 ms / 1 mm of MuJoCo's truth at both corners.  At the convex top the finger's 8 mm sphere rolls over
     the edge (fitted as a chamfer) and the Omni's tip flies off it (fitted as a flight); with the paper's kink
     the errors there were -3.2 ms (finger) and +10.3 ms / 2.2 mm (Omni), see docs/mujoco.md."""
-    from _common import LOCALIZE, initial_guess, scenario_path
+    from _common import LOCALIZE, scenario_path
 
     from featloc.detection import detect
 
@@ -79,9 +79,7 @@ def test_ledge_regression(robot, model):
     assert run.normal_force.shape == run.trace.t.shape
     if robot == "finger3r":  # the finger presses with ~0.2-0.5 N while sliding (planned 0.3 N)
         assert 0.1 < np.median(run.normal_force[run.trace.t > 0.005]) < 1.0
-    det = detect(sc, run.trace, localize_result=False)
-    tau0, delta0, _ = initial_guess(sc, run.trace, det)
-    res = featloc.localize(sc, run.trace, tau0, delta0, sequence=det.sequence, convex="auto", **LOCALIZE)
+    res = detect(sc, run.trace, localize_options={**LOCALIZE, "convex": "auto"}).localization
     assert res.converged, res.reason
     assert res.sequence[2].startswith(model + ":")
     assert len(res.features) == 2 and res.tau.size == 3
