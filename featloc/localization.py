@@ -434,9 +434,9 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     half the turn, ``r theta / (4 |u|)`` either side of the kink's time, each starting with half its jump; or
     ``"flight"``: the tip leaving the surface there and landing on the next face (the pair of times scored by
     cost, see :func:`_convex_start`); or ``"auto"``: both, keeping the converged fit of lower cost (they have
-    as many parameters).  The result's sequence, tau and delta are the expanded ones, its features one per
-    corner (such a corner's time is when the tip centre crosses its bisector); with no convex corner it is the
-    kink fit.
+    as many parameters), then with two or more convex corners each one's other model in turn (greedy).  The
+    result's sequence, tau and delta are the expanded ones, its features one per corner (such a corner's time
+    is when the tip centre crosses its bisector); with no convex corner it is the kink fit.
     """
     from .measurement import scenario_reference
 
@@ -532,25 +532,43 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
         directions.append(float(scenario.modes[seq[k]].tangent @ u))
         speeds.append(float(np.hypot(u[0], u[2])))
     gaps = np.diff(np.concatenate(([reference.t0], tau_c, [reference.tf])))
-    best = None
-    for kind in (KINDS if convex == "auto" else (convex,)):
-        rolled = with_rolls(scenario, seq, directions, kind)
+
+    def fit(kinds):
+        rolled = with_rolls(scenario, seq, directions, kinds)
         if not any(rolled.rolled):
-            continue
+            return None
         delta_r = []
         for k, is_convex in enumerate(rolled.rolled):
             # a chamfer's kinks each turn half; a flight leaves tangentially and lands with the corner's jump
-            pair = [0.5 * delta_c[k]] * 2 if kind == "chamfer" else [0 * delta_c[k], delta_c[k]]
+            pair = [0.5 * delta_c[k]] * 2 if kinds[k] == "chamfer" else [0 * delta_c[k], delta_c[k]]
             delta_r += pair if is_convex else [delta_c[k]]
         delta_r = np.array(delta_r)
         tau_r = _convex_start(robot, rolled, reference, tau_c, delta_r, speeds, gaps, dt, kwargs.get("substeps", 2))
         try:
-            res = localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
-                           sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
+            return localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
+                            sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
         except LocalizationError:  # switches too close to start from (a failed kink fit's times)
-            continue
-        if best is None or (res.converged, -res.cost) > (best.converged, -best.cost):
-            best = res
+            return None
+
+    def better(a, b) -> bool:
+        return b is None or (a is not None and (a.converged, -a.cost) > (b.converged, -b.cost))
+
+    K = len(tau_c)
+    best, best_kinds = None, None
+    for kind in (KINDS if convex == "auto" else (convex,)):
+        res = fit([kind] * K)
+        if better(res, best):
+            best, best_kinds = res, [kind] * K
+    if convex == "auto" and best is not None:
+        # corners of one surface need not be crossed alike (seen: the Omni rolls into a hole and flies out of
+        # it): from the better uniform choice, each convex corner's other model is tried in turn (greedy)
+        convex_corners = [k for k, c in enumerate(with_rolls(scenario, seq, directions, "flight").rolled) if c]
+        for k in convex_corners if len(convex_corners) > 1 else ():
+            kinds = list(best_kinds)
+            kinds[k] = "flight" if kinds[k] == "chamfer" else "chamfer"
+            res = fit(kinds)
+            if better(res, best):
+                best, best_kinds = res, kinds
     best = kink if best is None else best
     best.elapsed_s = time.perf_counter() - start
     return best

@@ -77,22 +77,23 @@ class RolledSequence:
         return turn_angle(modes[self.original[k]], modes[self.original[k + 1]])
 
 
-def with_rolls(scenario, sequence, directions, kind: str = "chamfer",
-               radius: float | None = None) -> RolledSequence:
-    """Insert a ``kind`` mode (:func:`roll_mode`) at each convex corner of ``sequence``.  ``directions[k]`` is
-    the sign of the tip's velocity along the tangent of the segment before corner ``k``.  A chamfer needs a
-    round tip: with ``radius`` (default ``[robot] tip_radius``) 0 there are none; a flight needs none."""
+def with_rolls(scenario, sequence, directions, kind="chamfer", radius: float | None = None) -> RolledSequence:
+    """Insert a ``kind`` mode (:func:`roll_mode`; one kind, or one per corner) at each convex corner of
+    ``sequence``.  ``directions[k]`` is the sign of the tip's velocity along the tangent of the segment before
+    corner ``k``.  A chamfer needs a round tip: with ``radius`` (default ``[robot] tip_radius``) 0 there are
+    none; a flight needs none."""
     sequence = tuple(sequence)
     radius = float(scenario.robot.tip_radius if radius is None else radius)
     if len(directions) != len(sequence) - 1:
         raise ValueError(f"need one direction per corner ({len(sequence) - 1}), got {len(directions)}")
+    kinds = [kind] * len(directions) if isinstance(kind, str) else list(kind)
     modes = dict(scenario.modes)
     seq, owner, rolled = [sequence[0]], [], []
     for k, (a, b) in enumerate(zip(sequence[:-1], sequence[1:], strict=True)):
-        convex = (radius > 0 or kind == "flight") and is_convex(modes[a], modes[b], directions[k])
+        convex = (radius > 0 or kinds[k] == "flight") and is_convex(modes[a], modes[b], directions[k])
         rolled.append(convex)
         if convex:
-            roll = roll_mode(scenario.modes[a], scenario.modes[b], kind)
+            roll = roll_mode(scenario.modes[a], scenario.modes[b], kinds[k])
             modes.setdefault(roll.name, roll)
             seq.append(roll.name)
             owner.append(k)
