@@ -88,3 +88,24 @@ def test_ledge_regression(robot, model):
                                                                           strict=True)])
     assert np.all(np.abs(tau_err) <= 3e-3), tau_err
     assert np.all(pos_err <= 1e-3), pos_err
+
+
+def test_bump_omni_from_detection():
+    """The Omni's bump from detection alone: its tip flies off both convex corners, and the cost-scored first
+    guess alone does not lead to convergence there (seen: a stall; detection then fits its next hypothesis).
+    Every corner within 3 ms and 1 mm of MuJoCo's truth (docs/mujoco.md)."""
+    from _common import LOCALIZE, scenario_path
+
+    from featloc.detection import detect
+
+    sc = featloc.load_scenario(scenario_path("bump", "omni"))
+    run = mv.simulate_mujoco(sc)
+    det = detect(sc, run.trace, localize_options={**LOCALIZE, "convex": "auto"})
+    res = det.localization
+    assert res.converged, (det.start, res.reason)
+    assert len(res.features) == 4
+    tau_err = np.array([f.time for f in res.features]) - run.truth.tau
+    pos_err = np.array([np.linalg.norm(f.position - p) for f, p in zip(res.features, run.truth.positions,
+                                                                          strict=True)])
+    assert np.all(np.abs(tau_err) <= 3e-3), tau_err
+    assert np.all(pos_err <= 1e-3), pos_err
