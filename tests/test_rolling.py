@@ -115,3 +115,22 @@ def test_scenario_file_sets_the_convex_model(tmp_path):
     (tmp_path / "bad.toml").write_text(text.replace(features, features + '\nconvex = "arc"'), encoding="utf-8")
     with pytest.raises(ScenarioError, match=r"bad.toml: \[features\] convex: expected one of"):
         load_scenario(tmp_path / "bad.toml")
+
+
+def test_cli_convex_option(finger, tmp_path):
+    """``featloc localize --convex chamfer``: the JSON has the chamfered sequence and one feature per corner."""
+    import json
+
+    from featloc.cli import main
+    from featloc.measurement import write_trace
+
+    trace, truth = _truth_trace(finger, "chamfer", (-0.006, 0.006))
+    write_trace(tmp_path / "trace.csv", trace)
+    out = tmp_path / "res.json"
+    tau0 = ",".join(f"{t:.4f}" for t in np.asarray(finger.simulation.tau) + 0.003)
+    status = main(["localize", str(LEDGE_FINGER), str(tmp_path / "trace.csv"), "--tau0", tau0, "--tol", "1e-4",
+                   "--convex", "chamfer", "--json", str(out)])
+    doc = json.loads(out.read_text())
+    assert status == 0 and doc["converged"]
+    assert doc["sequence"][2] == "chamfer:slope->flat" and len(doc["tau"]) == 3
+    assert [(f["from"], f["to"]) for f in doc["features"]] == [("flat", "slope"), ("slope", "flat")]
