@@ -23,14 +23,13 @@ fits the candidate hypotheses with the localization and compares them by BIC (se
 from __future__ import annotations
 
 import itertools
-import math
 import time
 from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.signal import find_peaks
 
-from .localization import LocalizationResult, localize
+from .localization import LocalizationResult, bic, bic_terms, localize
 from .relaxation import RelaxationResult, relax
 
 
@@ -645,11 +644,8 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     if candidates is None:
         candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
     t_grid = np.asarray(reference.samples.t, float)
-    dt = float(np.median(np.diff(t_grid)))
-    n_meas = int(np.count_nonzero(reference.weights))
-    n_obs = n_meas * t_grid.size
     sigma = float(scenario.measurement.smoothing_sigma)
-    n_eff = n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * sigma)
+    _, n_eff, dt = bic_terms(reference, sigma)
     m = reference.n
     seqs = sorted((tuple(c) for c in candidates), key=len)
     rows: dict[tuple[str, ...], Candidate] = {}
@@ -666,9 +662,8 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         rss = 2.0 * res.cost / dt
         p = K * (1 + m)
         # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
-        bic = n_eff * math.log(max(rss, 1e-300) / n_obs) + p * math.log(n_eff) if np.isfinite(rss) else math.inf
-        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, float(bic), bool(res.converged),
-                              np.asarray(res.tau))
+        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, bic(res.cost, p, reference, sigma),
+                              bool(res.converged), np.asarray(res.tau))
         if np.isfinite(res.cost) and res.trajectory is not None:
             fits[seq] = res
 

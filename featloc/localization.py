@@ -8,6 +8,7 @@ by forward kinematics at ``q(tau_k)`` (Section II).
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -433,8 +434,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     then crossed as ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
     half the turn, ``r theta / (4 |u|)`` either side of the kink's time, each starting with half its jump; or
     ``"flight"``: the tip leaving the surface there and landing on the next face (the pair of times scored by
-    cost, see :func:`_convex_start`); or ``"auto"``: both, keeping the converged fit of lower cost (they have
-    as many parameters), then with two or more convex corners each one's other model in turn (greedy).  The
+    cost, see :func:`_convex_start`); or ``"auto"``: both, then with two or more convex corners each one's other
+    model in turn (greedy), keeping among these and the kink fit a converged one of least BIC (:func:`bic`).  The
     result's sequence, tau and delta are the expanded ones, its features one per corner (such a corner's time
     is when the tip centre crosses its bisector); with no convex corner it is the kink fit.
     """
@@ -550,8 +551,15 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
         except LocalizationError:  # switches too close to start from (a failed kink fit's times)
             return None
 
+    sigma_g = scenario.measurement.smoothing_sigma
+
     def better(a, b) -> bool:
-        return b is None or (a is not None and (a.converged, -a.cost) > (b.converged, -b.cost))
+        # converged first, then BIC: a corner model has two more switches' parameters than the kink, and a
+        # converged fit of higher cost than the kink's is a worse local fit (seen: a flight over a 0.5 mm tip's
+        # roll, +6.4 ms, at 6x the kink's cost)
+        def key(r):
+            return (r.converged, -bic(r.cost, r.tau.size + r.delta.size, reference, sigma_g))
+        return b is None or (a is not None and key(a) > key(b))
 
     K = len(tau_c)
     best, best_kinds = None, None
@@ -569,9 +577,30 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
             res = fit(kinds)
             if better(res, best):
                 best, best_kinds = res, kinds
+    if convex == "auto" and better(kink, best):
+        best = kink
     best = kink if best is None else best
     best.elapsed_s = time.perf_counter() - start
     return best
+
+
+def bic_terms(reference, smoothing_sigma: float) -> tuple[int, float, float]:
+    """``(n_obs, n_eff, dt)`` of the BIC of fits to ``reference``: the measured scalar residuals, their effective
+    number after a Gaussian smoothing of ``smoothing_sigma`` samples (``n_obs / (2 sqrt(pi) sigma_G)``), and the
+    sample step."""
+    t = np.asarray(reference.samples.t, float)
+    n_obs = int(np.count_nonzero(reference.weights)) * t.size
+    return n_obs, n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * float(smoothing_sigma)), float(np.median(np.diff(t)))
+
+
+def bic(cost: float, n_params: int, reference, smoothing_sigma: float) -> float:
+    """``n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` (see :func:`bic_terms`); +inf for a fit
+    without a finite cost.  The model-order selection's criterion (docs/detection.md)."""
+    n_obs, n_eff, dt = bic_terms(reference, smoothing_sigma)
+    rss = 2.0 * cost / dt
+    if not np.isfinite(rss):
+        return math.inf
+    return n_eff * math.log(max(rss, 1e-300) / n_obs) + n_params * math.log(n_eff)
 
 
 def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, substeps) -> np.ndarray:

@@ -11,7 +11,7 @@ import pytest
 from featloc.cli import with_convex
 from featloc.localization import LocalizationError, contact_point, localize
 from featloc.rolling import is_convex, is_roll, roll_mode, turn_angle, with_rolls
-from featloc.scenario import Mode, ScenarioError, load_scenario
+from featloc.scenario import MeasurementSpec, Mode, ScenarioError, load_scenario
 from featloc.simulation import simulate_trace
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -87,10 +87,18 @@ def test_convex_corner_models_recover_their_own_truth(finger, kind, split):
 
 
 def test_auto_keeps_the_better_model(finger):
+    """``auto`` picks the flight on a flight's trace, and the kink on a noisy kink's (the corner models' extra
+    parameters do not pay there, by BIC; on a noise-free trace of the kink model itself BIC has no noise to
+    weigh them against, and a flight was seen to win)."""
     trace, truth = _truth_trace(finger, "flight", (0.0, 0.015))
-    res = localize(finger.replace(convex="auto"), trace, np.asarray(finger.simulation.tau) + 0.003, tol=1e-4,
-                   max_iter=40)
+    tau0 = np.asarray(finger.simulation.tau) + 0.003
+    res = localize(finger.replace(convex="auto"), trace, tau0, tol=1e-4, max_iter=40)
     assert res.converged and res.sequence[2].startswith("flight:")
+    trace, truth = simulate_trace(finger, finger.simulation.tau, noise=0.002, seed=1)
+    noisy = finger.replace(convex="auto", measurement=MeasurementSpec(smoothing_sigma=5.0))
+    res = localize(noisy, trace, tau0, tol=1e-4, max_iter=40)
+    assert res.converged and res.sequence == finger.sequence
+    np.testing.assert_allclose(res.tau, truth.tau, atol=2e-3)
 
 
 def test_convex_option_is_checked(finger, ledge_trace):
