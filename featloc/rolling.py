@@ -1,4 +1,4 @@
-"""Convex corners rolled over by a round tip, as a chamfer (beyond the paper).
+"""Convex corners crossed by a round tip: a roll as a chamfer, or a flight (beyond the paper).
 
 The paper's modes are straight segments: at every corner the tip's path has a kink and the velocity an
 impulse.  That is exact for a point tip, and at a concave corner for a round one too (the sphere goes from
@@ -17,6 +17,12 @@ quarter of the roll (``r theta / (4 |u|)``) either side of its middle.  The corn
 through the contact points at both kinks meet (:func:`featloc.localization.contact_point`), its time when the
 centre crosses the corner's bisector.  Whether a corner is convex follows from the faces and the direction of
 travel.
+
+A heavier arm flies off a convex edge instead (seen in MuJoCo: the Omni's tip up to 0.9 mm off for 38-76 ms,
+and a kink came out ~10 ms late, near the landing).  The *flight* mode is the arm without contact
+(:class:`featloc.dynamics.FlightDynamics`) from a lift-off to a plastic landing on the next face; the same two
+impulse times and the same feature rule apply.  ``localize(convex="auto")`` chooses per corner among the kink,
+the chamfer and the flight by BIC.
 """
 
 from __future__ import annotations
