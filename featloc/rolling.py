@@ -21,8 +21,8 @@ travel.
 A heavier arm flies off a convex edge instead (seen in MuJoCo: the Omni's tip up to 0.9 mm off for 38-76 ms,
 and a kink came out ~10 ms late, near the landing).  The *flight* mode is the arm without contact
 (:class:`featloc.dynamics.FlightDynamics`) from a lift-off to a plastic landing on the next face; the same two
-impulse times and the same feature rule apply.  ``localize(convex="auto")`` chooses per corner among the kink,
-the chamfer and the flight by BIC.
+impulse times and the same feature rule apply.  ``localize(convex="auto")`` keeps the kink fit or a choice
+of chamfer or flight per convex corner, whichever converged fit has the least BIC.
 """
 
 from __future__ import annotations
