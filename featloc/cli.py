@@ -103,7 +103,7 @@ def add_convex_argument(parser) -> None:
 
     parser.add_argument("--convex", choices=CONVEX_MODELS, default=None,
                         help="how the tip crosses a convex corner: a kink (the paper), a round tip's roll as a "
-                             "chamfer, a flight, or auto (kink, chamfer or flight per corner, by BIC); default: "
+                             "chamfer, a flight, or auto (the kink, or chamfer or flight per corner, by BIC); default: "
                              "the scenario's [features] convex")
 
 
