@@ -151,8 +151,8 @@ def main(argv: list[str] | None = None) -> int:
                     help=f"subset of {' '.join(CASES)}")
     ap.add_argument("--out", default="mujoco-validation", help="folder for results.json")
     ap.add_argument("--convex", default="auto", choices=CONVEX_MODELS,
-                    help="featloc's model of a convex corner (default auto: a chamfer or a flight, the better fit; "
-                         "kink: the paper's)")
+                    help="featloc's model of a convex corner (default auto: the kink, or a chamfer or a flight per "
+                         "corner, by BIC; kink: the paper's)")
     ap.add_argument("--no-from-truth", action="store_true",
                     help="skip the second localization from the true times + 5 ms (about halves the run time)")
     args = ap.parse_args(argv)

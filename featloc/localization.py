@@ -459,11 +459,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
                             estimate_x0=estimate_x0)
     K = problem.K
-    try:
-        tau0 = check_times(tau0, problem.grid[0], problem.grid[-1], K)
-    except ValueError as exc:
-        raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(problem.sequence)}, horizon of the trace "
-                                f"{problem.grid[0]:g} .. {problem.grid[-1]:g} s)") from None
+    tau0 = _checked_tau0(tau0, problem.grid[0], problem.grid[-1], problem.sequence)
     if delta0 is None:
         dt = float(np.median(np.diff(reference.samples.t)))
         delta0 = initial_delta(reference, tau0, delta_window or 5 * dt)
@@ -493,6 +489,15 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     return _result(scenario, problem, p, tau0, delta0, info, elapsed)
 
 
+def _checked_tau0(tau0, t0: float, tf: float, sequence) -> np.ndarray:
+    """``tau0`` checked for ``sequence`` on the horizon ``(t0, tf)``; a :class:`LocalizationError` naming both."""
+    try:
+        return check_times(tau0, t0, tf, len(sequence) - 1)
+    except ValueError as exc:
+        raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(sequence)}, horizon of the trace "
+                                f"{t0:g} .. {tf:g} s)") from None
+
+
 def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequence, delta_window, **kwargs):
     """:func:`localize` with a chamfer or a flight at each convex corner (see its ``convex``)."""
     from .measurement import scenario_reference
@@ -506,11 +511,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
     if reference is None:
         reference = scenario_reference(scenario, trace)
     seq = tuple(sequence if sequence is not None else (scenario.sequence or ()))
-    try:
-        tau0 = check_times(tau0, reference.t0, reference.tf, len(seq) - 1)
-    except ValueError as exc:
-        raise LocalizationError(f"tau0: {exc} (sequence {' -> '.join(seq)}, horizon of the trace "
-                                f"{reference.t0:g} .. {reference.tf:g} s)") from None
+    tau0 = _checked_tau0(tau0, reference.t0, reference.tf, seq)
     dt = float(np.median(np.diff(reference.samples.t)))
     window = delta_window or 5 * dt
     # the kink model first: its fit is the start of the corner models (one time and one jump per corner, where
@@ -544,7 +545,8 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
             pair = [0.5 * delta_c[k]] * 2 if kinds[k] == "chamfer" else [0 * delta_c[k], delta_c[k]]
             delta_r += pair if is_convex else [delta_c[k]]
         delta_r = np.array(delta_r)
-        tau_r = _convex_start(robot, rolled, reference, tau_c, delta_r, speeds, gaps, dt, kwargs.get("substeps", 2))
+        tau_r = _convex_start(robot, rolled, reference, tau_c, delta_r, speeds, gaps, dt, window,
+                              kwargs.get("substeps", 2))
         try:
             return localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
                             sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)
@@ -603,7 +605,7 @@ def bic(cost: float, n_params: int, reference, smoothing_sigma: float) -> float:
     return n_eff * math.log(max(rss, 1e-300) / n_obs) + n_params * math.log(n_eff)
 
 
-def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, substeps) -> np.ndarray:
+def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, window, substeps) -> np.ndarray:
     """First guess of the expanded impulse times from one time per corner, ``tau0``: a chamfer's two kinks a
     quarter roll, ``r theta / (4 |u|)``, either side of it; a flight's lift-off 2 .. 15 ms before and landing
     2 .. 40 ms after it, the pair of least trajectory cost (a flight's length depends on the arm, not on the
@@ -631,7 +633,7 @@ def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, subst
                 trial[j] = tau0[k] - min(before, 0.8 * gaps[k])
                 trial[j + 1] = tau0[k] + min(later, 0.8 * gaps[k + 1])
                 d = delta.copy()
-                d[j + 1] = initial_delta(reference, trial[j + 1:j + 2], 5 * dt)[0]  # the landing's own jump
+                d[j + 1] = initial_delta(reference, trial[j + 1:j + 2], window)[0]  # the landing's own jump
                 try:
                     cost = problem.cost(problem.pack(trial, d))
                 except (FloatingPointError, ValueError):  # diverged, or times out of order
