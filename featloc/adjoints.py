@@ -21,7 +21,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .dynamics import DynamicsWorkspace
+from . import _native
+from .dynamics import DynamicsWorkspace, desired_arrays
 from .hybrid import HybridSystem, HybridTrajectory
 from .loss import Loss, as_loss
 
@@ -41,11 +42,16 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
                             second_order: bool, accurate: bool = False):
     """A = D1f (and the tensor D1^2 a) at every node and step midpoint of every segment; D2f at segment ends."""
     out = []
+    native = ws.native()
     for seg in traj.segments:
         mode = system.modes[seg.mode]
         xm = seg.x_mid()
         tm = seg.t[:-1] + 0.5 * seg.h
         m, nx = seg.x.shape
+        params = mode.native_params() if native is not None else None
+        if params is not None:
+            out.append(_native_linearization(native, mode, params, seg, xm, tm, second_order, accurate))
+            continue
         A_nodes = np.empty((m, nx, nx))
         A_mid = np.empty((m - 1, nx, nx))
         ft_ends = []
@@ -71,6 +77,21 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
             T_nodes = T_mid = None
         out.append((A_nodes, A_mid, T_nodes, T_mid, xm, ft_ends))
     return out
+
+
+def _native_linearization(native, mode, params, seg, xm, tm, second_order: bool, accurate: bool):
+    """:func:`_segment_linearizations` for one segment by the native kernels (same quantities, same scheme)."""
+    qd, qd_dot = desired_arrays(mode.controller.desired, seg.t)
+    A_nodes, ft, T_nodes = native.linearize(params, seg.x, qd, qd_dot, second=second_order, central=accurate,
+                                            fd_step=mode.fd_step)
+    qd, qd_dot = desired_arrays(mode.controller.desired, tm)
+    A_mid, _, T_mid = native.linearize(params, xm, qd, qd_dot, second=second_order and accurate, central=True,
+                                       fd_step=mode.fd_step, want_ft=False)
+    if second_order and not accurate:
+        T_mid = 0.5 * (T_nodes[:-1] + T_nodes[1:])
+    if not second_order:
+        T_nodes = T_mid = None
+    return A_nodes, A_mid, T_nodes, T_mid, xm, [ft[0], ft[-1]]
 
 
 def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | Loss | None = None,
@@ -113,7 +134,11 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         e_nodes = seg.x - seg.xr_nodes
         e_mid = xm - seg.xr_mid
         h = seg.h
-        for k in range(len(h) - 1, -1, -1):
+        lib = _native.kernels() if (Qm is not None and ws.native() is not None) else None
+        if lib is not None:
+            _native.backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None,
+                             T_mid if hessian else None, e_nodes, e_mid, loss.weights)
+        for k in range(len(h) - 1, -1, -1) if lib is None else ():
             hk = h[k]
             if hessian:
                 k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
@@ -158,8 +183,12 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         return AdjointResult(grad, None, psi_at, None, None)
 
     # ---- state transitions between consecutive impulses (forward RK4 on the same nodes) ------------
+    lib = _native.kernels() if ws.native() is not None else None
+
     def segment_transition(k: int) -> np.ndarray:
         A_nodes, A_mid = lin[k][0], lin[k][1]
+        if lib is not None:
+            return _native.transition(lib, segs[k].h, A_nodes, A_mid)
         P = np.eye(nx)
         for j, hj in enumerate(segs[k].h):
             k1 = A_nodes[j] @ P

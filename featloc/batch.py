@@ -51,8 +51,9 @@ DASK_CONNECT_TIMEOUT = "10s"  # how long to wait for the scheduler at --schedule
 # systems of a few joints, recursions over a few hundred steps), where OpenBLAS's own threads only compete with
 # the other workers for the cores: on the 2-core machine one short-trace detection took 10.4 s with OpenBLAS's
 # default threads and 3.7 s with one (docs/batch.md).  Dask's workers set the same variables
-# (distributed's nanny "pre-spawn-environ").  Values the user has set are kept.
-WORKER_ENV = ONE_BLAS_THREAD
+# (distributed's nanny "pre-spawn-environ").  The native kernels' linearization threads likewise: the workers
+# already fill the cores.  Values the user has set are kept.
+WORKER_ENV = {**ONE_BLAS_THREAD, "FEATLOC_THREADS": "1"}
 
 
 class BatchError(ValueError):

@@ -18,7 +18,8 @@ from ._io import atomic_write_text, to_json
 
 # Modules that add their own subcommands with ``register_cli(subparsers)`` (each sets ``func`` to a
 # ``f(args) -> int``), so that features live in the module of their concept, not in one big CLI file.
-PLUGIN_MODULES: tuple[str, ...] = ("featloc.report", "featloc.view3d", "featloc.detection", "featloc.batch")
+PLUGIN_MODULES: tuple[str, ...] = ("featloc.report", "featloc.view3d", "featloc.detection", "featloc.batch",
+                                   "featloc._native")
 
 
 def _floats(text: str, what: str) -> list[float]:

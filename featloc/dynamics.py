@@ -107,6 +107,17 @@ class ModeDynamics:
         """A fresh workspace (Pinocchio Data and buffers) for evaluating this robot's modes."""
         return DynamicsWorkspace(self.robot)
 
+    def native_params(self) -> np.ndarray | None:
+        """This mode's parameters for the native kernels (``featloc/_native.cpp``), or ``None`` for a subclass
+        they do not implement (its own Python ``_solve`` then runs)."""
+        contact = _NATIVE_KINDS.get(type(self))
+        if contact is None:
+            return None
+        ctrl = self.controller
+        return np.concatenate(([contact], self.tangent, self.normal,
+                               [self.friction, self.friction_smoothing, self.baumgarte,
+                                float(ctrl.gravity_compensation)], ctrl.kp, self.velocity_gain)).astype(float)
+
     # -- evaluation -------------------------------------------------------------------------------------
     def _solve(self, ws: DynamicsWorkspace, q: np.ndarray, v: np.ndarray, t: float, inverse: bool = True):
         """Solve the KKT system at (q, v, t); fills ``ws`` with the quantities the derivatives reuse.
@@ -296,6 +307,19 @@ class FlightDynamics(ModeDynamics):
                 Minv @ (ctrl.kp * qd_dot))
 
 
+_NATIVE_KINDS = {ModeDynamics: 1.0, FlightDynamics: 0.0}  # the native kernels' contact flag per class
+
+
+def desired_arrays(desired, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(q_d, qdot_d) at the times ``t`` as (len(t), n) arrays (one vectorised spline call each)."""
+    q = np.asarray(desired.q(t), float)
+    qd = np.asarray(desired.qdot(t), float)
+    if q.ndim != 2 or q.shape[0] != t.size:  # a desired trajectory that only takes scalar times
+        q = np.array([np.asarray(desired.q(float(s)), float) for s in t])
+        qd = np.array([np.asarray(desired.qdot(float(s)), float) for s in t])
+    return np.ascontiguousarray(q), np.ascontiguousarray(qd)
+
+
 @dataclass(eq=False)
 class DynamicsWorkspace:
     """Mutable buffers for evaluating mode dynamics (the 'data' of the model/data split)."""
@@ -327,6 +351,24 @@ class DynamicsWorkspace:
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
         self._desired: dict = {}
+        self._native = None
+        self._native_checked = False
+
+    def native(self):
+        """This workspace's :class:`featloc._native.NativeRobot`, or ``None`` when the native path is off or
+        unavailable (decided once per workspace)."""
+        if not self._native_checked:
+            from . import _native
+
+            lib = _native.kernels()
+            self._native_checked = True
+            if lib is not None:
+                try:
+                    self._native = _native.NativeRobot(lib, self.robot)
+                except _native.NativeUnavailable:  # e.g. a joint with nq != nv: this robot stays on Python
+                    if _native.mode_setting() == "require":
+                        raise
+        return self._native
 
     def desired(self, desired, t: float):
         """(q_d(t), qdot_d(t)), cached by time: the RK4 stages, the derivative sweeps and every optimizer

@@ -13,7 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .dynamics import DynamicsWorkspace, ModeDynamics
+from .dynamics import DynamicsWorkspace, ModeDynamics, desired_arrays
 from .loss import Loss, as_loss
 
 
@@ -208,6 +208,19 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
         else:
             xr_nodes = np.zeros((m, nx))
             xr_mid = np.zeros((m - 1, nx))
+        native = ws.native() if (Q is not None or reference is None) else None
+        params = mode.native_params() if native is not None else None
+        if params is not None:
+            qd_nodes, _ = desired_arrays(mode.controller.desired, nodes)
+            qd_mid, _ = desired_arrays(mode.controller.desired, mids)
+            X, F, J_seg, finite = native.simulate(params, nodes, qd_nodes, qd_mid, x,
+                                                  *((xr_nodes, xr_mid, Q) if reference is not None else ()))
+            if not finite:
+                raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
+            J += J_seg
+            x = X[-1].copy()
+            segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
+            continue
         X = np.empty((m, nx))
         F = np.empty((m, nx))
         X[0] = x

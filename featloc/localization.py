@@ -141,8 +141,10 @@ class LocalizationProblem:
     def cost(self, p: np.ndarray, ws=None) -> float:
         return self.trajectory(p, ws).cost
 
-    def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None) -> tuple[HybridTrajectory, AdjointResult]:
-        traj = self.trajectory(p, ws)
+    def derivatives(self, p: np.ndarray, hessian: bool = True, ws=None,
+                    traj: HybridTrajectory | None = None) -> tuple[HybridTrajectory, AdjointResult]:
+        """The trajectory at ``p`` (``traj`` when the caller has just simulated it) and its adjoint result."""
+        traj = self.trajectory(p, ws) if traj is None else traj
         with np.errstate(over="ignore", invalid="ignore"):  # an overflowing Hessian sweep is checked by optimize
             return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
                                        initial_state=self.estimate_x0)
@@ -314,7 +316,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 z_newton, pd = np.full_like(g, np.nan), False
             # automatic: the (modified) Newton step first, steepest descent when its line search fails
             use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
-            best = None  # (J_new, alpha, z, method)
+            best = None  # (J_new, alpha, z, method, trajectory)
             for method in (("newton", "steepest") if use_newton else ("steepest",)):
                 z = z_newton if method == "newton" else -g
                 slope = float(g @ z)
@@ -336,14 +338,16 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 alpha = min(alpha, 0.95 * a_max)
                 for _ in range(max_backtracks):
                     try:
-                        Jn = problem.cost(p + alpha * z, ws)
+                        trial = problem.trajectory(p + alpha * z, ws)
+                        Jn = trial.cost
                     except (FloatingPointError, ValueError):  # divergence, or times no longer valid
-                        Jn = np.inf
+                        trial, Jn = None, np.inf
                     if np.isfinite(Jn) and Jn <= J + armijo_c * alpha * slope:
                         if method == "steepest":
                             sd_alpha = alpha * 4.0
                         if best is None or Jn < best[0]:
-                            best = (Jn, alpha, z, method if (method == "steepest" or pd) else "quasi-newton")
+                            best = (Jn, alpha, z, method if (method == "steepest" or pd) else "quasi-newton",
+                                    trial)
                         break
                     alpha *= 0.5
                 if best is not None and (pd or not use_newton):
@@ -354,11 +358,11 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 hist["step"].append(0.0)
                 hist["method"].append("failed")
                 break
-            _, alpha, z, method = best
+            _, alpha, z, method, trial = best
             hist["step"].append(float(alpha * np.linalg.norm(z)))
             hist["method"].append(method)
             p = p + alpha * z
-            traj, res = problem.derivatives(p, hessian=True, ws=ws)
+            traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=trial)  # the accepted trial's trajectory
     except FloatingPointError as exc:
         reason = f"simulation diverged: {exc}"
     if not converged:

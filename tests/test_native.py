@@ -1,0 +1,152 @@
+"""Native kernels (featloc/_native.cpp): the same numbers as the Python reference path, and their own
+derivatives against finite differences.  These tests fail, not skip, when the kernels cannot be built: set
+FEATLOC_NATIVE=0 to run the suite on the Python path alone."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import fd_jacobian
+
+from featloc import _native
+from featloc.adjoints import sensitivities
+from featloc.dynamics import JointPD, ModeDynamics, desired_arrays
+from featloc.hybrid import simulate
+from featloc.localization import build_problem
+from featloc.measurement import make_reference
+from featloc.scenario import Mode
+from featloc.simulation import simulate_trace
+
+pytestmark = pytest.mark.skipif(_native.mode_setting() == "off", reason="FEATLOC_NATIVE=0: Python path only")
+
+
+@pytest.fixture(scope="module")
+def lib():
+    return _native.load()
+
+
+def _modes(ledge, gravity: bool):
+    ctrl = JointPD.from_spec(ledge.controller)
+    ctrl = JointPD(ctrl.kp, ctrl.kd, ctrl.desired, gravity)
+    modes = [ModeDynamics.from_mode(ledge.robot, m, ctrl, ledge.contact) for m in ledge.modes.values()]
+    modes.append(ModeDynamics.from_mode(ledge.robot, Mode("off", 20.0, 0.3, contact=False), ctrl, ledge.contact))
+    return modes
+
+
+def _states(ledge, k: int, seed: int):
+    rng = np.random.default_rng(seed)
+    q0 = ledge.simulation_q0
+    return [np.concatenate((q0 + 0.05 * rng.standard_normal(q0.size), 0.5 * rng.standard_normal(q0.size)))
+            for _ in range(k)]
+
+
+@pytest.mark.parametrize("gravity", [False, True])
+def test_point_quantities_match_python(lib, ledge, gravity):
+    """f, D1f, D2f and D1^2 a (forward and central differences) in every contact mode and in flight."""
+    t = 0.17
+    for md in _modes(ledge, gravity):
+        native = _native.NativeRobot(lib, ledge.robot)
+        ws = md.workspace()
+        n = md.nv
+        qd, qd_dot = desired_arrays(md.controller.desired, np.array([t]))
+        for x in _states(ledge, 2, seed=5):
+            f, A, ft = md.derivatives(x, t, ws)
+            for central in (False, True):
+                fn, An, ftn, Tn = native.point(md.native_params(), x, qd[0], qd_dot[0], second=True,
+                                               central=central, fd_step=md.fd_step)
+                assert np.allclose(fn, md.f(x, t, ws), rtol=1e-11, atol=1e-11)
+                assert np.max(np.abs(An - A)) < 1e-10 * np.max(np.abs(A))
+                assert np.max(np.abs(ftn - ft)) < 1e-10 * max(np.max(np.abs(ft)), 1.0)
+                T = md.second_derivative(x, t, ws, A=A, central=central)
+                assert np.max(np.abs(Tn - T)) < 1e-7 * np.max(np.abs(T))
+                assert Tn.shape == (n, 2 * n, 2 * n)
+
+
+def test_native_derivatives_match_finite_differences(lib, ledge):
+    """The native D1f and D2f against central differences of the native f, D1^2 a against those of its D1f."""
+    native = _native.NativeRobot(lib, ledge.robot)
+    md = _modes(ledge, False)[1]
+    n = md.nv
+    t = 0.21
+    x = _states(ledge, 1, seed=9)[0]
+    des = md.controller.desired
+
+    def at(y, tt):
+        qd, qd_dot = desired_arrays(des, np.array([tt]))
+        return native.point(md.native_params(), y, qd[0], qd_dot[0], second=True, central=True,
+                            fd_step=md.fd_step)
+
+    f, A, ft, T = at(x, t)
+    A_fd = fd_jacobian(lambda y: at(y, t)[0], x, 1e-6)
+    assert np.max(np.abs(A - A_fd)) < 1e-6 * np.max(np.abs(A))
+    ft_fd = (at(x, t + 1e-6)[0] - at(x, t - 1e-6)[0]) / 2e-6
+    assert np.max(np.abs(ft - ft_fd)) < 1e-6 * max(np.max(np.abs(ft)), 1.0)
+    T_fd = fd_jacobian(lambda y: at(y, t)[1][n:], x, 1e-5)
+    assert np.max(np.abs(T - T_fd)) < 1e-6 * np.max(np.abs(T_fd))
+
+
+@pytest.fixture(scope="module")
+def problem_pair(ledge):
+    """The Section III problem on a noisy trace, built twice: native and Python workspaces."""
+    trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.01, seed=3)
+    ref = make_reference(trace, ledge.robot, smoothing_sigma=5)
+    pb = build_problem(ledge, ref)
+    p = pb.pack(truth.tau + np.array([0.004, -0.003]), truth.delta * 1.1)
+    return pb, p
+
+
+def _python_ws(pb, monkeypatch):
+    monkeypatch.setenv("FEATLOC_NATIVE", "0")
+    ws = pb.system.modes[0].workspace()
+    assert ws.native() is None
+    monkeypatch.undo()
+    return ws
+
+
+def test_trajectory_and_cost_match_python(problem_pair, monkeypatch):
+    pb, p = problem_pair
+    ws_py = _python_ws(pb, monkeypatch)
+    ws_nat = pb.system.modes[0].workspace()
+    assert ws_nat.native() is not None
+    a = pb.trajectory(p, ws_nat)
+    b = pb.trajectory(p, ws_py)
+    for sa, sb in zip(a.segments, b.segments):
+        assert np.max(np.abs(sa.x - sb.x)) < 1e-10 * np.max(np.abs(sb.x))
+        assert np.max(np.abs(sa.f - sb.f)) < 1e-9 * np.max(np.abs(sb.f))
+    assert abs(a.cost - b.cost) < 1e-10 * b.cost
+    # plastic impacts (the simulator's truth) go through the native segments too
+    tau = np.array([0.25, 0.33])
+    pa = simulate(pb.system, pb.initial_state(p), tau, None, pb.grid, ws=ws_nat)
+    pb_ = simulate(pb.system, pb.initial_state(p), tau, None, pb.grid, ws=ws_py)
+    assert np.allclose(pa.delta, pb_.delta, rtol=1e-9, atol=1e-12)
+
+
+@pytest.mark.parametrize("accurate", [False, True])
+def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
+    pb, p = problem_pair
+    ws_py = _python_ws(pb, monkeypatch)
+    ws_nat = pb.system.modes[0].workspace()
+    results = []
+    for ws in (ws_nat, ws_py):
+        traj = pb.trajectory(p, ws)
+        results.append(sensitivities(pb.system, traj, pb.reference, pb.weights, ws=ws, accurate=accurate,
+                                     initial_state=True))
+    a, b = results
+    assert np.max(np.abs(a.grad - b.grad)) < 1e-8 * np.max(np.abs(b.grad))
+    assert np.max(np.abs(a.hess - b.hess)) < 1e-7 * np.max(np.abs(b.hess))
+    assert np.max(np.abs(a.Phi - b.Phi)) < 1e-9 * np.max(np.abs(b.Phi))
+
+
+def test_settings_and_build_errors(tmp_path, monkeypatch):
+    monkeypatch.setenv("FEATLOC_NATIVE", "sometimes")
+    with pytest.raises(_native.NativeUnavailable, match="FEATLOC_NATIVE='sometimes'"):
+        _native.mode_setting()
+    monkeypatch.setenv("FEATLOC_THREADS", "0")
+    with pytest.raises(_native.NativeUnavailable, match="FEATLOC_THREADS"):
+        _native.threads()
+    # a broken compiler: a clear error, no library left in the cache
+    monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path))
+    monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
+    with pytest.raises(_native.NativeUnavailable, match="no-such-compiler"):
+        _native.build(verbose=False)
+    assert not list(tmp_path.glob("*.so"))
