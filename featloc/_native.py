@@ -38,7 +38,7 @@ _lock = threading.Lock()
 _state: dict = {}
 
 
-class NativeUnavailable(RuntimeError):
+class NativeUnavailableError(RuntimeError):
     """The native kernels could not be built or loaded (the message says why)."""
 
 
@@ -51,7 +51,7 @@ def mode_setting() -> str:
         return "require"
     if raw in ("", "auto"):
         return "auto"
-    raise NativeUnavailable(f"FEATLOC_NATIVE={raw!r}: expected auto, 0/off or 1/require")
+    raise NativeUnavailableError(f"FEATLOC_NATIVE={raw!r}: expected auto, 0/off or 1/require")
 
 
 def threads() -> int:
@@ -61,9 +61,9 @@ def threads() -> int:
         try:
             value = int(raw)
         except ValueError:
-            raise NativeUnavailable(f"FEATLOC_THREADS={raw!r}: expected a positive integer") from None
+            raise NativeUnavailableError(f"FEATLOC_THREADS={raw!r}: expected a positive integer") from None
         if value < 1:
-            raise NativeUnavailable(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
+            raise NativeUnavailableError(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
         return value
     return max(1, min(2, os.cpu_count() or 1))
 
@@ -74,7 +74,7 @@ def _pinocchio_prefix() -> Path:
     for parent in Path(pinocchio.__file__).resolve().parents:
         if (parent / "include" / "pinocchio").is_dir() and (parent / "lib").is_dir():
             return parent
-    raise NativeUnavailable(f"Pinocchio's C++ headers were not found above {pinocchio.__file__} "
+    raise NativeUnavailableError(f"Pinocchio's C++ headers were not found above {pinocchio.__file__} "
                             "(the pip wheel 'pin' ships them)")
 
 
@@ -85,13 +85,13 @@ def _eigen_include(prefix: Path) -> Path:
     for c in candidates:
         if c and (Path(c) / "Eigen" / "Core").is_file():
             return Path(c)
-    raise NativeUnavailable("Eigen's headers were not found (pip install cmeel-eigen, or set EIGEN_INCLUDE_DIR)")
+    raise NativeUnavailableError("Eigen's headers were not found (pip install cmeel-eigen, or set EIGEN_INCLUDE_DIR)")
 
 
 def _compiler() -> str:
     cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
     if not cxx:
-        raise NativeUnavailable("no C++ compiler found (set CXX, or install g++)")
+        raise NativeUnavailableError("no C++ compiler found (set CXX, or install g++)")
     return cxx
 
 
@@ -150,10 +150,10 @@ def build(verbose: bool = True) -> Path:
             try:
                 proc = subprocess.run(cmd, capture_output=True, text=True)
             except OSError as exc:
-                raise NativeUnavailable(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
+                raise NativeUnavailableError(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
             if proc.returncode != 0:
                 tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
-                raise NativeUnavailable(f"compiling {SOURCE.name} failed (exit {proc.returncode}):\n{tail}")
+                raise NativeUnavailableError(f"compiling {SOURCE.name} failed (exit {proc.returncode}):\n{tail}")
             os.replace(tmp, path)
         finally:
             if os.path.exists(tmp):
@@ -181,7 +181,7 @@ _SIGNATURES = {
 
 
 def load():
-    """The loaded library, building it first if needed; raises :class:`NativeUnavailable`."""
+    """The loaded library, building it first if needed; raises :class:`NativeUnavailableError`."""
     with _lock:
         if "lib" in _state:
             return _state["lib"]
@@ -192,11 +192,11 @@ def load():
             for name, (res, args) in _SIGNATURES.items():
                 fn = getattr(lib, name)
                 fn.restype, fn.argtypes = res, args
-        except NativeUnavailable as exc:
+        except NativeUnavailableError as exc:
             _state["error"] = exc
             raise
         except (OSError, AttributeError) as exc:
-            _state["error"] = NativeUnavailable(f"loading the native kernels failed: {exc}")
+            _state["error"] = NativeUnavailableError(f"loading the native kernels failed: {exc}")
             raise _state["error"] from exc
         _state["lib"] = lib
         return lib
@@ -209,7 +209,7 @@ def kernels():
         return None
     try:
         return load()
-    except NativeUnavailable as exc:
+    except NativeUnavailableError as exc:
         if setting == "require":
             raise
         if not _state.get("warned"):
@@ -235,7 +235,7 @@ class NativeRobot:
         self._lib = lib
         handle = lib.fl_robot_new(robot.model.saveToString().encode(), int(robot.tip_frame_id))
         if not handle:
-            raise NativeUnavailable(f"the native kernels could not load the model: {self._error()}")
+            raise NativeUnavailableError(f"the native kernels could not load the model: {self._error()}")
         self.handle = handle
         self.nv = int(lib.fl_robot_nv(handle))
         # 0/1: the point Jacobian's derivative from Pinocchio's kinematic Hessian (checked at load against the
@@ -318,7 +318,7 @@ def status() -> dict:
         return {**info, "available": False, "reason": "FEATLOC_NATIVE=0"}
     try:
         load()
-    except NativeUnavailable as exc:
+    except NativeUnavailableError as exc:
         return {**info, "available": False, "reason": str(exc)}
     return {**info, "available": True, "library": str(library_path())}
 

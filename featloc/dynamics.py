@@ -365,7 +365,7 @@ class DynamicsWorkspace:
             if lib is not None:
                 try:
                     self._native = _native.NativeRobot(lib, self.robot)
-                except _native.NativeUnavailable:  # e.g. a joint with nq != nv: this robot stays on Python
+                except _native.NativeUnavailableError:  # e.g. a joint with nq != nv: this robot stays on Python
                     if _native.mode_setting() == "require":
                         raise
         return self._native

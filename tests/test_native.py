@@ -110,7 +110,7 @@ def test_trajectory_and_cost_match_python(problem_pair, monkeypatch):
     assert ws_nat.native() is not None
     a = pb.trajectory(p, ws_nat)
     b = pb.trajectory(p, ws_py)
-    for sa, sb in zip(a.segments, b.segments):
+    for sa, sb in zip(a.segments, b.segments, strict=True):
         assert np.max(np.abs(sa.x - sb.x)) < 1e-10 * np.max(np.abs(sb.x))
         assert np.max(np.abs(sa.f - sb.f)) < 1e-9 * np.max(np.abs(sb.f))
     assert abs(a.cost - b.cost) < 1e-10 * b.cost
@@ -139,14 +139,14 @@ def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
 
 def test_settings_and_build_errors(tmp_path, monkeypatch):
     monkeypatch.setenv("FEATLOC_NATIVE", "sometimes")
-    with pytest.raises(_native.NativeUnavailable, match="FEATLOC_NATIVE='sometimes'"):
+    with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_NATIVE='sometimes'"):
         _native.mode_setting()
     monkeypatch.setenv("FEATLOC_THREADS", "0")
-    with pytest.raises(_native.NativeUnavailable, match="FEATLOC_THREADS"):
+    with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_THREADS"):
         _native.threads()
     # a broken compiler: a clear error, no library left in the cache
     monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
-    with pytest.raises(_native.NativeUnavailable, match="no-such-compiler"):
+    with pytest.raises(_native.NativeUnavailableError, match="no-such-compiler"):
         _native.build(verbose=False)
     assert not list(tmp_path.glob("*.so"))
