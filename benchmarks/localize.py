@@ -3,7 +3,9 @@
 (a) ours (``localize``: steepest descent then Newton on the adjoint gradient and Hessian) vs
     ``scipy.optimize.minimize(method="BFGS")`` with finite-difference gradients of ``pb.cost`` -- same problem
     (substeps=2), same initial guess, BFGS capped at maxiter=200 and a wall-time guard;
-(b) real-time factor = wall time of our localization / trace duration (0.38 s);
+(b) real-time factor = wall time of our localization / trace duration (0.38 s), median of the repeats, at the
+    default 2 RK4 steps per sample and at 1; and the same localization on the Python path (``FEATLOC_NATIVE=0``,
+    the reference implementation of the native kernels) for the native/Python ratio;
 (c) time of one gradient+Hessian evaluation ``pb.derivatives(p, hessian=True)`` vs the sample step dt
     (substeps=1), with the exponent of a log-log fit;
 (d) the same time vs the number of impulses K = 1..6 on the 0.38 s trace (sequences alternating flat/slope);
@@ -16,6 +18,7 @@ Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SEC
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import time
 import warnings
@@ -145,10 +148,28 @@ def main(argv=None) -> int:
     r_cost = bf["cost"] / ours.cost
     print(f"  ratio BFGS/ours: wall {r_time:.2f}x, final cost {r_cost:.3g}x, iterations "
           f"{bf['nit']}/{ours.iterations}")
-    rtf = ours.elapsed_s / duration
-    per_it = ours.elapsed_s / max(ours.iterations, 1)
-    print(f"\n(b) real-time factor = {ours.elapsed_s:.2f} s / {duration:.2f} s = {rtf:.1f} "
-          f"({per_it:.2f} s per iteration incl. line search)")
+    print("\n(b) real-time factor (localization wall time / trace duration, median of the repeats)")
+    walls = {}
+    for ss in (2, 1):
+        runs = [localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=ss) for _ in range(repeat)]
+        walls[ss] = statistics.median(r.elapsed_s for r in runs)
+        r = runs[0]
+        print(f"  substeps={ss}: {walls[ss]:.3f} s / {duration:.2f} s = {walls[ss] / duration:.2f}  ({r.iterations} "
+              f"iterations, converged {r.converged}, |tau-tau*|max {np.max(np.abs(r.tau - truth.tau)):.2e} s; "
+              f"walls {', '.join(f'{x.elapsed_s:.3f}' for x in runs)} s)")
+    rtf = walls[2] / duration
+    saved = os.environ.get("FEATLOC_NATIVE")
+    os.environ["FEATLOC_NATIVE"] = "0"
+    try:
+        slow = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=2)
+    finally:
+        if saved is None:
+            os.environ.pop("FEATLOC_NATIVE")
+        else:
+            os.environ["FEATLOC_NATIVE"] = saved
+    r_native = slow.elapsed_s / walls[2]
+    print(f"  Python path (FEATLOC_NATIVE=0), substeps=2: {slow.elapsed_s:.2f} s ({slow.iterations} iterations, "
+          f"|tau - native tau|max {np.max(np.abs(slow.tau - ours.tau)):.1e} s): native is {r_native:.1f}x faster")
 
     # (c) ---------------------------------------------------------------------------------------------------
     print("\n(c) gradient+Hessian time vs dt (substeps=1, evaluated at the true tau, delta)")
@@ -209,7 +230,10 @@ def main(argv=None) -> int:
           f"{r_time:.2f}×{' (lower bound)' if guard else ''} |")
     print(f"| (a) max abs tau error | {np.max(np.abs(ours.tau - truth.tau)):.1e} s | "
           f"{np.max(np.abs(bf_tau - truth.tau)):.1e} s | – |")
-    print(f"| (b) real-time factor | {rtf:.1f} | – | – |")
+    print(f"| (b) real-time factor, substeps=2 (default) | {rtf:.2f} | – | – |")
+    print(f"| (b) real-time factor, substeps=1 | {walls[1] / duration:.2f} | – | – |")
+    print(f"| (b) native kernels vs Python path, substeps=2 | {walls[2]:.2f} s | {slow.elapsed_s:.2f} s | "
+          f"{r_native:.1f}× |")
     for dt, N, t_d, _t_f in rows_c:
         print(f"| (c) grad+Hess, dt={dt:g} (N={N}) | {t_d:.2f} s | – | – |")
     print(f"| (c) exponent, time ∝ (1/dt)^p | p = {exp_c:.2f} | – | – |")

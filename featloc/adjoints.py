@@ -62,17 +62,16 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
         for k in range(m - 1):
             A_mid[k] = mode.derivatives(xm[k], tm[k], ws)[1]
         if second_order:
-            # D1^2 f by forward differences at the nodes and, at the step midpoints, the mean of the two ends
-            # (O(h^2) in this term alone; halves the cost of the Hessian sweep).  ``accurate``: central
-            # differences everywhere, midpoints included.
+            # D1^2 f by forward differences of the analytic D1f (``accurate``: central differences) at every RK4
+            # stage time.  Midpoint values averaged from the nodes would halve the cost, but the smoothed friction
+            # makes D1^2 f vary within a step where the tip slides slowly: at the Section III start that put the
+            # tau_2 diagonal 51 % off at 2 RK4 steps per sample (2 % with the midpoints evaluated).
             n = nx // 2
             T_nodes = np.empty((m, n, nx, nx))
             for k in range(m):
                 T_nodes[k] = mode.second_derivative(seg.x[k], seg.t[k], ws, A=A_nodes[k], central=accurate)
-            if accurate:
-                T_mid = np.array([mode.second_derivative(xm[k], tm[k], ws, central=True) for k in range(m - 1)])
-            else:
-                T_mid = 0.5 * (T_nodes[:-1] + T_nodes[1:])
+            T_mid = np.array([mode.second_derivative(xm[k], tm[k], ws, A=A_mid[k], central=accurate)
+                              for k in range(m - 1)])
         else:
             T_nodes = T_mid = None
         out.append((A_nodes, A_mid, T_nodes, T_mid, xm, ft_ends))
@@ -85,10 +84,8 @@ def _native_linearization(native, mode, params, seg, xm, tm, second_order: bool,
     A_nodes, ft, T_nodes = native.linearize(params, seg.x, qd, qd_dot, second=second_order, central=accurate,
                                             fd_step=mode.fd_step)
     qd, qd_dot = desired_arrays(mode.controller.desired, tm)
-    A_mid, _, T_mid = native.linearize(params, xm, qd, qd_dot, second=second_order and accurate, central=True,
+    A_mid, _, T_mid = native.linearize(params, xm, qd, qd_dot, second=second_order, central=accurate,
                                        fd_step=mode.fd_step, want_ft=False)
-    if second_order and not accurate:
-        T_mid = 0.5 * (T_nodes[:-1] + T_nodes[1:])
     if not second_order:
         T_nodes = T_mid = None
     return A_nodes, A_mid, T_nodes, T_mid, xm, [ft[0], ft[-1]]
@@ -102,7 +99,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     ``initial_state`` appends ``x0`` to the parameters (beyond the paper): ``D_x0 J = psi(t0)`` and the
     Hessian blocks ``Omega(t0)`` and ``row(tau_i) Phi(tau_i, t0)``, as for an impulse at ``t0`` with ``E = I``.
 
-    ``accurate`` evaluates ``D1^2 f`` by central differences at every RK4 stage time (about twice the cost)."""
+    ``accurate`` evaluates ``D1^2 f`` by central instead of forward differences (about twice the cost)."""
     ws = ws or system.modes[0].workspace()
     segs = traj.segments
     K = system.n_impulses

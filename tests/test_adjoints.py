@@ -76,11 +76,11 @@ def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, n
     assert np.max(err[~diag_tt]) < 1e-5, np.max(err[~diag_tt])
     assert np.max(err[diag_tt]) < 1e-2, np.max(err[diag_tt])
     assert np.allclose(res.hess, res.hess.T)
-    # The fast default the optimizer uses (forward differences for D1^2 f, midpoint values averaged from the
-    # nodes) is O(h^2) in the psi o D1^2 f term: measured 6 % of the scale at 2 RK4 steps per sample with one
-    # impulse, 0.2 % at 4; Newton's quadratic phase tolerates that (tests/test_localization.py).
+    # The default the optimizer uses differs only in forward instead of central differences for D1^2 f, at the
+    # same stage times: measured 6e-6 of the scale at most over these cases (midpoint values averaged from the
+    # nodes, as before, were 6 % off here and 51 % on the tau_2 diagonal at the Section III start).
     fast = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True).hess
-    assert np.max(np.abs(fast - res.hess)) < 0.1 * scale
+    assert np.max(np.abs(fast - res.hess)) < 1e-4 * scale
 
 
 @pytest.mark.parametrize("K", [0, 2])
