@@ -54,8 +54,8 @@ def main() -> None:
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau)
     clean = run(sc, trace, truth, "noise-free, Q = I", args.sd_iterations)
     sc_pos = sc.replace(measurement=MeasurementSpec(smoothing_sigma=0.0, velocity_weight=0.0))
-    # J without the velocity terms is smaller, and so is its gradient: a tolerance 10x tighter for the same fit
-    clean_pos = run(sc_pos, trace, truth, "noise-free, positions only (tol 1e-6)", args.sd_iterations, tol=1e-6)
+    # J without the velocity terms is ~1000x smaller, and so is its gradient: at tol 1e-6 tau_2 stopped 0.69 ms off
+    clean_pos = run(sc_pos, trace, truth, "noise-free, positions only (tol 1e-7)", args.sd_iterations, tol=1e-7)
     noisy_trace, _ = featloc.simulate_trace(sc, sc.simulation.tau, noise=args.noise, seed=args.seed)
     sc_noisy = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0, velocity_weight=args.velocity_weight))
     noisy = run(sc_noisy, noisy_trace, truth, f"noise sigma = {args.noise:g} rad", args.sd_iterations)

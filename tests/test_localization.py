@@ -25,11 +25,11 @@ def test_noise_free_positions_only_reach_the_truth_within_0_1_ms(ledge, ledge_tr
     """With Q on the positions only ([measurement] velocity_weight = 0) both impulse times are within the issue's
     1e-4 s of the truth: with Q = I the spline's velocity across the jump (off by about the jump) leaves tau_2
     0.19 ms early (test below), the positions' spline error is dt times smaller.  Without the velocity terms J
-    and its gradient are smaller too: at the default tol 1e-5 the run stops with tau_2 1 ms off, so tol is 1e-6
-    (seen: +0.036 ms; 1e-7: +0.005 ms)."""
+    and its gradient are ~1000x smaller too: at tol 1e-6 the run stopped with tau_2 0.69 ms off (J is flat there
+    and Newton crosses the 0.5 ms RK4 cells), so tol is 1e-7 (seen: +0.010 / +0.002 ms in 13 iterations)."""
     trace, truth = ledge_trace
     sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=0.0, velocity_weight=0.0))
-    res = localize(sc, trace, [0.27, 0.35], truth.delta + 0.05 * np.sign(truth.delta), substeps=2, tol=1e-6)
+    res = localize(sc, trace, [0.27, 0.35], truth.delta + 0.05 * np.sign(truth.delta), substeps=2, tol=1e-7)
     assert res.converged, res.reason
     assert res.iterations <= 16
     assert np.all(np.abs(res.tau - truth.tau) < 1e-4), res.tau - truth.tau
@@ -211,8 +211,8 @@ def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_t
     pb = build_problem(ledge, make_reference(trace, ledge.robot), substeps=1)
     real = LocalizationProblem.derivatives
 
-    def broken(self, p, hessian=True, ws=None):
-        traj, res = real(self, p, hessian, ws)
+    def broken(self, p, hessian=True, ws=None, traj=None):
+        traj, res = real(self, p, hessian, ws, traj)
         if res.hess is not None:
             res.hess = np.full_like(res.hess, np.nan)
         return traj, res
@@ -256,9 +256,11 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     from featloc.measurement import make_reference
 
     sc, trace, delta0 = _stress_case(ledge, 1060)
-    res = localize(sc, trace, [0.270, 0.350], delta0, max_iter=30)
+    # (at 30 iterations, since D1^2 f is evaluated at the RK4 midpoints, the held-x0 finish from where the joint
+    # fit stopped does not converge in its 20 iterations; at the default 60 it does, in 2)
+    res = localize(sc, trace, [0.270, 0.350], delta0)
     assert res.converged and "with x0 held at its fit" in res.reason
-    assert "maximum number of iterations (30) reached" in res.reason
+    assert "maximum number of iterations (60) reached" in res.reason
     assert res.grad_norm < 1e-5 and res.hessian.shape == (8, 8)
     assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)
     ref = make_reference(trace, sc.robot, smoothing_sigma=5.0, measured_joints=sc.measurement.measured_joints)
