@@ -9,7 +9,9 @@ Times (median over repeats, microseconds per call):
 * ``md.second_derivative`` central      (2 * nx Jacobians)
 * ``pin.aba`` / ``pin.computeABADerivatives``  raw C++ calls, for the scale of the Python/numpy overhead
 
-then the analytic-vs-FD Jacobian speed ratio and accuracy, and a cProfile of 2000 ``md.derivatives`` calls.
+then the analytic-vs-FD Jacobian speed ratio and accuracy, the native kernels' cost per state (f inside an RK4
+segment, D1f, D1f + D1^2 a, batched as the adjoints call them) with the Python/native ratios, and a cProfile of
+2000 ``md.derivatives`` calls.
 
 Run:  python benchmarks/dynamics.py [--quick] [--scenario PATH]
 """
@@ -70,6 +72,40 @@ def rel_diff(a, b, floor_frac=1e-3):
     scale = max(float(np.max(np.abs(a))), 1e-300)
     d = np.abs(a - b)
     return float(np.max(d) / scale), float(np.max(d / np.maximum(np.abs(a), floor_frac * scale)))
+
+
+def native_section(md, x, t, truth, sc, k: int, repeat: int, t_f: float, t_d: float, t_sf: float) -> None:
+    """The native kernels (featloc/_native.cpp) per state, batched as adjoints.py calls them, vs the Python path
+    per call above: f inside one native RK4 segment, D1f and D1f + D1^2 a (forward differences) per state."""
+    from featloc import _native
+    from featloc.dynamics import desired_arrays
+
+    print()
+    try:
+        lib = _native.load()
+    except _native.NativeUnavailableError as exc:
+        print(f"native kernels unavailable: {exc}")
+        return
+    native = _native.NativeRobot(lib, sc.robot)
+    params = md.native_params()
+    rng = np.random.default_rng(0)
+    X = x + 0.01 * rng.standard_normal((k, x.size))
+    ts = t + 1e-4 * np.arange(k)
+    qd, qd_dot = desired_arrays(md.controller.desired, ts)
+    qd_mid, _ = desired_arrays(md.controller.desired, ts[:-1] + 5e-5)
+    print(f"Native kernels ({k} states per call, {_native.threads()} thread(s); per state)")
+    rows = []
+    for label, fn, per in (
+            ("f (one RK4 segment, 4 f per step)",
+             lambda: native.simulate(params, ts, qd, qd_mid, x), 4 * (k - 1)),
+            ("D1f + D2f", lambda: native.linearize(params, X, qd, qd_dot), k),
+            ("D1f + D2f + D1^2 a (forward differences)",
+             lambda: native.linearize(params, X, qd, qd_dot, second=True, fd_step=md.fd_step), k)):
+        med, _ = time_per_call(fn, 3, repeat)
+        rows.append(med / per)
+        print(f"  {label:44s} {med / per * 1e6:9.2f} us")
+    print(f"  Python / native: f {t_f / rows[0]:.0f}x, D1f {t_d / rows[1]:.0f}x, "
+          f"D1f + D1^2 a {(t_d + t_sf) / rows[2]:.0f}x")
 
 
 def main(argv=None) -> int:
@@ -155,6 +191,8 @@ def main(argv=None) -> int:
     print(f"  D1f: max|dA|/max|A| = {accA[0]:.2e}; max elementwise rel (floor 1e-3 max|A|) = {accA[1]:.2e}")
     print(f"  D2f: max|dft|/max|ft| = {accT[0]:.2e}; elementwise = {accT[1]:.2e}")
     print(f"  D1^2 a forward vs central: max|dT|/max|T| = {accH[0]:.2e}; elementwise = {accH[1]:.2e}")
+
+    native_section(md, x, t, truth, sc, nb(400), repeat, t_f, t_d, t_sf)
 
     # where the time goes
     ncalls = max(int(args.profile_calls * (0.25 if args.quick else 1.0)), 100)

@@ -121,7 +121,7 @@ def library_path() -> Path:
 
     key = hashlib.sha256()
     key.update(SOURCE.read_bytes())
-    key.update(" ".join(build_command(Path("out.so"))).encode())
+    key.update(" ".join(build_command(Path("out.so"))).replace(str(SOURCE), "SOURCE").encode())  # not its folder
     key.update(str(pinocchio.__version__).encode())
     return cache_dir() / f"featloc_native_{key.hexdigest()[:16]}.so"
 
