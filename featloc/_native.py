@@ -10,7 +10,8 @@ The library is compiled once per source/Pinocchio version with the system's C++ 
 and libraries that the ``pin`` wheel ships and Eigen's headers from ``cmeel-eigen``, and cached in
 ``$FEATLOC_CACHE_DIR`` (default ``~/.cache/featloc``).  ``FEATLOC_NATIVE`` selects: ``auto`` (default: use it
 when it builds, else warn once and use Python), ``0``/``off`` (Python only), ``1``/``require`` (raise when it
-cannot be built).  ``FEATLOC_THREADS`` sets the linearization's threads (default: up to 2 of the CPUs).
+cannot be built).  ``FEATLOC_THREADS`` sets the linearization's threads (default: up to 2 of the CPUs, 1 in a
+process-pool worker).
 """
 
 from __future__ import annotations
@@ -55,7 +56,8 @@ def mode_setting() -> str:
 
 
 def threads() -> int:
-    """Threads of the linearization sweep (``FEATLOC_THREADS``, default ``min(2, CPUs)``)."""
+    """Threads of the linearization sweep: ``FEATLOC_THREADS``, else 1 in a worker process of a pool (its siblings
+    fill the cores already), else ``min(2, CPUs)``."""
     raw = os.environ.get("FEATLOC_THREADS")
     if raw:
         try:
@@ -65,6 +67,10 @@ def threads() -> int:
         if value < 1:
             raise NativeUnavailableError(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
         return value
+    import multiprocessing
+
+    if multiprocessing.parent_process() is not None:
+        return 1
     return max(1, min(2, os.cpu_count() or 1))
 
 
