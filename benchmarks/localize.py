@@ -10,7 +10,8 @@
     (substeps=1), with the exponent of a log-log fit;
 (d) the same time vs the number of impulses K = 1..6 on the 0.38 s trace (sequences alternating flat/slope);
 (e) one gradient+Hessian evaluation / one forward simulation ``pb.trajectory(p)`` (the paper counts
-    n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x).
+    n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x);
+(f) convergence with 1 and 2 RK4 steps per sample on noisy traces (sigma = 0.1 rad): the default's reason.
 
 Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SECONDS]
 """
@@ -216,6 +217,25 @@ def main(argv=None) -> int:
     print(f"  gradient+Hessian / trajectory = {t_de / t_fe:.1f}x  (paper's count n(2n+1)/n = "
           f"{n_paper}/{nx} = {paper:.0f}x); gradient / trajectory = {t_ge / t_fe:.1f}x")
 
+    # (f) ---------------------------------------------------------------------------------------------------
+    n_f = 4 if args.quick else 12
+    print(f"\n(f) 1 vs 2 RK4 steps per sample on {n_f} noisy traces (sigma = 0.1 rad, sigma_G = 5; the stress "
+          "study's seeds 1000...): why the default is 2")
+    from featloc.scenario import MeasurementSpec
+
+    sc_n = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    rows_f = {1: [], 2: []}
+    for seed in range(1000, 1000 + n_f):
+        tr_n, th_n = simulate_trace(sc_n, sc_n.simulation.tau, noise=0.1, seed=seed)
+        d0 = th_n.delta + 0.05 * np.sign(th_n.delta)
+        for ss in (1, 2):
+            r = localize(sc_n, tr_n, tau0=tau0, delta0=d0, substeps=ss)
+            rows_f[ss].append((r.converged, r.elapsed_s))
+    for ss in (1, 2):
+        conv = sum(c for c, _ in rows_f[ss])
+        wall_f = statistics.median(w for _, w in rows_f[ss])
+        print(f"  substeps={ss}: {conv}/{n_f} converged, median wall {wall_f:.2f} s")
+
     total = time.perf_counter() - t_start
     # summary -----------------------------------------------------------------------------------------------
     print("\n## Summary (markdown)\n")
@@ -234,6 +254,8 @@ def main(argv=None) -> int:
     print(f"| (b) real-time factor, substeps=1 | {walls[1] / duration:.2f} | – | – |")
     print(f"| (b) native kernels vs Python path, substeps=2 | {walls[2]:.2f} s | {slow.elapsed_s:.2f} s | "
           f"{r_native:.1f}× |")
+    print(f"| (f) converged on sigma = 0.1 traces, substeps 1 vs 2 | {sum(c for c, _ in rows_f[1])}/{n_f} | "
+          f"{sum(c for c, _ in rows_f[2])}/{n_f} | – |")
     for dt, N, t_d, _t_f in rows_c:
         print(f"| (c) grad+Hess, dt={dt:g} (N={N}) | {t_d:.2f} s | – | – |")
     print(f"| (c) exponent, time ∝ (1/dt)^p | p = {exp_c:.2f} | – | – |")
