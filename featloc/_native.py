@@ -140,8 +140,13 @@ def build(verbose: bool = True) -> Path:
     path = library_path()
     if path.is_file():
         return path
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path.parent / ".build.lock", "w") as lock:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path.parent / ".build.lock", "w")  # held across the build below
+    except OSError as exc:
+        raise NativeUnavailableError(f"the kernel cache {path.parent} is not writable ({exc}); set "
+                                     "FEATLOC_CACHE_DIR to a writable folder") from exc
+    with lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
         if path.is_file():
             return path

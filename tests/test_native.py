@@ -150,3 +150,9 @@ def test_settings_and_build_errors(tmp_path, monkeypatch):
     with pytest.raises(_native.NativeUnavailableError, match="no-such-compiler"):
         _native.build(verbose=False)
     assert not list(tmp_path.glob("*.so"))
+    # a cache folder that cannot be created: a clear error too
+    blocker = tmp_path / "file"
+    blocker.write_text("")
+    monkeypatch.setenv("FEATLOC_CACHE_DIR", str(blocker / "cache"))
+    with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_CACHE_DIR"):
+        _native.build(verbose=False)
