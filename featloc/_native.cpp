@@ -387,6 +387,17 @@ Work& work(Handle* h, int t) {
   return h->works[t];
 }
 
+// What every per-mode entry point starts from: the robot, its sizes, the mode's parameters, thread 0's buffers.
+struct Call {
+  Handle* h;
+  const Robot& r;
+  const int n, nx;
+  const Mode md;
+  Work& w;
+  Call(void* hp, const double* mode)
+      : h(static_cast<Handle*>(hp)), r(h->robot), n(r.n), nx(2 * r.n), md(mode, r.n), w(work(h, 0)) {}
+};
+
 template <class F>
 int guarded(F&& body) {
   try {
@@ -439,11 +450,11 @@ long fl_robot_hessian_form(void* h) { return static_cast<Handle*>(h)->robot.hess
 int fl_point(void* hp, const double* mode, const double* x, const double* qd, const double* qd_dot, double* f,
              double* A, double* ft, double* T, int central, double fd_step) {
   return guarded([&] {
-    Handle* h = static_cast<Handle*>(hp);
-    const Robot& r = h->robot;
-    const int n = r.n, nx = 2 * n;
-    const Mode md(mode, n);
-    Work& w = work(h, 0);
+    Call c(hp, mode);
+    const Robot& r = c.r;
+    const int n = c.n, nx = c.nx;
+    const Mode& md = c.md;
+    Work& w = c.w;
     accel(r, md, w, CMapV(x, n), CMapV(x + n, n), qd);
     MapV(f, nx) << CMapV(x + n, n), w.a;
     if (A) {
@@ -463,13 +474,13 @@ int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const
                 const double* qd_mid, const double* x0, const double* xr_nodes, const double* xr_mid,
                 const double* Q, double* X, double* F, double* J) {
   return guarded([&] {
-    Handle* h = static_cast<Handle*>(hp);
-    const Robot& r = h->robot;
-    const int n = r.n, nx = 2 * n;
-    const Mode md(mode, n);
-    Work& w = work(h, 0);
+    Call c(hp, mode);
+    const Robot& r = c.r;
+    const int n = c.n, nx = c.nx;
+    const Mode& md = c.md;
+    Work& w = c.w;
     MapR Xm(X, m, nx), Fm(F, m, nx);
-    Vec x = CMapV(x0, nx), k1(nx), k2(nx), k3(nx), k4(nx), xs(nx);
+    Vec x = CMapV(x0, nx), k1(nx), k2(nx), k3(nx), k4(nx);
     auto field = [&](const Vec& s, const double* qd, Vec& out) {
       accel(r, md, w, s.head(n), s.tail(n), qd);
       out.head(n) = s.tail(n);
@@ -512,10 +523,11 @@ int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const
 int fl_linearize(void* hp, const double* mode, long count, const double* X, const double* qd, const double* qd_dot,
                  double* A, double* ft, double* T, int central, double fd_step, int threads) {
   return guarded([&] {
-    Handle* h = static_cast<Handle*>(hp);
-    const Robot& r = h->robot;
-    const int n = r.n, nx = 2 * n;
-    const Mode md(mode, n);
+    Call c(hp, mode);
+    Handle* h = c.h;
+    const Robot& r = c.r;
+    const int n = c.n, nx = c.nx;
+    const Mode& md = c.md;
     for (int t = 0; t < threads; ++t) work(h, t);  // allocate before the threads start
     parallel_for(static_cast<int>(count), threads, [&](int t, int lo, int hi) {
       Work& w = h->works[t];
