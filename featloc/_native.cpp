@@ -451,17 +451,13 @@ int fl_point(void* hp, const double* mode, const double* x, const double* qd, co
              double* A, double* ft, double* T, int central, double fd_step) {
   return guarded([&] {
     Call c(hp, mode);
-    const Robot& r = c.r;
-    const int n = c.n, nx = c.nx;
-    const Mode& md = c.md;
-    Work& w = c.w;
-    accel(r, md, w, CMapV(x, n), CMapV(x + n, n), qd);
-    MapV(f, nx) << CMapV(x + n, n), w.a;
+    accel(c.r, c.md, c.w, CMapV(x, c.n), CMapV(x + c.n, c.n), qd);
+    MapV(f, c.nx) << CMapV(x + c.n, c.n), c.w.a;
     if (A) {
-      Mat dq(n, n), dv(n, n);
-      Vec dt(n);
-      linearize_point(r, md, w, x, qd, qd_dot, A, ft, dq, dv, dt);
-      if (T) second_derivative(r, md, w, x, qd, qd_dot, dq, dv, central != 0, fd_step, T);
+      Mat dq(c.n, c.n), dv(c.n, c.n);
+      Vec dt(c.n);
+      linearize_point(c.r, c.md, c.w, x, qd, qd_dot, A, ft, dq, dv, dt);
+      if (T) second_derivative(c.r, c.md, c.w, x, qd, qd_dot, dq, dv, central != 0, fd_step, T);
     }
     return 0;
   });
