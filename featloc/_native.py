@@ -154,7 +154,7 @@ def build(verbose: bool = True) -> Path:
         os.close(fd)
         cmd = build_command(Path(tmp))
         if verbose:
-            print(f"featloc: compiling the native kernels once (about a minute) into {path}", file=sys.stderr,
+            print(f"featloc: compiling the native kernels once (a few minutes) into {path}", file=sys.stderr,
                   flush=True)
         start = time.perf_counter()
         try:
