@@ -43,6 +43,10 @@ class NativeUnavailableError(RuntimeError):
     """The native kernels could not be built or loaded (the message says why)."""
 
 
+class NativeSettingError(ValueError):
+    """``FEATLOC_NATIVE`` or ``FEATLOC_THREADS`` has a value featloc does not know (an input error)."""
+
+
 def mode_setting() -> str:
     """``"auto"``, ``"off"`` or ``"require"`` from ``FEATLOC_NATIVE``."""
     raw = os.environ.get("FEATLOC_NATIVE", "auto").strip().lower()
@@ -52,7 +56,7 @@ def mode_setting() -> str:
         return "require"
     if raw in ("", "auto"):
         return "auto"
-    raise NativeUnavailableError(f"FEATLOC_NATIVE={raw!r}: expected auto, 0/off or 1/require")
+    raise NativeSettingError(f"FEATLOC_NATIVE={raw!r}: expected auto, 0/off or 1/require")
 
 
 def threads() -> int:
@@ -63,9 +67,9 @@ def threads() -> int:
         try:
             value = int(raw)
         except ValueError:
-            raise NativeUnavailableError(f"FEATLOC_THREADS={raw!r}: expected a positive integer") from None
+            raise NativeSettingError(f"FEATLOC_THREADS={raw!r}: expected a positive integer") from None
         if value < 1:
-            raise NativeUnavailableError(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
+            raise NativeSettingError(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
         return value
     import multiprocessing
 

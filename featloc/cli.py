@@ -234,9 +234,14 @@ def _unavailable(module: str, exc: Exception) -> int:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from ._native import NativeUnavailableError
+
     try:
         return args.func(args)
     except (ValueError, FileNotFoundError) as exc:  # every input error of featloc is a ValueError subclass
+        print(f"featloc {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except NativeUnavailableError as exc:  # FEATLOC_NATIVE=require and the kernels would not build or load
         print(f"featloc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

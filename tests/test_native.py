@@ -139,11 +139,16 @@ def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
 
 def test_settings_and_build_errors(tmp_path, monkeypatch):
     monkeypatch.setenv("FEATLOC_NATIVE", "sometimes")
-    with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_NATIVE='sometimes'"):
+    with pytest.raises(_native.NativeSettingError, match="FEATLOC_NATIVE='sometimes'"):
         _native.mode_setting()
     monkeypatch.setenv("FEATLOC_THREADS", "0")
-    with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_THREADS"):
+    with pytest.raises(_native.NativeSettingError, match="FEATLOC_THREADS"):
         _native.threads()
+    # through the command line: one line, exit status 2 (an input error), no traceback
+    from featloc.cli import main
+
+    assert main(["native"]) == 2
+    monkeypatch.delenv("FEATLOC_THREADS")
     # a broken compiler: a clear error, no library left in the cache
     monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path))
     monkeypatch.setenv("CXX", str(tmp_path / "no-such-compiler"))
