@@ -67,6 +67,17 @@ class LocalizationResult:
     trajectory: HybridTrajectory | None = field(default=None, repr=False)
     residual_correlation_time: float = 1.0  # integrated autocorrelation time of the residuals, in samples
     x0: np.ndarray | None = None  # the initial state used (estimated when estimate_x0)
+    # Standard errors by both methods; tau_std / delta_std are the ones named by std_method:
+    #   "sandwich": the raw noise propagated through the filter and spline of the reference (featloc.uncertainty)
+    #   "hessian":  sqrt(diag(H^-1 s^2 tau_int)), the residual variance times their correlation time
+    tau_std_hessian: np.ndarray | None = None
+    delta_std_hessian: np.ndarray | None = None
+    tau_std_sandwich: np.ndarray | None = None  # NaN when it could not be computed (std_note says why)
+    delta_std_sandwich: np.ndarray | None = None
+    std_method: str = "hessian"
+    std_note: str = ""
+    noise_sigma: float = float("nan")  # raw noise SD estimated from the raw residuals (sandwich), rad
+    covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trajectory itself is left out)."""
@@ -79,8 +90,26 @@ class LocalizationResult:
             "residual_variance": self.residual_variance,
             "x0": None if self.x0 is None else self.x0.tolist(),
             "residual_correlation_time": self.residual_correlation_time,
+            "std_method": self.std_method, "std_note": self.std_note,
+            "tau_std_hessian": _listed(self.tau_std_hessian), "delta_std_hessian": _listed(self.delta_std_hessian),
+            "tau_std_sandwich": _listed(self.tau_std_sandwich),
+            "delta_std_sandwich": _listed(self.delta_std_sandwich),
+            "noise_sigma": _finite_or_none(self.noise_sigma),
             "history": self.history, "elapsed_s": self.elapsed_s,
         }
+
+
+def _listed(a) -> list | None:
+    """``a.tolist()`` with non-finite entries as ``None`` (JSON has no NaN), ``None`` for ``None``."""
+    if a is None:
+        return None
+    arr = np.asarray(a, float)
+    return np.where(np.isfinite(arr), arr, None).tolist()
+
+
+def _finite_or_none(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def refine_grid(t: np.ndarray, substeps: int) -> np.ndarray:
@@ -828,9 +857,44 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         if lam[0] > 0:
             cov = np.linalg.inv(H) * s2 * tau_int
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    feats = _features(scenario.robot, problem, traj, tau, cov) if traj is not None else []
+    cov_s, noise_sigma, note = _sandwich(problem, p, traj, H)
+    std_s = np.sqrt(np.maximum(np.diag(cov_s), 0.0))
+    method = "sandwich" if (SANDWICH_DEFAULT and np.all(np.isfinite(std_s))) else "hessian"
+    if method == "hessian" and SANDWICH_DEFAULT:
+        note = f"Hessian formula, the sandwich is unavailable: {note}"
+    cov_used, std_used = (cov_s, std_s) if method == "sandwich" else (cov, std)
+    feats = _features(scenario.robot, problem, traj, tau, cov_used) if traj is not None else []
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
+
+    def split(sd):
+        return sd[:K], sd[K:K * (1 + m)].reshape(K, m)
+
     return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                               int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                              feats, std[:K], std[K:K * (1 + m)].reshape(K, m), float(s2), H, elapsed, traj,
-                              residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)))
+                              feats, *split(std_used), float(s2), H, elapsed, traj,
+                              residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
+                              tau_std_hessian=split(std)[0], delta_std_hessian=split(std)[1],
+                              tau_std_sandwich=split(std_s)[0], delta_std_sandwich=split(std_s)[1],
+                              std_method=method, std_note=note, noise_sigma=noise_sigma, covariance=cov_used)
+
+
+#: whether tau_std / delta_std are the sandwich's (featloc.uncertainty) when it can be computed
+SANDWICH_DEFAULT = True
+
+
+def _sandwich(problem: LocalizationProblem, p: np.ndarray, traj, H) -> tuple[np.ndarray, float, str]:
+    """``(cov, noise_sigma, note)``: the sandwich covariance of ``p`` (:mod:`featloc.uncertainty`; NaN when it
+    cannot be computed, the note then says why, otherwise how x0 was treated)."""
+    from .uncertainty import sandwich_covariance
+
+    nan = np.full((p.size, p.size), np.nan)
+    if traj is None or H is None or not np.all(np.isfinite(p)):
+        return nan, math.nan, "no trajectory or Hessian at the result"
+    try:
+        nc = sandwich_covariance(problem, p, H)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        return nan, math.nan, str(exc)
+    note = {"estimated": "sandwich over (tau, delta, x0), x0 fitted",
+            "held": "sandwich over (tau, delta, x0): x0 was fitted, then held for the last (tau, delta) iterations",
+            "reference": "sandwich over (tau, delta), with the noise of x0 = x_r(t0) propagated"}[nc.x0]
+    return nc.cov[:p.size, :p.size], math.sqrt(nc.sigma2), note

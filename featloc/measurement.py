@@ -500,11 +500,20 @@ class Reference:
     Attributes: ``t0``, ``tf``, ``n`` (joints), ``nx = 2 n``, ``joint_names``, ``samples`` (the trace the
     spline interpolates: model coordinates, after smoothing), ``weights`` (2n,) state weights: 1 for the
     measured joints (both ``q`` and ``qdot``), 0 for unmeasured ones, ``spline_degree``.
+
+    Provenance (optional, set by :func:`make_reference`; ``None`` / 0 for a reference built directly from
+    prepared samples): ``raw`` (the measured trace before conversion and smoothing, in measured coordinates),
+    ``smoothing_sigma`` (the Gaussian filter's SD in samples, ``mode="nearest"``) and ``q_from_measured``
+    (the linear map to model coordinates, ``q_model = q_from_measured @ q_raw``).  With them the reference is
+    a known linear function of the raw samples, which :mod:`featloc.uncertainty` uses to propagate the
+    measurement noise to the estimates.
     """
 
-    __slots__ = ("_samples", "_weights", "_x", "_xdot", "_t0", "_tf", "_tol", "_k")
+    __slots__ = ("_samples", "_weights", "_x", "_xdot", "_t0", "_tf", "_tol", "_k", "_raw", "_sigma_g", "_qfm")
 
-    def __init__(self, samples: Trace, weights: Sequence[float] | None = None, *, spline_degree: int = 5):
+    def __init__(self, samples: Trace, weights: Sequence[float] | None = None, *, spline_degree: int = 5,
+                 raw: Trace | None = None, smoothing_sigma: float = 0.0,
+                 q_from_measured: np.ndarray | None = None):
         if not isinstance(samples, Trace):
             raise TypeError(f"Reference needs a Trace, got {type(samples).__name__}")
         if spline_degree not in (3, 5):
@@ -533,6 +542,23 @@ class Reference:
         self._t0 = samples.t0
         self._tf = samples.tf
         self._tol = 1e-9 * max(1.0, abs(self._t0), abs(self._tf))
+        if raw is not None:
+            if not isinstance(raw, Trace):
+                raise TypeError(f"raw must be a Trace, got {type(raw).__name__}")
+            if raw.q.shape != samples.q.shape or not np.array_equal(raw.t, samples.t):
+                raise ValueError(f"raw trace {raw.q.shape} must have the samples' shape {samples.q.shape} and times")
+        qfm = None
+        if q_from_measured is not None:
+            qfm = np.array(q_from_measured, dtype=float)
+            if qfm.shape != (n, n) or not np.all(np.isfinite(qfm)):
+                raise ValueError(f"q_from_measured must be a finite ({n}, {n}) matrix, got shape {qfm.shape}")
+            qfm.flags.writeable = False
+        sg = float(smoothing_sigma)
+        if not math.isfinite(sg) or sg < 0:
+            raise ValueError(f"smoothing_sigma must be a finite number >= 0 (samples), got {smoothing_sigma}")
+        self._raw = raw
+        self._sigma_g = sg
+        self._qfm = qfm
         self._k = k
 
     def __setattr__(self, name, value):
@@ -572,6 +598,21 @@ class Reference:
     @property
     def spline_degree(self) -> int:
         return self._k
+
+    @property
+    def raw(self) -> Trace | None:
+        """The measured trace the reference was built from (measured coordinates, unsmoothed), if known."""
+        return self._raw
+
+    @property
+    def smoothing_sigma(self) -> float:
+        """SD (samples) of the Gaussian filter applied to the converted samples (0: none)."""
+        return self._sigma_g
+
+    @property
+    def q_from_measured(self) -> np.ndarray:
+        """``(n, n)`` map from measured to model coordinates (identity when none was given)."""
+        return np.eye(self.n) if self._qfm is None else self._qfm
 
     # -- evaluation ------------------------------------------------------------------------------------
     def _clip(self, t):
@@ -648,9 +689,11 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     sigma = float(smoothing_sigma)
     if not math.isfinite(sigma) or sigma < 0:
         raise ValueError(f"smoothing_sigma must be a finite number >= 0 (samples), got {smoothing_sigma}")
+    qfm = None
     if robot is not None:
         trace = _align_to_robot(trace, robot)
         q = np.asarray(robot.measured_to_model(np.array(trace.q)), dtype=float).reshape(trace.q.shape)
+        qfm = np.asarray(robot.q_from_measured, dtype=float)
     else:
         q = np.array(trace.q)
     if sigma > 0:
@@ -672,7 +715,8 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     vw = float(velocity_weight)
     if not math.isfinite(vw) or vw < 0:
         raise ValueError(f"velocity_weight must be a finite number >= 0, got {velocity_weight}")
-    return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree)
+    return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree, raw=trace,
+                     smoothing_sigma=sigma, q_from_measured=qfm)
 
 
 def scenario_reference(scenario, trace: Trace) -> Reference:
