@@ -2,7 +2,8 @@
 
 For each noise SD sigma in 0 ... 0.1 rad, ``--trials`` noisy traces of the Section III ledge are smoothed
 (sigma_G = 5 samples), splined and localized from tau0 = (0.270, 0.350).  Prints, per sigma: the convergence
-count, the bias and SD of each tau estimate, and the mean standard error the Hessian predicts; fits the SD
+count, the bias and SD of each tau estimate, and the mean standard errors predicted by the Hessian formula and by the
+sandwich (featloc.uncertainty: the raw noise propagated through the filter and spline); fits the SD
 against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
 
     python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]
@@ -47,8 +48,25 @@ def trial(job):
     res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation, tol=tol)
     return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
             "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
+            "tau_std_hessian": _listed(res.tau_std_hessian), "tau_std_sandwich": _listed(res.tau_std_sandwich),
+            "std_method": res.std_method, "std_note": res.std_note,
+            "noise_sigma": None if not np.isfinite(res.noise_sigma) else float(res.noise_sigma),
             "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s, "options": {
                 "continuation": list(continuation), "velocity_weight": velocity_weight, "tol": tol}}
+
+
+def _listed(a) -> list | None:
+    return None if a is None else [float(v) if np.isfinite(v) else None for v in np.asarray(a, float)]
+
+
+def _se(rows: list[dict], key: str) -> np.ndarray:
+    """Mean of the per-trial standard errors ``key`` (K,) over ``rows`` (NaN where none is recorded: trials of
+    an older version recorded only ``tau_std``, the Hessian's)."""
+    vals = [[np.nan if v is None else v for v in r[key]] for r in rows if r.get(key)]
+    if not vals:
+        return np.full(2, np.nan)
+    with np.errstate(all="ignore"):
+        return np.nanmean(np.array(vals, float).reshape(-1, 2), axis=0)
 
 
 def trial_path(out: Path, sigma: float, seed: int) -> Path:
@@ -116,9 +134,9 @@ def main() -> None:
     rows = run_trials(sigmas, args.trials, out, study_options(args), args.workers, "noise study", args.quiet,
                       noise_free_once=True)
     rows = [r for r in rows if r["sigma"] in sigmas]
-    sd_mc, se_h = [], []
+    sd_mc, se_h, se_s = [], [], []
     print(f"{'sigma':>6} {'conv':>6} {'iter':>5} | " + " | ".join(
-        f"tau{k + 1}: bias [ms]  SD [ms]  Hessian SE [ms]" for k in range(2)))
+        f"tau{k + 1}: bias [ms]  SD [ms]  SE Hessian  SE sandwich [ms]" for k in range(2)))
     for s in sigmas:
         sel = [r for r in rows if r["sigma"] == s]
         ok = [r for r in sel if r["converged"]]
@@ -128,11 +146,19 @@ def main() -> None:
         bias = tau.mean(axis=0) - truth if len(ok) else np.full(2, np.nan)
         sd = tau.std(axis=0, ddof=1) if len(ok) > 1 else np.zeros(2) if len(ok) == 1 and s == 0 else np.full(2, np.nan)
         sd_mc.append(sd)
-        se_h.append(np.nanmean(se, axis=0) if len(ok) else np.full(2, np.nan))
+        hess = _se(ok, "tau_std_hessian")  # the Hessian formula; older trials: their tau_std
+        se_h.append(hess if np.all(np.isfinite(hess)) else
+                    np.nanmean(se, axis=0) if len(ok) else np.full(2, np.nan))
+        se_s.append(_se(ok, "tau_std_sandwich"))
         it = np.mean([r["iterations"] for r in ok]) if ok else np.nan
-        cells = " | ".join(f"{bias[k] * 1e3:14.3f} {sd[k] * 1e3:8.3f} {se_h[-1][k] * 1e3:16.3f}" for k in range(2))
+        cells = " | ".join(f"{bias[k] * 1e3:14.3f} {sd[k] * 1e3:8.3f} {se_h[-1][k] * 1e3:11.3f} "
+                           f"{se_s[-1][k] * 1e3:12.3f}" for k in range(2))
         print(f"{s:6.3f} {len(ok):>3}/{len(sel):<2} {it:5.1f} | {cells}")
-    sd_mc, se_h = np.array(sd_mc), np.array(se_h)
+    sd_mc, se_h, se_s = np.array(sd_mc), np.array(se_h), np.array(se_s)
+    with np.errstate(all="ignore"):
+        for name, se in (("Hessian", se_h), ("sandwich", se_s)):
+            print(f"SE {name} / SD: " + ", ".join(f"sigma {s_:g}: " + " ".join(f"{v:.2f}" for v in se[i] / sd_mc[i])
+                                                  for i, s_ in enumerate(sigmas) if s_ > 0))
     s = np.array(sigmas)
     for k in range(2):
         ok = np.isfinite(sd_mc[:, k])
@@ -143,7 +169,8 @@ def main() -> None:
     plot_noise_study(s, sd_mc, se_h, out / "fig9_noise_study.png")
     atomic_write_text(out / "noise_study.json", json.dumps({"trials": rows, "sigmas": sigmas,
                                                             "tau_sd": sd_mc.tolist(),
-                                                            "tau_se_hessian": se_h.tolist()}, indent=2))
+                                                            "tau_se_hessian": se_h.tolist(),
+                                                            "tau_se_sandwich": se_s.tolist()}, indent=2))
     print(f"wrote {out}/fig9_noise_study.png and noise_study.json")
 
 
