@@ -46,6 +46,8 @@ __all__ = [
     "reference_gradient",
     "raw_noise_variance",
     "sandwich_covariance",
+    "sandwich_from",
+    "gradient_noise_jacobian",
 ]
 
 
@@ -223,6 +225,22 @@ class NoiseCovariance:
         return np.sqrt(np.maximum(np.diag(self.cov), 0.0))
 
 
+def sandwich_from(H: np.ndarray, B: np.ndarray, sigma2: float) -> np.ndarray:
+    """``sigma^2 H^-1 B B^T H^-1`` (symmetrized) for a positive definite ``H`` (n_p, n_p) and ``B`` (n_p, N):
+    the covariance of ``-H^-1 B eps`` for ``eps ~ N(0, sigma^2 I)``.  Raises :class:`UncertaintyError` when
+    ``H`` or ``B`` is not finite or ``H`` not positive definite."""
+    H = np.asarray(H, float)
+    B = np.asarray(B, float)
+    if not np.all(np.isfinite(H)) or not np.all(np.isfinite(B)):
+        raise UncertaintyError("the Hessian or the noise Jacobian is not finite")
+    Hs = 0.5 * (H + H.T)
+    if np.linalg.eigvalsh(Hs)[0] <= 0:
+        raise UncertaintyError("the Hessian is not positive definite at the result")
+    G = np.linalg.solve(Hs, B)
+    cov = float(sigma2) * (G @ G.T)
+    return 0.5 * (cov + cov.T)
+
+
 def unavailable_reason(problem) -> str | None:
     """Why the sandwich cannot be computed for ``problem`` (``None`` when it can)."""
     if getattr(problem.reference, "raw", None) is None:
@@ -311,16 +329,9 @@ def sandwich_covariance(problem, p: np.ndarray, hessian: np.ndarray | None = Non
         Dc = _x0_map_jacobian(joint, op.apply(t0)[0])
         B = B[:n_own] + H[:n_own, n_own:] @ Dc @ Sx0
         H = H[:n_own, :n_own]
-    if not np.all(np.isfinite(H)) or not np.all(np.isfinite(B)):
-        raise UncertaintyError("the Hessian or the noise Jacobian is not finite")
-    Hs = 0.5 * (H + H.T)
-    if np.linalg.eigvalsh(Hs)[0] <= 0:
-        raise UncertaintyError("the Hessian is not positive definite at the result")
     n_params = B.shape[0]
     if sigma2 is None:
         sigma2, dof = raw_noise_variance(op, traj, joint.weights, n_params)
     else:
         dof = max(int(np.size(op.y)) - n_params, 1)
-    G = np.linalg.solve(Hs, B)
-    cov = float(sigma2) * (G @ G.T)
-    return NoiseCovariance(0.5 * (cov + cov.T), float(sigma2), int(dof), x0_source, B)
+    return NoiseCovariance(sandwich_from(H, B, sigma2), float(sigma2), int(dof), x0_source, B)
