@@ -46,10 +46,11 @@ def trial(job):
                                                 velocity_weight=velocity_weight))
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
     res = featloc.localize(sc, trace, [0.270, 0.350], delta0, continuation=continuation, tol=tol)
+    res.sandwich()  # the sandwich SE too, whichever featloc.localization.STD_METHOD reports as tau_std
     return {"sigma": sigma, "seed": seed, "converged": res.converged, "reason": res.reason,
             "iterations": res.iterations, "tau": res.tau.tolist(), "tau_std": res.tau_std.tolist(),
             "tau_std_hessian": _listed(res.tau_std_hessian), "tau_std_sandwich": _listed(res.tau_std_sandwich),
-            "std_method": res.std_method, "std_note": res.std_note,
+            "std_method": res.std_method, "std_note": res.std_note, "sandwich_note": res.sandwich_note,
             "noise_sigma": None if not np.isfinite(res.noise_sigma) else float(res.noise_sigma),
             "truth": truth.tau.tolist(), "elapsed_s": res.elapsed_s, "options": {
                 "continuation": list(continuation), "velocity_weight": velocity_weight, "tol": tol}}

@@ -67,17 +67,42 @@ class LocalizationResult:
     trajectory: HybridTrajectory | None = field(default=None, repr=False)
     residual_correlation_time: float = 1.0  # integrated autocorrelation time of the residuals, in samples
     x0: np.ndarray | None = None  # the initial state used (estimated when estimate_x0)
-    # Standard errors by both methods; tau_std / delta_std are the ones named by std_method:
-    #   "sandwich": the raw noise propagated through the filter and spline of the reference (featloc.uncertainty)
+    # Standard errors by two methods; tau_std / delta_std (and the features' SDs) are the ones named by std_method:
     #   "hessian":  sqrt(diag(H^-1 s^2 tau_int)), the residual variance times their correlation time
+    #   "sandwich": the raw noise propagated through the filter and spline of the reference (featloc.uncertainty);
+    #               computed by localize when STD_METHOD is "sandwich", else on request by sandwich()
     tau_std_hessian: np.ndarray | None = None
     delta_std_hessian: np.ndarray | None = None
-    tau_std_sandwich: np.ndarray | None = None  # NaN when it could not be computed (std_note says why)
+    tau_std_sandwich: np.ndarray | None = None  # None: not computed; NaN: not computable (sandwich_note says why)
     delta_std_sandwich: np.ndarray | None = None
     std_method: str = "hessian"
     std_note: str = ""
+    sandwich_note: str = ""  # how the sandwich treated x0, or why it could not be computed
     noise_sigma: float = float("nan")  # raw noise SD estimated from the raw residuals (sandwich), rad
     covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
+    problem: LocalizationProblem | None = field(default=None, repr=False)  # the problem solved (for sandwich())
+    _noise: object = field(default=None, init=False, repr=False)
+
+    def sandwich(self):
+        """The sandwich covariance (:func:`featloc.uncertainty.sandwich_covariance`) at this result, computed
+        once (about two simulations per parameter) and cached; fills ``tau_std_sandwich``,
+        ``delta_std_sandwich``, ``noise_sigma`` and ``sandwich_note``.  Returns the
+        :class:`featloc.uncertainty.NoiseCovariance`, or ``None`` when it cannot be computed (no raw trace,
+        robust cost, a Hessian that is not positive definite, ...: ``sandwich_note`` says why).  It does not
+        change ``tau_std``, which stays the method named by ``std_method``."""
+        if self._noise is not None or self.tau_std_sandwich is not None:
+            return self._noise
+        K, m = self.tau.size, self.delta.shape[1] if self.delta.ndim == 2 else 0
+        n_p = K * (1 + m)
+        nc, note = None, "no problem, trajectory or Hessian at the result"
+        if self.problem is not None and self.trajectory is not None and self.hessian is not None:
+            nc, note = _sandwich(self.problem, self.problem.pack(self.tau, self.delta, self.x0), self.hessian)
+        std = nc.std[:n_p] if nc is not None else np.full(n_p, np.nan)
+        self.tau_std_sandwich, self.delta_std_sandwich = std[:K], std[K:].reshape(K, m)
+        self.noise_sigma = math.sqrt(nc.sigma2) if nc is not None else math.nan
+        self.sandwich_note = note
+        self._noise = nc
+        return nc
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trajectory itself is left out)."""
@@ -90,7 +115,7 @@ class LocalizationResult:
             "residual_variance": self.residual_variance,
             "x0": None if self.x0 is None else self.x0.tolist(),
             "residual_correlation_time": self.residual_correlation_time,
-            "std_method": self.std_method, "std_note": self.std_note,
+            "std_method": self.std_method, "std_note": self.std_note, "sandwich_note": self.sandwich_note,
             "tau_std_hessian": _listed(self.tau_std_hessian), "delta_std_hessian": _listed(self.delta_std_hessian),
             "tau_std_sandwich": _listed(self.tau_std_sandwich),
             "delta_std_sandwich": _listed(self.delta_std_sandwich),
@@ -857,44 +882,51 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         if lam[0] > 0:
             cov = np.linalg.inv(H) * s2 * tau_int
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    cov_s, noise_sigma, note = _sandwich(problem, p, traj, H)
-    std_s = np.sqrt(np.maximum(np.diag(cov_s), 0.0))
-    method = "sandwich" if (SANDWICH_DEFAULT and np.all(np.isfinite(std_s))) else "hessian"
-    if method == "hessian" and SANDWICH_DEFAULT:
-        note = f"Hessian formula, the sandwich is unavailable: {note}"
-    cov_used, std_used = (cov_s, std_s) if method == "sandwich" else (cov, std)
-    feats = _features(scenario.robot, problem, traj, tau, cov_used) if traj is not None else []
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
 
     def split(sd):
         return sd[:K], sd[K:K * (1 + m)].reshape(K, m)
 
-    return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
-                              int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                              feats, *split(std_used), float(s2), H, elapsed, traj,
-                              residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
-                              tau_std_hessian=split(std)[0], delta_std_hessian=split(std)[1],
-                              tau_std_sandwich=split(std_s)[0], delta_std_sandwich=split(std_s)[1],
-                              std_method=method, std_note=note, noise_sigma=noise_sigma, covariance=cov_used)
+    result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
+                                int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
+                                [], *split(std), float(s2), H, elapsed, traj,
+                                residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
+                                tau_std_hessian=split(std)[0], delta_std_hessian=split(std)[1],
+                                std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem)
+    if STD_METHOD == "sandwich":
+        nc = result.sandwich()
+        if nc is not None:
+            cov = nc.cov[:p.size, :p.size]
+            result.tau_std, result.delta_std = split(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+            result.covariance, result.std_method = cov, "sandwich"
+            result.std_note = f"sandwich: {result.sandwich_note}"
+        else:
+            result.std_note = f"{_HESSIAN_NOTE} (the sandwich could not be computed: {result.sandwich_note})"
+    result.features = _features(scenario.robot, problem, traj, tau, result.covariance) if traj is not None else []
+    return result
 
 
-#: whether tau_std / delta_std are the sandwich's (featloc.uncertainty) when it can be computed
-SANDWICH_DEFAULT = True
+#: which standard errors ``localize`` reports as ``tau_std`` / ``delta_std``: ``"hessian"`` (sqrt(diag(H^-1 s^2
+#: tau_int)); the sandwich on request, ``result.sandwich()``) or ``"sandwich"`` (featloc.uncertainty, computed by
+#: every localize, about two simulations per parameter more; the Hessian formula when it cannot be computed).
+#: Measured against Monte Carlo SDs in docs/architecture.md.
+STD_METHOD = "hessian"
+_HESSIAN_NOTE = ("Hessian formula: sqrt(diag(H^-1 s^2 tau_int)), s^2 = 2 J / dof, tau_int the residuals' "
+                 "correlation time")
 
 
-def _sandwich(problem: LocalizationProblem, p: np.ndarray, traj, H) -> tuple[np.ndarray, float, str]:
-    """``(cov, noise_sigma, note)``: the sandwich covariance of ``p`` (:mod:`featloc.uncertainty`; NaN when it
-    cannot be computed, the note then says why, otherwise how x0 was treated)."""
+def _sandwich(problem: LocalizationProblem, p: np.ndarray, H):
+    """``(NoiseCovariance or None, note)``: the sandwich covariance at ``p`` (:mod:`featloc.uncertainty`);
+    the note says how x0 was treated, or why it could not be computed."""
     from .uncertainty import sandwich_covariance
 
-    nan = np.full((p.size, p.size), np.nan)
-    if traj is None or H is None or not np.all(np.isfinite(p)):
-        return nan, math.nan, "no trajectory or Hessian at the result"
+    if H is None or not np.all(np.isfinite(p)):
+        return None, "no Hessian or non-finite parameters at the result"
     try:
         nc = sandwich_covariance(problem, p, H)
     except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
-        return nan, math.nan, str(exc)
-    note = {"estimated": "sandwich over (tau, delta, x0), x0 fitted",
-            "held": "sandwich over (tau, delta, x0): x0 was fitted, then held for the last (tau, delta) iterations",
-            "reference": "sandwich over (tau, delta), with the noise of x0 = x_r(t0) propagated"}[nc.x0]
-    return nc.cov[:p.size, :p.size], math.sqrt(nc.sigma2), note
+        return None, str(exc)
+    note = {"estimated": "over (tau, delta, x0), x0 fitted",
+            "held": "over (tau, delta, x0): x0 was fitted, then held for the last (tau, delta) iterations",
+            "reference": "over (tau, delta), with the noise of x0 = x_r(t0) propagated"}[nc.x0]
+    return nc, note

@@ -17,7 +17,6 @@ from featloc.scenario import MeasurementSpec
 from featloc.uncertainty import (
     ReferenceOperator,
     UncertaintyError,
-    gradient_noise_jacobian,
     reference_gradient,
     sandwich_covariance,
     sandwich_from,
@@ -91,10 +90,10 @@ def test_noise_jacobian_matches_brute_force(noisy):
     """Columns of B = d(dJ/dp)/dy against central differences of the adjoint gradient when one raw sample is
     perturbed and the reference rebuilt: the quadrature of dJ/dy is the cost's."""
     sc, trace, res = noisy
-    ref = scenario_reference(sc, trace)
-    problem = build_problem(sc, ref, substeps=2, estimate_x0=True)
+    problem = res.problem
+    assert problem.estimate_x0
     p = problem.pack(res.tau, res.delta, res.x0)
-    op = ReferenceOperator(ref)
+    op = ReferenceOperator(problem.reference)
     ws = problem.system.modes[0].workspace()
     # dJ/dy itself against a finite difference of J
     g_y = reference_gradient(op, problem.trajectory(p, ws), problem.weights)
@@ -104,7 +103,7 @@ def test_noise_jacobian_matches_brute_force(noisy):
         r = scenario_reference(sc, Trace(trace.t, yy, trace.joint_names))
         return dataclasses.replace(problem, reference=r)
 
-    B = gradient_noise_jacobian(problem, p, op)
+    B = res.sandwich().jacobian  # gradient_noise_jacobian(problem, p), computed once per module
     n = y.shape[1]
     for s, j in ((2, 0), (246, 2), (330, 1)):  # near the start and at both impulses
         h = 1e-5
@@ -119,21 +118,53 @@ def test_noise_jacobian_matches_brute_force(noisy):
 
 
 def test_result_fields_on_section3(noisy):
-    """Both standard errors are finite and positive, tau_std is the sandwich's, the noise SD is estimated
-    near the truth (0.01 rad), and to_dict stays JSON-ready with the old keys."""
+    """By default tau_std is the Hessian formula's and the sandwich comes on request; both finite and positive,
+    the noise SD estimated near the truth (0.01 rad), to_dict JSON-ready with the old keys."""
     _, _, res = noisy
     assert res.converged, res.reason
-    assert res.std_method == "sandwich", res.std_note
-    assert "x0 fitted" in res.std_note
+    assert res.std_method == "hessian"  # the sandwich on request (here maybe already by another test)
+    np.testing.assert_array_equal(res.tau_std, res.tau_std_hessian)
+    nc = res.sandwich()
+    assert nc is not None and nc.x0 == "estimated", res.sandwich_note
+    assert "x0 fitted" in res.sandwich_note
     for a in (res.tau_std, res.tau_std_hessian, res.tau_std_sandwich, res.delta_std_sandwich):
         assert np.all(np.isfinite(a)) and np.all(a > 0)
-    np.testing.assert_array_equal(res.tau_std, res.tau_std_sandwich)
     assert 0.008 < res.noise_sigma < 0.012
+    assert res.sandwich() is nc  # cached
     assert [f.time_std for f in res.features] == pytest.approx(res.tau_std.tolist())
     d = json.loads(json.dumps(res.to_dict()))
     for key in ("tau_std", "delta_std", "tau_std_hessian", "tau_std_sandwich", "std_method", "noise_sigma",
                 "residual_variance", "residual_correlation_time"):
         assert key in d
+    assert d["tau_std_sandwich"] == pytest.approx(res.tau_std_sandwich.tolist())
+
+
+def test_std_method_sandwich_reports_it(noisy, monkeypatch):
+    """With STD_METHOD = "sandwich" the result's tau_std, covariance and features' SDs are the sandwich's, and
+    the result says so; without a raw trace it falls back to the Hessian formula and says why."""
+    from featloc import localization
+
+    sc, trace, res = noisy
+    monkeypatch.setattr(localization, "STD_METHOD", "sandwich")
+    problem = res.problem
+    real = localization._sandwich
+
+    def cached(pb, p, H):  # the module's sandwich at this result, computed once
+        return (res.sandwich(), res.sandwich_note) if pb is problem else real(pb, p, H)
+
+    monkeypatch.setattr(localization, "_sandwich", cached)
+    p = problem.pack(res.tau, res.delta, res.x0)
+    traj, adj = problem.derivatives(p)
+    info = {"trajectory": traj, "adjoint": adj, "iterations": 0, "converged": True, "reason": "", "history": {}}
+    r2 = localization._result(sc, problem, p, res.tau0, res.delta0, info, 0.0)
+    assert r2.std_method == "sandwich" and r2.std_note.startswith("sandwich")
+    np.testing.assert_array_equal(r2.tau_std, r2.tau_std_sandwich)
+    assert not np.allclose(r2.tau_std, r2.tau_std_hessian, rtol=0.01)
+    assert [f.time_std for f in r2.features] == pytest.approx(r2.tau_std.tolist())
+    bare = dataclasses.replace(problem, reference=Reference(problem.reference.samples, problem.reference.weights))
+    r3 = localization._result(sc, bare, p, res.tau0, res.delta0, info, 0.0)
+    assert r3.std_method == "hessian" and "raw trace" in r3.std_note
+    np.testing.assert_array_equal(r3.tau_std, r3.tau_std_hessian)
 
 
 def test_sandwich_with_x0_from_the_reference(noisy):
