@@ -67,6 +67,42 @@ class LocalizationResult:
     trajectory: HybridTrajectory | None = field(default=None, repr=False)
     residual_correlation_time: float = 1.0  # integrated autocorrelation time of the residuals, in samples
     x0: np.ndarray | None = None  # the initial state used (estimated when estimate_x0)
+    # Standard errors by two methods; tau_std / delta_std (and the features' SDs) are the ones named by std_method:
+    #   "hessian":  sqrt(diag(H^-1 s^2 tau_int)), the residual variance times their correlation time
+    #   "sandwich": the raw noise propagated through the filter and spline of the reference (featloc.uncertainty);
+    #               computed by localize(std="sandwich"), else on request by sandwich()
+    tau_std_hessian: np.ndarray | None = None
+    delta_std_hessian: np.ndarray | None = None
+    tau_std_sandwich: np.ndarray | None = None  # None: not computed; NaN: not computable (sandwich_note says why)
+    delta_std_sandwich: np.ndarray | None = None
+    std_method: str = "hessian"
+    std_note: str = ""
+    sandwich_note: str = ""  # how the sandwich treated x0, or why it could not be computed
+    noise_sigma: float = float("nan")  # raw noise SD estimated from the raw residuals (sandwich), rad
+    covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
+    problem: LocalizationProblem | None = field(default=None, repr=False)  # the problem solved (for sandwich())
+    _noise: object = field(default=None, init=False, repr=False)
+
+    def sandwich(self):
+        """The sandwich covariance (:func:`featloc.uncertainty.sandwich_covariance`) at this result, computed
+        once (about two simulations per parameter) and cached; fills ``tau_std_sandwich``,
+        ``delta_std_sandwich``, ``noise_sigma`` and ``sandwich_note``.  Returns the
+        :class:`featloc.uncertainty.NoiseCovariance`, or ``None`` when it cannot be computed (no raw trace,
+        robust cost, a Hessian that is not positive definite, ...: ``sandwich_note`` says why).  It does not
+        change ``tau_std``, which stays the method named by ``std_method``."""
+        if self._noise is not None or self.tau_std_sandwich is not None:
+            return self._noise
+        K, m = self.tau.size, self.delta.shape[1] if self.delta.ndim == 2 else 0
+        n_p = K * (1 + m)
+        nc, note = None, "no problem, trajectory or Hessian at the result"
+        if self.problem is not None and self.trajectory is not None and self.hessian is not None:
+            nc, note = _sandwich(self.problem, self.problem.pack(self.tau, self.delta, self.x0), self.hessian)
+        std = nc.std[:n_p] if nc is not None else np.full(n_p, np.nan)
+        self.tau_std_sandwich, self.delta_std_sandwich = std[:K], std[K:].reshape(K, m)
+        self.noise_sigma = math.sqrt(nc.sigma2) if nc is not None else math.nan
+        self.sandwich_note = note
+        self._noise = nc
+        return nc
 
     def to_dict(self) -> dict:
         """JSON-ready summary (the trajectory itself is left out)."""
@@ -79,8 +115,26 @@ class LocalizationResult:
             "residual_variance": self.residual_variance,
             "x0": None if self.x0 is None else self.x0.tolist(),
             "residual_correlation_time": self.residual_correlation_time,
+            "std_method": self.std_method, "std_note": self.std_note, "sandwich_note": self.sandwich_note,
+            "tau_std_hessian": _listed(self.tau_std_hessian), "delta_std_hessian": _listed(self.delta_std_hessian),
+            "tau_std_sandwich": _listed(self.tau_std_sandwich),
+            "delta_std_sandwich": _listed(self.delta_std_sandwich),
+            "noise_sigma": _finite_or_none(self.noise_sigma),
             "history": self.history, "elapsed_s": self.elapsed_s,
         }
+
+
+def _listed(a) -> list | None:
+    """``a.tolist()`` with non-finite entries as ``None`` (JSON has no NaN), ``None`` for ``None``."""
+    if a is None:
+        return None
+    arr = np.asarray(a, float)
+    return np.where(np.isfinite(arr), arr, None).tolist()
+
+
+def _finite_or_none(v) -> float | None:
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def refine_grid(t: np.ndarray, substeps: int) -> np.ndarray:
@@ -404,7 +458,7 @@ def contact_point(tip_xz, n_before, n_after, radius: float, tip_after_xz=None) -
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             continuation=(), convex: str | None = None, **options) -> LocalizationResult:
+             continuation=(), convex: str | None = None, std: str = "hessian", **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -432,6 +486,12 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     ``continuation=(15,)`` gave -9.3 .. +10.0 ms on 5 of them and -20 ms on the sixth; tau_2 came out no
     better, 0 .. 21 ms off either way).  The result's history, tau0 and delta0 are the last fit's.
 
+    ``std``: the standard errors reported as ``tau_std`` / ``delta_std`` (beyond the paper): ``"hessian"``,
+    sqrt(diag(H^-1 s^2 tau_int)), or ``"sandwich"``, the raw noise propagated through the reference's filter
+    and spline (:mod:`featloc.uncertainty`; about two simulations per parameter more, and closer to the Monte
+    Carlo spread only with positions-only Q: ``docs/architecture.md``).  Either way ``result.sandwich()``
+    computes the other on request.
+
     ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper), by default the
     scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  Otherwise the kink model
     is fitted first from ``tau0`` (one time per corner of ``sequence``), and each convex corner of that fit is
@@ -446,12 +506,14 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     from .measurement import scenario_reference
 
     start = time.perf_counter()
+    if std not in ("hessian", "sandwich"):
+        raise LocalizationError(f"std must be 'hessian' or 'sandwich', got {std!r}")
     convex = getattr(scenario, "convex", "kink") if convex is None else convex
     if convex != "kink":
         return _localize_convex(scenario, trace, tau0, delta0, convex, reference=reference, sequence=sequence,
                                 weights=weights, substeps=substeps, delta_window=delta_window,
                                 estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
-                                refine_on_stall=refine_on_stall, continuation=continuation, **options)
+                                refine_on_stall=refine_on_stall, continuation=continuation, std=std, **options)
     if continuation:
         tau0, delta0 = _continuation(scenario, trace, tau0, delta0, continuation, reference=reference,
                                      sequence=sequence, weights=weights, substeps=substeps,
@@ -490,7 +552,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     if problem.estimate_x0 and K and not info["converged"] and not info["reason"].startswith("simulation diverged"):
         problem, p, info = _hold_x0(problem, p, info, options)
     elapsed = time.perf_counter() - start
-    return _result(scenario, problem, p, tau0, delta0, info, elapsed)
+    return _result(scenario, problem, p, tau0, delta0, info, elapsed, std)
 
 
 def _checked_tau0(tau0, t0: float, tf: float, sequence) -> np.ndarray:
@@ -812,7 +874,8 @@ def _integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationPro
     return float(np.mean(times)) if times else 1.0
 
 
-def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elapsed) -> LocalizationResult:
+def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elapsed,
+            std_method: str = "hessian") -> LocalizationResult:
     K, m = problem.K, problem.m
     tau, delta = problem.split(p)
     traj, res = info["trajectory"], info["adjoint"]
@@ -832,9 +895,46 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         if lam[0] > 0:
             cov = np.linalg.inv(H) * s2 * tau_int
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    feats = _features(scenario.robot, problem, traj, tau, cov) if traj is not None else []
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
-    return LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
-                              int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                              feats, std[:K], std[K:K * (1 + m)].reshape(K, m), float(s2), H, elapsed, traj,
-                              residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)))
+
+    def split(sd):
+        return sd[:K], sd[K:K * (1 + m)].reshape(K, m)
+
+    result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
+                                int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
+                                [], *split(std), float(s2), H, elapsed, traj,
+                                residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
+                                tau_std_hessian=split(std)[0], delta_std_hessian=split(std)[1],
+                                std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem)
+    if std_method == "sandwich":
+        nc = result.sandwich()
+        if nc is not None:
+            cov = nc.cov[:p.size, :p.size]
+            result.tau_std, result.delta_std = split(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+            result.covariance, result.std_method = cov, "sandwich"
+            result.std_note = f"sandwich: {result.sandwich_note}"
+        else:
+            result.std_note = f"{_HESSIAN_NOTE} (the sandwich could not be computed: {result.sandwich_note})"
+    result.features = _features(scenario.robot, problem, traj, tau, result.covariance) if traj is not None else []
+    return result
+
+
+_HESSIAN_NOTE = ("Hessian formula: sqrt(diag(H^-1 s^2 tau_int)), s^2 = 2 J / dof, tau_int the residuals' "
+                 "correlation time")
+
+
+def _sandwich(problem: LocalizationProblem, p: np.ndarray, H):
+    """``(NoiseCovariance or None, note)``: the sandwich covariance at ``p`` (:mod:`featloc.uncertainty`);
+    the note says how x0 was treated, or why it could not be computed."""
+    from .uncertainty import sandwich_covariance
+
+    if H is None or not np.all(np.isfinite(p)):
+        return None, "no Hessian or non-finite parameters at the result"
+    try:
+        nc = sandwich_covariance(problem, p, H)
+    except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
+        return None, str(exc)
+    note = {"estimated": "over (tau, delta, x0), x0 fitted",
+            "held": "over (tau, delta, x0): x0 was fitted, then held for the last (tau, delta) iterations",
+            "reference": "over (tau, delta), with the noise of x0 = x_r(t0) propagated"}[nc.x0]
+    return nc, note
