@@ -135,27 +135,28 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         if lib is not None:
             _native.backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None,
                              T_mid if hessian else None, e_nodes, e_mid, loss.weights)
-        for k in range(len(h) - 1, -1, -1) if lib is None else ():
-            hk = h[k]
-            if hessian:
-                k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1], e_nodes[k + 1])
-                p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
-                k2 = g_psi(p2, A_mid[k], e_mid[k])
-                K2 = g_Om(p2, O2, A_mid[k], T_mid[k], e_mid[k])
-                p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
-                k3 = g_psi(p3, A_mid[k], e_mid[k])
-                K3 = g_Om(p3, O3, A_mid[k], T_mid[k], e_mid[k])
-                p4, O4 = psi - hk * k3, Om - hk * K3
-                k4 = g_psi(p4, A_nodes[k], e_nodes[k])
-                K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k], e_nodes[k])
-                Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
-            else:
-                k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                k2 = g_psi(psi - 0.5 * hk * k1, A_mid[k], e_mid[k])
-                k3 = g_psi(psi - 0.5 * hk * k2, A_mid[k], e_mid[k])
-                k4 = g_psi(psi - hk * k3, A_nodes[k], e_nodes[k])
-            psi = psi - hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        else:
+            for k in range(len(h) - 1, -1, -1):
+                hk = h[k]
+                if hessian:
+                    k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
+                    K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1], e_nodes[k + 1])
+                    p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
+                    k2 = g_psi(p2, A_mid[k], e_mid[k])
+                    K2 = g_Om(p2, O2, A_mid[k], T_mid[k], e_mid[k])
+                    p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
+                    k3 = g_psi(p3, A_mid[k], e_mid[k])
+                    K3 = g_Om(p3, O3, A_mid[k], T_mid[k], e_mid[k])
+                    p4, O4 = psi - hk * k3, Om - hk * K3
+                    k4 = g_psi(p4, A_nodes[k], e_nodes[k])
+                    K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k], e_nodes[k])
+                    Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
+                else:
+                    k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
+                    k2 = g_psi(psi - 0.5 * hk * k1, A_mid[k], e_mid[k])
+                    k3 = g_psi(psi - 0.5 * hk * k2, A_mid[k], e_mid[k])
+                    k4 = g_psi(psi - hk * k3, A_nodes[k], e_nodes[k])
+                psi = psi - hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
         if s > 0:
             psi_at[s - 1] = psi
             if hessian:
