@@ -17,7 +17,6 @@ process-pool worker).
 from __future__ import annotations
 
 import ctypes
-import fcntl
 import hashlib
 import os
 import shutil
@@ -151,7 +150,12 @@ def build(verbose: bool = True) -> Path:
         raise NativeUnavailableError(f"the kernel cache {path.parent} is not writable ({exc}); set "
                                      "FEATLOC_CACHE_DIR to a writable folder") from exc
     with lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            import fcntl  # POSIX; elsewhere concurrent first builds just compile twice (the rename is atomic)
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:
+            pass
         if path.is_file():
             return path
         fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
