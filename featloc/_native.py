@@ -34,6 +34,7 @@ import numpy as np
 SOURCE = Path(__file__).with_name("_native.cpp")
 _DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
             "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
+BUILD_TIMEOUT_S = 1800  # seen: 2-3.5 min on 2 cores; far beyond that the compiler is stuck, not slow
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -167,9 +168,12 @@ def build(verbose: bool = True) -> Path:
         start = time.perf_counter()
         try:
             try:
-                proc = subprocess.run(cmd, capture_output=True, text=True)
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
             except OSError as exc:
                 raise NativeUnavailableError(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
+            except subprocess.TimeoutExpired as exc:
+                raise NativeUnavailableError(f"compiling {SOURCE.name} took over {BUILD_TIMEOUT_S} s; "
+                                             "gave up") from exc
             if proc.returncode != 0:
                 tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
                 raise NativeUnavailableError(f"compiling {SOURCE.name} failed (exit {proc.returncode}):\n{tail}")
