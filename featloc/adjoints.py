@@ -118,6 +118,9 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     Qm = np.diag(loss.weights) if loss.quadratic else None
     dl = loss.grad
 
+    # the native sweeps when this workspace runs the kernels (the backward one for the quadratic cost only)
+    lib = _native.kernels() if ws.native() is not None else None
+
     def g_psi(p, A, e):
         return -dl(e) - p @ A
 
@@ -131,8 +134,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         e_nodes = seg.x - seg.xr_nodes
         e_mid = xm - seg.xr_mid
         h = seg.h
-        lib = _native.kernels() if (Qm is not None and ws.native() is not None) else None
-        if lib is not None:
+        if lib is not None and Qm is not None:
             _native.backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None,
                              T_mid if hessian else None, e_nodes, e_mid, loss.weights)
         else:
@@ -181,8 +183,6 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         return AdjointResult(grad, None, psi_at, None, None)
 
     # ---- state transitions between consecutive impulses (forward RK4 on the same nodes) ------------
-    lib = _native.kernels() if ws.native() is not None else None
-
     def segment_transition(k: int) -> np.ndarray:
         A_nodes, A_mid = lin[k][0], lin[k][1]
         if lib is not None:

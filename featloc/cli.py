@@ -238,10 +238,9 @@ def main(argv: list[str] | None = None) -> int:
 
     try:
         return args.func(args)
-    except (ValueError, FileNotFoundError) as exc:  # every input error of featloc is a ValueError subclass
-        print(f"featloc {args.command}: error: {exc}", file=sys.stderr)
-        return 2
-    except NativeUnavailableError as exc:  # FEATLOC_NATIVE=require and the kernels would not build or load
+    # every input error of featloc is a ValueError subclass; NativeUnavailableError: FEATLOC_NATIVE=require and
+    # the kernels would not build or load
+    except (ValueError, FileNotFoundError, NativeUnavailableError) as exc:
         print(f"featloc {args.command}: error: {exc}", file=sys.stderr)
         return 2
 

@@ -90,7 +90,7 @@ class LocalizationResult:
         :class:`featloc.uncertainty.NoiseCovariance`, or ``None`` when it cannot be computed (no raw trace,
         robust cost, a Hessian that is not positive definite, ...: ``sandwich_note`` says why).  It does not
         change ``tau_std``, which stays the method named by ``std_method``."""
-        if self._noise is not None or self.tau_std_sandwich is not None:
+        if self.tau_std_sandwich is not None:  # computed already (NaN when it could not be)
             return self._noise
         K, m = self.tau.size, self.delta.shape[1] if self.delta.ndim == 2 else 0
         n_p = K * (1 + m)
@@ -212,7 +212,7 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
         if scenario.sequence is None:
             raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")
         sequence = scenario.sequence
-    from .simulation import hybrid_system
+    from .simulation import consistent_state, hybrid_system
 
     seq = tuple(sequence)
     try:
@@ -228,10 +228,8 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     else:
         # the tip is on the first segment at t0: a spline's velocity there has a normal component (its end is
         # its least reliable value) that would lift the model's tip off the data (seen 0.7 mm on the Omni)
-        from .hybrid import plastic_impulse
-
         n = x0.size // 2
-        x0[n:] += plastic_impulse(system.modes[0], x0)
+        x0 = consistent_state(system.modes[0], x0[:n], x0[n:])
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0)
 
 
@@ -239,16 +237,14 @@ def initial_state_guess(system: HybridSystem, reference, window: int = 15) -> np
     """x0 to start the fit from: q_r(t0), and the velocity as the least-squares slope of q_r over the first
     ``window`` samples projected onto the first segment's sliding constraint.  A spline's derivative at the
     first sample of a smoothed noisy trace is its least reliable value (seen 1.5 rad/s off at 0.025 rad)."""
-    from .hybrid import plastic_impulse
+    from .simulation import consistent_state
 
     t = np.asarray(reference.samples.t, float)[:window]
     n = reference.n
     q = np.asarray(reference(t), float)[:, :n]
     A = np.column_stack((np.ones_like(t), t - t[0]))
     coef = np.linalg.lstsq(A, q, rcond=None)[0]
-    x0 = np.concatenate((q[0], coef[1]))
-    x0[n:] += plastic_impulse(system.modes[0], x0)
-    return x0
+    return consistent_state(system.modes[0], q[0], coef[1])
 
 
 def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float | str = 1.0):
@@ -900,11 +896,12 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
     def split(sd):
         return sd[:K], sd[K:K * (1 + m)].reshape(K, m)
 
+    tau_std, delta_std = split(std)
     result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                                 int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
-                                [], *split(std), float(s2), H, elapsed, traj,
+                                [], tau_std, delta_std, float(s2), H, elapsed, traj,
                                 residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
-                                tau_std_hessian=split(std)[0], delta_std_hessian=split(std)[1],
+                                tau_std_hessian=tau_std, delta_std_hessian=delta_std,
                                 std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem)
     if std_method == "sandwich":
         nc = result.sandwich()

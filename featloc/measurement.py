@@ -479,6 +479,14 @@ def add_outliers(trace: Trace, fraction: float, magnitude: float, seed: int | No
 # --------------------------------------------------------------------------------------------------------
 
 
+def _checked_sigma(smoothing_sigma) -> float:
+    """The Gaussian filter's SD in samples: a finite number >= 0, else a ValueError saying so."""
+    sigma = float(smoothing_sigma)
+    if not math.isfinite(sigma) or sigma < 0:
+        raise ValueError(f"smoothing_sigma must be a finite number >= 0 (samples), got {smoothing_sigma}")
+    return sigma
+
+
 def _ppoly_of(t: np.ndarray, y: np.ndarray, k: int) -> PPoly:
     """Interpolating spline of degree ``k`` (not-a-knot ends) through ``(t, y)``, as one PPoly over (N, m)."""
     b = make_interp_spline(t, y, k=k, axis=0)
@@ -553,11 +561,8 @@ class Reference:
             if qfm.shape != (n, n) or not np.all(np.isfinite(qfm)):
                 raise ValueError(f"q_from_measured must be a finite ({n}, {n}) matrix, got shape {qfm.shape}")
             qfm.flags.writeable = False
-        sg = float(smoothing_sigma)
-        if not math.isfinite(sg) or sg < 0:
-            raise ValueError(f"smoothing_sigma must be a finite number >= 0 (samples), got {smoothing_sigma}")
         self._raw = raw
-        self._sigma_g = sg
+        self._sigma_g = _checked_sigma(smoothing_sigma)
         self._qfm = qfm
         self._k = k
 
@@ -686,9 +691,7 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     """
     if not isinstance(trace, Trace):
         raise TypeError(f"make_reference expects a Trace, got {type(trace).__name__}")
-    sigma = float(smoothing_sigma)
-    if not math.isfinite(sigma) or sigma < 0:
-        raise ValueError(f"smoothing_sigma must be a finite number >= 0 (samples), got {smoothing_sigma}")
+    sigma = _checked_sigma(smoothing_sigma)
     qfm = None
     if robot is not None:
         trace = _align_to_robot(trace, robot)

@@ -250,33 +250,27 @@ def unavailable_reason(problem) -> str | None:
     return None
 
 
+def _onto_first_segment(problem, x: np.ndarray) -> np.ndarray:
+    """``x`` with its velocity projected onto the first segment, as :func:`featloc.localization.build_problem`
+    makes ``x0`` from ``x_r(t0)`` (no fit)."""
+    from .simulation import consistent_state
+
+    n = x.size // 2
+    return consistent_state(problem.system.modes[0], x[:n], x[n:])
+
+
 def _reference_x0(problem) -> np.ndarray:
     """The initial state :func:`featloc.localization.build_problem` takes from the reference (no fit)."""
-    from .hybrid import plastic_impulse
-
-    x0 = np.asarray(problem.reference(problem.grid[0]), float).ravel()
-    n = x0.size // 2
-    x0[n:] += plastic_impulse(problem.system.modes[0], x0)
-    return x0
+    return _onto_first_segment(problem, np.asarray(problem.reference(problem.grid[0]), float).ravel())
 
 
 def _x0_map_jacobian(problem, xr0: np.ndarray, step: float = 1e-7) -> np.ndarray:
-    """Jacobian of ``x_r(t0) -> x0 = x_r(t0) + (0, plastic_impulse(x_r(t0)))`` by central differences."""
-    from .hybrid import plastic_impulse
-
-    mode = problem.system.modes[0]
-    n = xr0.size // 2
-
-    def c(x):
-        out = x.copy()
-        out[n:] += plastic_impulse(mode, x)
-        return out
-
+    """Jacobian of ``x_r(t0) -> x0`` (:func:`_onto_first_segment`) by central differences."""
     cols = []
     for i in range(xr0.size):
         e = np.zeros_like(xr0)
         e[i] = step
-        cols.append((c(xr0 + e) - c(xr0 - e)) / (2 * step))
+        cols.append((_onto_first_segment(problem, xr0 + e) - _onto_first_segment(problem, xr0 - e)) / (2 * step))
     return np.array(cols).T
 
 
