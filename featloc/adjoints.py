@@ -39,12 +39,19 @@ class AdjointResult:
 
 
 def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: DynamicsWorkspace,
-                            second_order: bool, accurate: bool = False):
-    """A = D1f (and the tensor D1^2 a) at every node and step midpoint of every segment; D2f at segment ends."""
+                            second_order: bool, accurate: bool = False, first_segment: bool = True):
+    """A = D1f (and the tensor D1^2 a) at every node and step midpoint of every segment; D2f at segment ends.
+
+    ``first_segment=False``: the first segment only at its last node, ``(A[-1:], None, None, None, None,
+    [ft, ft])``: before tau_1 no parameter moves the state, so psi and Omega are needed from tau_1 on (Section
+    II-B-3 uses them at the tau_k only), and the impulse terms at tau_1 read A and D2f at x(tau_1^-)."""
     out = []
     native = ws.native()
     for seg in traj.segments:
         mode = system.modes[seg.mode]
+        if seg.mode == 0 and not first_segment and len(traj.segments) > 1:
+            out.append(_last_node_linearization(native, mode, seg, ws))
+            continue
         xm = seg.x_mid()
         tm = seg.t[:-1] + 0.5 * seg.h
         m, nx = seg.x.shape
@@ -78,6 +85,19 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Dy
     return out
 
 
+def _last_node_linearization(native, mode, seg, ws: DynamicsWorkspace):
+    """D1f and D2f at a segment's last node only (see :func:`_segment_linearizations`)."""
+    params = mode.native_params() if native is not None else None
+    if params is not None:
+        qd, qd_dot = desired_arrays(mode.controller.desired, seg.t[-1:])
+        A, ft, _ = native.linearize(params, seg.x[-1:], qd, qd_dot, fd_step=mode.fd_step)
+        ft = ft[0]
+    else:
+        _, A, ft = mode.derivatives(seg.x[-1], seg.t[-1], ws)
+        A = A[None]
+    return A, None, None, None, None, [ft, ft]
+
+
 def _native_linearization(native, mode, params, seg, xm, tm, second_order: bool, accurate: bool):
     """:func:`_segment_linearizations` for one segment by the native kernels (same quantities, same scheme)."""
     qd, qd_dot = desired_arrays(mode.controller.desired, seg.t)
@@ -108,7 +128,9 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     E = system.impulse.E
     mdim = E.shape[1]
     loss = as_loss(np.ones(nx) if weights is None else weights)
-    lin = _segment_linearizations(system, traj, ws, hessian, accurate)
+    lin = _segment_linearizations(system, traj, ws, hessian, accurate, first_segment=initial_state or K == 0)
+    # the sweep ends at tau_1 unless psi(t0) and Omega(t0) are wanted (the initial-state parameters)
+    s_last = 0 if (initial_state or K == 0) else 1
 
     # ---- backward sweep: psi (eq. 6) and Omega (eq. 16) -------------------------------------------------
     psi = np.zeros(nx)
@@ -128,7 +150,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
         L = Qm if Qm is not None else np.diag(loss.curvature(e))
         return -L - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
 
-    for s in range(len(segs) - 1, -1, -1):
+    for s in range(len(segs) - 1, s_last - 1, -1):
         seg = segs[s]
         A_nodes, A_mid, T_nodes, T_mid, xm, _ = lin[s]
         e_nodes = seg.x - seg.xr_nodes
