@@ -465,10 +465,11 @@ int fl_point(void* hp, const double* mode, const double* x, const double* qd, co
 
 // RK4 through one segment (hybrid.py: _integrate's inner loop).  nodes (m,), qd_nodes (m, n), qd_mid (m-1, n);
 // xr_nodes (m, nx) and xr_mid (m-1, nx) may be null (no cost), Q (nx) the cost's weights.  Fills X and F
-// (m, nx) and adds the segment's cost to *J.  Returns 0, 1 when the state became non-finite, -1 on error.
+// (m, nx) and adds the segment's cost to *J; Jsteps (m - 1, may be null) receives each step's share, the terms
+// *J sums in order.  Returns 0, 1 when the state became non-finite, -1 on error.
 int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const double* qd_nodes,
                 const double* qd_mid, const double* x0, const double* xr_nodes, const double* xr_mid,
-                const double* Q, double* X, double* F, double* J) {
+                const double* Q, double* X, double* F, double* J, double* Jsteps) {
   return guarded([&] {
     Call c(hp, mode);
     const Robot& r = c.r;
@@ -499,8 +500,10 @@ int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const
       if (cost) {
         const CMapV r1(xr_nodes + k * nx, nx), rm(xr_mid + k * nx, nx), r4(xr_nodes + (k + 1) * nx, nx);
         const Vec e1 = x - r1, e2 = x2 - rm, e3 = x3 - rm, e4 = x4 - r4;
-        Jsum += hk / 12.0 * (Qv.dot(e1.cwiseAbs2()) + 2 * Qv.dot(e2.cwiseAbs2()) + 2 * Qv.dot(e3.cwiseAbs2()) +
-                             Qv.dot(e4.cwiseAbs2()));
+        const double jk = hk / 12.0 * (Qv.dot(e1.cwiseAbs2()) + 2 * Qv.dot(e2.cwiseAbs2()) +
+                                       2 * Qv.dot(e3.cwiseAbs2()) + Qv.dot(e4.cwiseAbs2()));
+        Jsum += jk;
+        if (Jsteps) Jsteps[k] = jk;
       }
       Fm.row(k) = k1.transpose();
       x += hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4);

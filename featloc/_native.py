@@ -195,7 +195,8 @@ _SIGNATURES = {
     "fl_robot_nv": (ctypes.c_long, [ctypes.c_void_p]),
     "fl_robot_hessian_form": (ctypes.c_long, [ctypes.c_void_p]),
     "fl_point": (ctypes.c_int, [ctypes.c_void_p, _D, _D, _D, _D, _D, _D, _D, _D, ctypes.c_int, ctypes.c_double]),
-    "fl_simulate": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D]),
+    "fl_simulate": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D,
+                                   _D]),
     "fl_linearize": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, ctypes.c_int,
                                     ctypes.c_double, ctypes.c_int]),
     "fl_backward": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D]),
@@ -286,8 +287,10 @@ class NativeRobot:
                                        _ptr(f), _ptr(A), _ptr(ft), _ptr(T), int(central), float(fd_step)), "point")
         return f, A, ft, T
 
-    def simulate(self, mode_params, nodes, qd_nodes, qd_mid, x0, xr_nodes=None, xr_mid=None, Q=None):
-        """RK4 through one segment: ``(X, F, J, finite)``."""
+    def simulate(self, mode_params, nodes, qd_nodes, qd_mid, x0, xr_nodes=None, xr_mid=None, Q=None,
+                 step_costs: np.ndarray | None = None):
+        """RK4 through one segment: ``(X, F, J, finite)``; ``step_costs`` (m - 1,) receives each step's share
+        of J (the terms J sums, in order)."""
         m, nx = nodes.size, 2 * self.nv
         X = np.empty((m, nx))
         F = np.empty((m, nx))
@@ -296,7 +299,8 @@ class NativeRobot:
             xr_nodes, xr_mid, Q = _c(xr_nodes), _c(xr_mid), _c(Q)
         rc = self._check(self._lib.fl_simulate(
             self.handle, _ptr(mode_params), m, _ptr(_c(nodes)), _ptr(_c(qd_nodes)), _ptr(_c(qd_mid)), _ptr(_c(x0)),
-            _ptr(xr_nodes), _ptr(xr_mid), _ptr(Q), _ptr(X), _ptr(F), ctypes.byref(J)), "simulation")
+            _ptr(xr_nodes), _ptr(xr_mid), _ptr(Q), _ptr(X), _ptr(F), ctypes.byref(J), _ptr(step_costs)),
+            "simulation")
         return X, F, float(J.value), rc == 0
 
     def linearize(self, mode_params, X, qd, qd_dot, second: bool = False, central: bool = False,

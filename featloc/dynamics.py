@@ -351,6 +351,8 @@ class DynamicsWorkspace:
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
         self._desired: dict = {}
+        # what algorithms keep between calls on this workspace (hybrid.simulate's first segment)
+        self.memo: dict = {}
         self._native = None
         self._native_checked = False
 

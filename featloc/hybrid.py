@@ -200,6 +200,14 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
             x_plus[i - 1] = x
         nodes = segment_nodes(grid, bounds[i], bounds[i + 1])
         m = nodes.size
+        native = ws.native() if (Q is not None or reference is None) else None
+        params = mode.native_params() if native is not None else None
+        if i == 0 and params is not None and reference is not None and len(system.modes) > 1:
+            seg, J_seg = _head_segment(mode, params, native, x, nodes, grid, reference, Q, ws)
+            J += J_seg
+            x = seg.x[-1].copy()
+            segments.append(seg)
+            continue
         h = np.diff(nodes)
         mids = nodes[:-1] + 0.5 * h
         if reference is not None:
@@ -208,8 +216,6 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
         else:
             xr_nodes = np.zeros((m, nx))
             xr_mid = np.zeros((m - 1, nx))
-        native = ws.native() if (Q is not None or reference is None) else None
-        params = mode.native_params() if native is not None else None
         if params is not None:
             qd_nodes, _ = desired_arrays(mode.controller.desired, nodes)
             qd_mid, _ = desired_arrays(mode.controller.desired, mids)
@@ -247,3 +253,66 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
         F[m - 1] = mode.f(x, nodes[-1], ws)
         segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
     return J
+
+
+@dataclass(eq=False)
+class _Head:
+    """The first mode's flow from x0 on the grid's nodes, as far as a simulation has needed it.
+
+    No parameter moves the state before tau_1 (x0 is fixed unless estimated), and RK4 on the same nodes from
+    the same x0 repeats itself bit for bit, so each trial of the line search only has to integrate the step
+    into tau_1.  ``Jcum[j]`` is the cost of the steps before node j, summed in the kernel's order."""
+
+    mode: object
+    reference: object
+    grid: np.ndarray
+    key: bytes  # x0 and Q
+    X: np.ndarray  # (G, nx) valid for rows < n
+    F: np.ndarray
+    xr: np.ndarray
+    xr_mid: np.ndarray  # (G - 1, nx) valid for rows < n - 1
+    Jcum: np.ndarray  # (G,)
+    n: int = 1
+
+
+def _head_segment(mode, params, native, x0, nodes, grid, reference, Q, ws) -> tuple[Segment, float]:
+    """Segment 0 from the workspace's cached head: the grid steps up to the last node before tau_1 (integrated
+    once, extended when tau_1 moves later), then the step into tau_1."""
+    key = x0.tobytes() + Q.tobytes()
+    head = ws.memo.get("hybrid.head")
+    if head is None or head.mode is not mode or head.reference is not reference or head.grid is not grid \
+            or head.key != key:
+        G, nx = grid.size, x0.size
+        head = _Head(mode, reference, grid, key, np.empty((G, nx)), np.empty((G, nx)), np.empty((G, nx)),
+                     np.empty((G - 1, nx)), np.zeros(G))
+        head.X[0] = x0
+        head.xr[0] = reference(grid[0])
+        ws.memo["hybrid.head"] = head
+    last = nodes.size - 2  # index of the last grid node before tau_1: nodes[:-1] is grid[:last + 1]
+    desired = mode.controller.desired
+    if head.n <= last:
+        a = head.n - 1
+        ext = grid[a:last + 1]
+        mids = ext[:-1] + 0.5 * np.diff(ext)
+        xr_n, xr_m = np.asarray(reference(ext)), np.asarray(reference(mids))
+        steps = np.empty(ext.size - 1)
+        X, F, _, finite = native.simulate(params, ext, desired_arrays(desired, ext)[0],
+                                          desired_arrays(desired, mids)[0], head.X[a], xr_n, xr_m, Q, steps)
+        if not finite:
+            raise FloatingPointError(f"the trajectory diverged in segment 0 ({mode.name or 'mode'})")
+        head.X[a:last + 1], head.F[a:last + 1], head.xr[a:last + 1] = X, F, xr_n
+        head.xr_mid[a:last] = xr_m
+        for j in range(steps.size):  # the kernel's summation order, so J is what one pass would give
+            head.Jcum[a + j + 1] = head.Jcum[a + j] + steps[j]
+        head.n = last + 1
+    end = nodes[-2:]
+    mid = end[:1] + 0.5 * np.diff(end)
+    xr_end, xr_mid_end = np.asarray(reference(end[1:])), np.asarray(reference(mid))
+    step = np.empty(1)
+    X2, F2, _, finite = native.simulate(params, end, desired_arrays(desired, end)[0], desired_arrays(desired, mid)[0],
+                                        head.X[last], np.vstack((head.xr[last], xr_end[0])), xr_mid_end, Q, step)
+    if not finite:
+        raise FloatingPointError(f"the trajectory diverged in segment 0 ({mode.name or 'mode'})")
+    seg = Segment(0, nodes, np.vstack((head.X[:last + 1], X2[1:])), np.vstack((head.F[:last], F2)),
+                  np.vstack((head.xr[:last + 1], xr_end)), np.vstack((head.xr_mid[:last], xr_mid_end)))
+    return seg, float(head.Jcum[last] + step[0])

@@ -110,6 +110,20 @@ def test_initial_state_derivatives(ledge, ledge_trace, K):
     assert np.max(err) < 1e-4, np.max(err)
 
 
+@pytest.mark.parametrize("K", [1, 2])
+def test_sweep_from_tau1_equals_full_sweep(ledge, ledge_trace, K):
+    """Without x0 among the parameters the sweeps stop at tau_1 and the first segment is linearized at its last
+    node only: the (tau, delta) gradient and Hessian are those of the sweep to t0."""
+    pb, p = _problem(ledge, ledge_trace, K, noisy=True, substeps=2)
+    traj = pb.trajectory(p)
+    short = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True)
+    full = sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=True, initial_state=True)
+    P = p.size
+    assert np.max(np.abs(short.grad - full.grad[:P])) <= 1e-12 * np.max(np.abs(full.grad[:P]))
+    assert np.max(np.abs(short.hess - full.hess[:P, :P])) <= 1e-12 * np.max(np.abs(full.hess[:P, :P]))
+    assert short.grad.size == P and short.hess.shape == (P, P)
+
+
 def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):
     """Section II-C: one backward sweep whatever K; the count of D1f evaluations is the same for K=1 and K=4."""
     counts = {}

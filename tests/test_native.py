@@ -121,6 +121,37 @@ def test_trajectory_and_cost_match_python(problem_pair, monkeypatch):
     assert np.allclose(pa.delta, pb_.delta, rtol=1e-9, atol=1e-12)
 
 
+def test_first_segment_reuse_is_exact(problem_pair):
+    """The line search's trials reuse the first segment's flow (hybrid._head_segment): whatever the workspace
+    integrated before, a trajectory is bit for bit what a fresh workspace gives, and its first segment is one
+    kernel pass over the same nodes."""
+    pb, p = problem_pair
+    ws = pb.system.modes[0].workspace()
+    nat, mode = ws.native(), pb.system.modes[0]
+    for tau1 in (0.25, 0.2, 0.31, 0.0004, 0.2405, 0.25):  # shorter, longer, inside the first step, on a node
+        q = p.copy()
+        q[0] = tau1
+        a = pb.trajectory(q, ws)
+        b = pb.trajectory(q, pb.system.modes[0].workspace())
+        assert a.cost == b.cost
+        for sa, sb in zip(a.segments, b.segments, strict=True):
+            for name in ("t", "x", "f", "xr_nodes", "xr_mid"):
+                assert np.array_equal(getattr(sa, name), getattr(sb, name)), (tau1, name)
+        s0 = a.segments[0]
+        mids = s0.t[:-1] + 0.5 * s0.h
+        X, F, _, ok = nat.simulate(mode.native_params(), s0.t, desired_arrays(mode.controller.desired, s0.t)[0],
+                                   desired_arrays(mode.controller.desired, mids)[0], pb.x0, pb.reference(s0.t),
+                                   pb.reference(mids), pb.loss.weights)
+        assert ok and np.array_equal(X, s0.x) and np.array_equal(F, s0.f)
+    # another x0 (estimated) is another flow
+    import dataclasses
+
+    pbx = dataclasses.replace(pb, estimate_x0=True)
+    q = np.concatenate((p, pb.x0 + 0.01))
+    assert pbx.trajectory(q, ws).cost == pbx.trajectory(q, pb.system.modes[0].workspace()).cost
+    assert pbx.trajectory(q, ws).cost != pb.trajectory(p, ws).cost
+
+
 @pytest.mark.parametrize("accurate", [False, True])
 def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
     pb, p = problem_pair
