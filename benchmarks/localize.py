@@ -8,7 +8,8 @@
     the reference implementation of the native kernels) for the native/Python ratio;
 (c) time of one gradient+Hessian evaluation ``pb.derivatives(p, hessian=True)`` vs the sample step dt
     (substeps=1), with the exponent of a log-log fit;
-(d) the same time vs the number of impulses K = 1..6 on the 0.38 s trace (sequences alternating flat/slope);
+(d) the same time vs the number of impulses K = 1..6 on the 0.38 s trace (sequences alternating flat/slope,
+    tau_1 = 0.1 s and the others evenly up to 0.35 s, so that the swept span [tau_1, tf] is the same);
 (e) one gradient+Hessian evaluation / one forward simulation ``pb.trajectory(p)`` (the paper counts
     n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x);
 (f) convergence with 1 and 2 RK4 steps per sample on noisy traces (sigma = 0.1 rad): the default's reason.
@@ -195,7 +196,9 @@ def main(argv=None) -> int:
     for K in KS:
         seq = tuple("flat" if i % 2 == 0 else "slope" for i in range(K + 1))
         pb = build_problem(sc, ref1, seq, substeps=1)
-        tau = np.linspace(0.05, 0.35, K + 2)[1:-1]
+        # tau_1 fixed at 0.1 s, the others spread after it: the sweeps run from tf back to tau_1 (nothing
+        # before it depends on a parameter), so every K integrates over the same span
+        tau = np.linspace(0.10, 0.35, K) if K > 1 else np.array([0.10])
         p = np.concatenate((tau, np.zeros(K * pb.m)))
         t_d, _ = timed(lambda: pb.derivatives(p, hessian=True), repeat)
         rows_d.append((K, p.size, t_d))
