@@ -143,6 +143,14 @@ def test_first_segment_reuse_is_exact(problem_pair):
                                    desired_arrays(mode.controller.desired, mids)[0], pb.x0, pb.reference(s0.t),
                                    pb.reference(mids), pb.loss.weights)
         assert ok and np.array_equal(X, s0.x) and np.array_equal(F, s0.f)
+        J = 0.0  # one kernel pass per segment, summed as hybrid._integrate sums them
+        for i, seg in enumerate(a.segments):
+            md = pb.system.modes[i]
+            mids = seg.t[:-1] + 0.5 * seg.h
+            J += nat.simulate(md.native_params(), seg.t, desired_arrays(md.controller.desired, seg.t)[0],
+                              desired_arrays(md.controller.desired, mids)[0], seg.x[0], pb.reference(seg.t),
+                              pb.reference(mids), pb.loss.weights)[2]
+        assert a.cost == J, (tau1, a.cost - J)
     # another x0 (estimated) is another flow
     import dataclasses
 
