@@ -251,6 +251,17 @@ def _c(a) -> np.ndarray:
     return np.ascontiguousarray(a, dtype=float)
 
 
+def _last_error(lib) -> str:
+    return lib.fl_last_error().decode(errors="replace")
+
+
+def _checked(lib, rc: int, what: str) -> int:
+    """``rc``, or the kernels' own message as a RuntimeError when it is negative (a failed call)."""
+    if rc < 0:
+        raise RuntimeError(f"native {what} failed: {_last_error(lib)}")
+    return rc
+
+
 class NativeRobot:
     """A robot's model loaded into the kernels (one per :class:`featloc.dynamics.DynamicsWorkspace`: it holds
     per-thread Pinocchio ``Data``, so it is not shared between Python threads)."""
@@ -259,7 +270,7 @@ class NativeRobot:
         self._lib = lib
         handle = lib.fl_robot_new(robot.model.saveToString().encode(), int(robot.tip_frame_id))
         if not handle:
-            raise NativeUnavailableError(f"the native kernels could not load the model: {self._error()}")
+            raise NativeUnavailableError(f"the native kernels could not load the model: {_last_error(lib)}")
         self.handle = handle
         self.nv = int(lib.fl_robot_nv(handle))
         # 0/1: the point Jacobian's derivative from Pinocchio's kinematic Hessian (checked at load against the
@@ -267,13 +278,8 @@ class NativeRobot:
         self.hessian_form = int(lib.fl_robot_hessian_form(handle))
         self._finalizer = weakref.finalize(self, lib.fl_robot_free, handle)
 
-    def _error(self) -> str:
-        return self._lib.fl_last_error().decode(errors="replace")
-
     def _check(self, rc: int, what: str) -> int:
-        if rc < 0:
-            raise RuntimeError(f"native {what} failed: {self._error()}")
-        return rc
+        return _checked(self._lib, rc, what)
 
     def point(self, mode_params: np.ndarray, x, qd, qd_dot, derivatives: bool = True, second: bool = False,
               central: bool = False, fd_step: float = 1e-6):
@@ -324,8 +330,7 @@ def backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, Q)
                                                                                       _c(T_nodes)),
                          _ptr(None if T_mid is None else _c(T_mid)), _ptr(_c(e_nodes)), _ptr(_c(e_mid)), _ptr(_c(Q)),
                          _ptr(psi), _ptr(Om))
-    if rc < 0:
-        raise RuntimeError(f"native adjoint sweep failed: {lib.fl_last_error().decode(errors='replace')}")
+    _checked(lib, rc, "adjoint sweep")
 
 
 def transition(lib, h, A_nodes, A_mid) -> np.ndarray:
@@ -333,8 +338,7 @@ def transition(lib, h, A_nodes, A_mid) -> np.ndarray:
     m, nx = A_nodes.shape[0], A_nodes.shape[1]
     P = np.empty((nx, nx))
     rc = lib.fl_transition(m, nx, _ptr(_c(h)), _ptr(_c(A_nodes)), _ptr(_c(A_mid)), _ptr(P))
-    if rc < 0:
-        raise RuntimeError(f"native transition failed: {lib.fl_last_error().decode(errors='replace')}")
+    _checked(lib, rc, "transition")
     return P
 
 

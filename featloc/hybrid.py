@@ -217,12 +217,8 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
             xr_nodes = np.zeros((m, nx))
             xr_mid = np.zeros((m - 1, nx))
         if params is not None:
-            qd_nodes, _ = desired_arrays(mode.controller.desired, nodes)
-            qd_mid, _ = desired_arrays(mode.controller.desired, mids)
-            X, F, J_seg, finite = native.simulate(params, nodes, qd_nodes, qd_mid, x,
-                                                  *((xr_nodes, xr_mid, Q) if reference is not None else ()))
-            if not finite:
-                raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
+            X, F, J_seg = _native_run(native, mode, params, i, nodes, x,
+                                      *((xr_nodes, xr_mid, Q) if reference is not None else ()))
             J += J_seg
             x = X[-1].copy()
             segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
@@ -253,6 +249,18 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
         F[m - 1] = mode.f(x, nodes[-1], ws)
         segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
     return J
+
+
+def _native_run(native, mode, params, i: int, nodes, x, xr_nodes=None, xr_mid=None, Q=None, step_costs=None):
+    """RK4 through segment ``i`` on ``nodes`` from ``x`` by the kernels: ``(X, F, J)``; a FloatingPointError
+    when it diverged."""
+    mids = nodes[:-1] + 0.5 * np.diff(nodes)
+    desired = mode.controller.desired
+    X, F, J, finite = native.simulate(params, nodes, desired_arrays(desired, nodes)[0],
+                                      desired_arrays(desired, mids)[0], x, xr_nodes, xr_mid, Q, step_costs)
+    if not finite:
+        raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
+    return X, F, J
 
 
 @dataclass(eq=False)
@@ -289,17 +297,12 @@ def _head_segment(mode, params, native, x0, nodes, grid, reference, Q, ws) -> tu
         head.xr[0] = reference(grid[0])
         ws.memo["hybrid.head"] = head
     last = nodes.size - 2  # index of the last grid node before tau_1: nodes[:-1] is grid[:last + 1]
-    desired = mode.controller.desired
     if head.n <= last:
         a = head.n - 1
         ext = grid[a:last + 1]
-        mids = ext[:-1] + 0.5 * np.diff(ext)
-        xr_n, xr_m = np.asarray(reference(ext)), np.asarray(reference(mids))
+        xr_n, xr_m = np.asarray(reference(ext)), np.asarray(reference(ext[:-1] + 0.5 * np.diff(ext)))
         steps = np.empty(ext.size - 1)
-        X, F, _, finite = native.simulate(params, ext, desired_arrays(desired, ext)[0],
-                                          desired_arrays(desired, mids)[0], head.X[a], xr_n, xr_m, Q, steps)
-        if not finite:
-            raise FloatingPointError(f"the trajectory diverged in segment 0 ({mode.name or 'mode'})")
+        X, F, _ = _native_run(native, mode, params, 0, ext, head.X[a], xr_n, xr_m, Q, steps)
         head.X[a:last + 1], head.F[a:last + 1], head.xr[a:last + 1] = X, F, xr_n
         head.xr_mid[a:last] = xr_m
         for j in range(steps.size):  # the kernel's summation order, so J is what one pass would give
@@ -309,10 +312,8 @@ def _head_segment(mode, params, native, x0, nodes, grid, reference, Q, ws) -> tu
     mid = end[:1] + 0.5 * np.diff(end)
     xr_end, xr_mid_end = np.asarray(reference(end[1:])), np.asarray(reference(mid))
     step = np.empty(1)
-    X2, F2, _, finite = native.simulate(params, end, desired_arrays(desired, end)[0], desired_arrays(desired, mid)[0],
-                                        head.X[last], np.vstack((head.xr[last], xr_end[0])), xr_mid_end, Q, step)
-    if not finite:
-        raise FloatingPointError(f"the trajectory diverged in segment 0 ({mode.name or 'mode'})")
+    X2, F2, _ = _native_run(native, mode, params, 0, end, head.X[last], np.vstack((head.xr[last], xr_end[0])),
+                            xr_mid_end, Q, step)
     seg = Segment(0, nodes, np.vstack((head.X[:last + 1], X2[1:])), np.vstack((head.F[:last], F2)),
                   np.vstack((head.xr[:last + 1], xr_end)), np.vstack((head.xr_mid[:last], xr_mid_end)))
     return seg, float(head.Jcum[last] + step[0])

@@ -925,8 +925,8 @@ def _sandwich(problem: LocalizationProblem, p: np.ndarray, H):
     the note says how x0 was treated, or why it could not be computed."""
     from .uncertainty import sandwich_covariance
 
-    if H is None or not np.all(np.isfinite(p)):
-        return None, "no Hessian or non-finite parameters at the result"
+    if not np.all(np.isfinite(p)):  # sandwich() calls this only with a Hessian
+        return None, "non-finite parameters at the result"
     try:
         nc = sandwich_covariance(problem, p, H)
     except (ValueError, FloatingPointError, np.linalg.LinAlgError) as exc:
