@@ -42,8 +42,8 @@ import ruptures as rpt
 from ruptures.base import BaseCost
 
 import featloc
-from featloc.detection import detect
-from featloc.scenario import MeasurementSpec
+from featloc.detection.detector import detect
+from featloc.model.scenario import MeasurementSpec
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "examples"))

@@ -29,8 +29,9 @@ from pathlib import Path
 import numpy as np
 import pinocchio as pin
 
-from featloc.scenario import load_scenario
-from featloc.simulation import hybrid_system, simulate_trace
+from featloc.io.scenario_toml import load_scenario
+from featloc.model.system import hybrid_system
+from featloc.simulation.simulate import simulate_trace
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"
@@ -77,8 +78,8 @@ def rel_diff(a, b, floor_frac=1e-3):
 def native_section(md, x, t, truth, sc, k: int, repeat: int, t_f: float, t_d: float, t_sf: float) -> None:
     """The native kernels (featloc/_native.cpp) per state, batched as adjoints.py calls them, vs the Python path
     per call above: f inside one native RK4 segment, D1f and D1f + D1^2 a (forward differences) per state."""
-    from featloc import _native
-    from featloc.dynamics import desired_arrays
+    from featloc.backend import native as _native
+    from featloc.model.dynamics import desired_arrays
 
     print()
     try:

@@ -30,10 +30,11 @@ import numpy as np
 import scipy
 from scipy.optimize import minimize
 
-from featloc.localization import build_problem, localize
-from featloc.measurement import make_reference
-from featloc.scenario import load_scenario
-from featloc.simulation import simulate_trace
+from featloc.estimation.localization import localize
+from featloc.estimation.problem import build_problem
+from featloc.estimation.reference import make_reference
+from featloc.io.scenario_toml import load_scenario
+from featloc.simulation.simulate import simulate_trace
 
 ROOT = Path(__file__).resolve().parents[1]
 DEFAULT_SCENARIO = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"
@@ -224,7 +225,7 @@ def main(argv=None) -> int:
     n_f = 4 if args.quick else 12
     print(f"\n(f) 1 vs 2 RK4 steps per sample on {n_f} noisy traces (sigma = 0.1 rad, sigma_G = 5; the stress "
           "study's seeds 1000...): why the default is 2")
-    from featloc.scenario import MeasurementSpec
+    from featloc.model.scenario import MeasurementSpec
 
     sc_n = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     rows_f = {1: [], 2: []}

@@ -24,10 +24,10 @@ from pathlib import Path
 import numpy as np
 
 import featloc
-from featloc.hybrid import simulate
-from featloc.localization import refine_grid
-from featloc.scenario import MeasurementSpec
-from featloc.simulation import hybrid_system
+from featloc.model.grid import refine_grid
+from featloc.model.hybrid import simulate
+from featloc.model.scenario import MeasurementSpec
+from featloc.model.system import hybrid_system
 
 HERE = Path(__file__).resolve().parent
 SCENARIOS = HERE / "scenarios" / "surfaces"
@@ -81,7 +81,7 @@ def realism(sc, tau=None, *, substeps: int = 4, eig_every: int = 8, skip: float 
     sim = sc.simulation
     n_samples = int(round((sc.simulation_tf - sim.t0) / sim.dt)) + 1
     t = sim.t0 + sim.dt * np.arange(n_samples)
-    from featloc.simulation import consistent_state
+    from featloc.model.system import consistent_state
 
     x0 = consistent_state(system.modes[0], np.asarray(sc.simulation_q0, float),
                           np.asarray(sc.controller.desired.qdot(sim.t0), float))
@@ -149,7 +149,7 @@ def parse_args(kind: str, doc: str) -> argparse.Namespace:
 
 def run_example(kind: str, doc: str) -> int:
     """Simulate, detect, localize, print the table and write the report for ``kind`` (the CLI of the scripts)."""
-    from featloc.report import run_report
+    from featloc.viz.report import run_report
 
     args = parse_args(kind, doc)
     start = time.perf_counter()
@@ -168,7 +168,8 @@ def run_example(kind: str, doc: str) -> int:
     out.mkdir(parents=True, exist_ok=True)
     featloc.write_trace(out / "trace.csv", trace)
     (out / "truth.json").write_text(json.dumps(truth_doc, indent=2), encoding="utf-8")
-    from featloc.detection import detect, plot_detection
+    from featloc.detection.detector import detect
+    from featloc.viz.figures import plot_detection
 
     det = detect(sc, trace, localize_result=False)
     tau0, delta0, origin = initial_guess(sc, trace, det)

@@ -12,7 +12,7 @@ corner, and the rolling criterion ``m_n v^2 / (r F)`` (> 1: the pressing cannot 
 Studies (``--study``):
 
 * ``radius``: the finger3r ledge with ``[robot] tip_radius`` r = 0.5-12 mm.  The scenarios define the *tip-centre*
-  path (``examples/scenarios/make_surfaces.py``) and the surface is that path offset by r, so changing r in the
+  path (``examples/make_surfaces.py``) and the surface is that path offset by r, so changing r in the
   scenario changes only the surface (MuJoCo's and featloc's reported points) and the sphere: desired path and
   featloc's times are unchanged.
 * ``force``: the Omni ledge re-planned (``make_surfaces.make`` into the output folder, not the shipped files)
@@ -49,8 +49,8 @@ sys.path.insert(0, str(HERE / "scenarios"))
 from _common import scenario_path  # noqa: E402
 from mujoco_validation import run_scenario  # noqa: E402
 
-from featloc._io import atomic_write_text, to_json  # noqa: E402
-from featloc.scenario import scenario_from_dict  # noqa: E402
+from featloc.io.atomic import atomic_write_text, to_json  # noqa: E402
+from featloc.io.scenario_toml import scenario_from_dict  # noqa: E402
 
 GAP = 1e-5  # m: the tip is "off" the surface when its gap exceeds 10 um (as MujocoRun.separated_s)
 

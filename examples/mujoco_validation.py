@@ -26,9 +26,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from _common import LOCALIZE, ROBOTS, scenario_path  # noqa: E402
 
 import featloc  # noqa: E402
-from featloc._io import atomic_write_text, to_json  # noqa: E402
-from featloc.mujoco_validation import ContactParams, simulate_mujoco  # noqa: E402
-from featloc.scenario import CONVEX_MODELS, MeasurementSpec  # noqa: E402
+from featloc.io.atomic import atomic_write_text, to_json
+from featloc.model.scenario import CONVEX_MODELS, MeasurementSpec
+from featloc.simulation.mujoco import ContactParams, simulate_mujoco
 
 KINDS = ("ledge", "bump", "hole", "friction")
 CASES = tuple(f"{k}_{r}" for r in ROBOTS for k in KINDS)
@@ -72,7 +72,7 @@ def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1
     sim_s = time.perf_counter() - start
     if noise > 0:  # as the surface examples do: noisy traces are smoothed
         sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
-    from featloc.detection import detect
+    from featloc.detection.detector import detect
 
     det = detect(sc, run.trace, localize_options={**LOCALIZE, "convex": convex})
     res, tau0, origin = det.localization, det.start_tau0, det.start

@@ -23,10 +23,10 @@ from pathlib import Path
 import numpy as np
 
 import featloc
-from featloc._io import atomic_write_text
-from featloc.report import progress
-from featloc.scenario import MeasurementSpec
-from featloc.visualization import plot_noise_study
+from featloc.io.atomic import atomic_write_text
+from featloc.model.scenario import MeasurementSpec
+from featloc.viz.figures import plot_noise_study
+from featloc.viz.report import progress
 
 SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 

@@ -45,12 +45,12 @@ from pathlib import Path
 import numpy as np
 
 import featloc
-from featloc._io import atomic_write_bytes, atomic_write_text
-from featloc.report import progress
-from featloc.robot import scaled_robot
-from featloc.scenario import MeasurementSpec
-from featloc.simulation import ik_tip_path
-from featloc.visualization import plot_angle_study
+from featloc.io.atomic import atomic_write_bytes, atomic_write_text
+from featloc.model.robot import scaled_robot
+from featloc.model.scenario import MeasurementSpec
+from featloc.simulation.simulate import ik_tip_path
+from featloc.viz.figures import plot_angle_study
+from featloc.viz.report import progress
 
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE / "scenarios"))

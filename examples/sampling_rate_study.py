@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 import featloc
-from featloc.scenario import MeasurementSpec
+from featloc.model.scenario import MeasurementSpec
 
 SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 

@@ -19,9 +19,9 @@ from pathlib import Path
 import numpy as np
 
 import featloc
-from featloc._io import atomic_write_text
-from featloc.scenario import MeasurementSpec
-from featloc.visualization import plot_convergence, plot_localization
+from featloc.io.atomic import atomic_write_text
+from featloc.model.scenario import MeasurementSpec
+from featloc.viz.figures import plot_convergence, plot_localization
 
 SCENARIO = Path(__file__).resolve().parent / "scenarios" / "ledge_finger3r.toml"
 

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from featloc._io import atomic_write_text
+from featloc.io.atomic import atomic_write_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from noise_study import add_study_arguments, run_trials, study_options  # noqa: E402  (the same trials and files, so the two studies agree)

@@ -25,7 +25,6 @@ import csv
 import io
 import json
 import os
-import sys
 import time
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import contextmanager
@@ -37,9 +36,9 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
-from . import ONE_BLAS_THREAD
-from ._io import atomic_write_text, to_json
-from .rosbag import is_bag  # rosbags itself is imported only when a bag is read
+from featloc.io.atomic import atomic_write_text, to_json
+from featloc.io.rosbag import is_bag
+from featloc.util import ONE_BLAS_THREAD
 
 __all__ = ["BatchError", "Job", "discover", "run_job", "run_batch", "BatchSummary", "summary_table"]
 
@@ -255,9 +254,9 @@ def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
     """
     import warnings
 
-    from .detection import detect
-    from .measurement import read_trace
-    from .scenario import load_scenario
+    from featloc.detection.detector import detect
+    from featloc.io.files import read_trace
+    from featloc.io.scenario_toml import load_scenario
 
     job = Job(**job) if isinstance(job, dict) else job
     start = time.perf_counter()
@@ -370,7 +369,7 @@ def run_batch(source, out, *, workers: int | None = None, scheduler: str | None 
     ``task(job, substeps) -> (row, json_text)`` defaults to :func:`run_job` (tests substitute a cheap one;
     it must be importable by the workers).
     """
-    from .report import progress
+    from featloc.viz.report import progress
 
     start = time.perf_counter()
     jobs = discover(source, topic=topic)
@@ -426,31 +425,3 @@ def summary_table(rows: list[dict]) -> str:
         tau = ", ".join(f"{v:.4f}" for v in r["tau"]) if r["tau"] else (r["error"] or "")
         lines.append(f"{r['name']:<{width}} {r['status']:>8} {conv:>9} {feats:>8}  {tau}")
     return "\n".join(lines)
-
-
-def cmd_batch(args) -> int:
-    summary = run_batch(args.source, args.out, workers=args.workers, scheduler=args.scheduler,
-                        substeps=args.substeps, quiet=args.quiet, topic=args.topic)
-    print(summary_table(summary.rows))
-    n_conv = sum(1 for r in summary.rows if r["converged"])
-    print(f"{len(summary.rows)} traces: {summary.ran} run, {summary.skipped} already done (skipped), "
-          f"{n_conv} converged, {len(summary.failed)} failed ({summary.elapsed_s:.1f} s); "
-          f"wrote {summary.out}/summary.json, summary.csv")
-    for r in summary.failed:
-        print(f"featloc batch: {r['name']}: {r['error']}", file=sys.stderr)
-    return 0 if summary.all_converged else 1
-
-
-def register_cli(subparsers) -> None:
-    b = subparsers.add_parser("batch", help="detect and localize many traces (process pool or Dask), resumable")
-    b.add_argument("source", help="folder of traces (*.csv, *.bag, ROS 2 bag folders) with scenario.toml, or a "
-                                  "TOML/JSON/CSV manifest")
-    b.add_argument("--out", required=True, help="result folder: one <trace>.json per trace, summary.json/.csv")
-    b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
-    b.add_argument("--scheduler", default=None, help="Dask distributed scheduler address, e.g. tcp://host:8786")
-    b.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
-    b.add_argument("--topic", default=None,
-                   help="JointState topic of every ROS bag trace without its own manifest topic (default: each "
-                        "bag's only JointState topic)")
-    b.add_argument("--quiet", action="store_true", help="no progress bar")
-    b.set_defaults(func=cmd_batch)

@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featloc.scenario import load_scenario
-from featloc.simulation import simulate_trace
+from featloc.io.scenario_toml import load_scenario
+from featloc.simulation.simulate import simulate_trace
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGE = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"

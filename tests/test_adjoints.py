@@ -11,9 +11,10 @@ import numpy as np
 import pytest
 from conftest import fd_jacobian
 
-from featloc.adjoints import sensitivities
-from featloc.localization import build_problem
-from featloc.measurement import add_noise, make_reference
+from featloc.estimation.adjoints import sensitivities
+from featloc.estimation.problem import build_problem
+from featloc.estimation.reference import make_reference
+from featloc.simulation.noise import add_noise
 
 CASES = {
     1: (("flat", "slope"), [0.3]),
@@ -151,7 +152,7 @@ def test_huber_gradient_and_hessian_match_finite_differences(ledge, ledge_trace)
     needs 8 RK4 steps per sample for 1e-5 on the time component (measured 3.8e-5 at 4, 1.7e-6 at 8)."""
     import dataclasses
 
-    from featloc.loss import huber_thresholds
+    from featloc.estimation.loss import huber_thresholds
 
     K = 2
     pb, p = _problem(ledge, ledge_trace, K, noisy=True, substeps=8)

@@ -16,10 +16,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featloc.cli import main
-from featloc.measurement import TraceError, TraceWarning, read_trace, write_trace
-from featloc.scenario import ScenarioError, load_scenario
-from featloc.simulation import simulate_trace
+from featloc.cli.main import main
+from featloc.io.files import read_trace, write_trace
+from featloc.io.scenario_toml import load_scenario
+from featloc.io.trace import TraceError, TraceWarning
+from featloc.model.scenario import ScenarioError
+from featloc.simulation.simulate import simulate_trace
 
 ROOT = Path(__file__).resolve().parent.parent
 SCEN_DIR = ROOT / "examples" / "scenarios"
@@ -368,7 +370,7 @@ def test_bad_optimizer_inputs_cli(work, capsys, args, expected):
 
 
 def test_bad_optimizer_inputs_api(work, ledge):
-    from featloc.localization import localize
+    from featloc.estimation.localization import localize
 
     trace = read_trace(work / "good.csv", ledge.robot)
     with pytest.raises(ValueError, match="strictly increasing"):
@@ -384,7 +386,7 @@ class _ReachedError(Exception):
 
 
 def test_delta0_transposed_shape_is_rejected(work, ledge, monkeypatch):
-    import featloc.localization as loc
+    import featloc.estimation.localization as loc
 
     def reached(*args, **kwargs):
         raise _ReachedError("optimize() was reached with a delta0 of the wrong shape")

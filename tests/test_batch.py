@@ -185,9 +185,9 @@ def test_dask_bad_address(folder, tmp_path, monkeypatch):
 
 def test_run_job_wiring(tmp_path, ledge, monkeypatch):
     """The real run_job with detection stubbed: scenario and trace are read, the JSON has the result."""
-    from featloc import detection
-    from featloc.measurement import write_trace
-    from featloc.simulation import simulate_trace
+    from featloc.detection import detector as detection
+    from featloc.io.files import write_trace
+    from featloc.simulation.simulate import simulate_trace
 
     trace, _ = simulate_trace(ledge, [0.02, 0.035], tf=0.05)
     write_trace(tmp_path / "t.csv", trace)
@@ -211,7 +211,7 @@ def test_run_job_wiring(tmp_path, ledge, monkeypatch):
 
 
 def test_cli(folder, tmp_path, capsys, monkeypatch):
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     monkeypatch.setattr(batch, "run_job", fake_task)
     out = tmp_path / "out"

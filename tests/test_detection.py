@@ -10,11 +10,14 @@ import numpy as np
 import pytest
 from conftest import LEDGE
 
-from featloc.cli import main
-from featloc.detection import detect, mode_segments, select_model_order
-from featloc.measurement import add_noise, write_trace
-from featloc.scenario import MeasurementSpec
-from featloc.simulation import simulate_trace
+from featloc.cli.main import main
+from featloc.detection.detector import detect
+from featloc.detection.hypotheses import mode_segments
+from featloc.detection.model_order import select_model_order
+from featloc.io.files import write_trace
+from featloc.model.scenario import MeasurementSpec
+from featloc.simulation.noise import add_noise
+from featloc.simulation.simulate import simulate_trace
 
 TRUE_SEQ = ("flat", "slope", "flat")
 
@@ -133,7 +136,7 @@ def test_reduced_starts_remove_impulses_so_that_the_sequence_remains():
     removal drops the mode after the impulse), and the 3-impulse staircase with the last one removed."""
     from types import SimpleNamespace
 
-    from featloc.detection import reduced_starts
+    from featloc.detection.model_order import reduced_starts
 
     fit = SimpleNamespace(sequence=("flat", "slope", "flat", "slope", "flat"), tau=np.array([0.1, 0.16, 0.247, 0.329]))
     ledge = sorted(tuple(v) for v in reduced_starts(fit, ("flat", "slope", "flat")).values())
@@ -148,7 +151,7 @@ def test_fit_schedule_is_the_nearest_schedule_of_the_given_sequence():
     """The converged relaxation can mix the modes (weights hovering near 1/2 where the model fits the data only
     approximately): the dominant-mode segmentation then switches back and forth, the nearest schedule of the
     given sequence (max of the integrated active weight) switches once."""
-    from featloc.detection import fit_schedule
+    from featloc.detection.hypotheses import fit_schedule
 
     t = np.arange(200) * 1e-3
     rng = np.random.default_rng(3)
@@ -186,12 +189,13 @@ def test_fit_schedule_is_the_nearest_schedule_of_the_given_sequence():
 def test_refine_start_chooses_per_feature_among_the_candidate_times(ledge, ledge_trace):
     """One impulse time of the start is wrong, the right one is among the candidates (e.g. another hypothesis'
     time for that feature): the coordinate descent of the plastic-impact cost takes it, the other is kept."""
-    from featloc.detection import _reference, _scored_start, refine_start
+    from featloc.detection.detector import detection_reference
+    from featloc.detection.hypotheses import refine_start, scored_start
 
     trace, truth = ledge_trace
-    ref = _reference(ledge, trace)
+    ref = detection_reference(ledge, trace)
     start = np.array([truth.tau[0], truth.tau[1] + 0.04])
-    cost0 = _scored_start(ledge, ref, TRUE_SEQ, {"s": start})[0]
+    cost0 = scored_start(ledge, ref, TRUE_SEQ, {"s": start})[0]
     cost, tau, delta, changed = refine_start(ledge, ref, TRUE_SEQ, start, [0.15, truth.tau[1], 0.30, 0.36])
     assert changed and cost < cost0
     assert np.allclose(tau, truth.tau), tau
@@ -204,16 +208,17 @@ def test_refine_start_chooses_per_feature_among_the_candidate_times(ledge, ledge
 def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
     """With a given sequence the nearest schedule is one of the first guesses, and the chosen start is at
     least as cheap as every hypothesis."""
-    from featloc.detection import _reference, _scored_start, start_hypotheses
+    from featloc.detection.detector import detection_reference
+    from featloc.detection.hypotheses import scored_start, start_hypotheses
 
     trace, truth = ledge_trace
     res = detect(ledge, trace, localize_result=False)
     assert res.schedule_times is not None and np.all(np.abs(res.schedule_times - truth.tau) < 0.01)
-    ref = _reference(ledge, trace)
+    ref = detection_reference(ledge, trace)
     starts = start_hypotheses(res, ref, 2)
     assert "mode schedule" in starts
-    chosen = _scored_start(ledge, ref, TRUE_SEQ, {"chosen": res.start_tau0})[0]
-    assert all(chosen <= _scored_start(ledge, ref, TRUE_SEQ, {k: v})[0] + 1e-12 for k, v in starts.items())
+    chosen = scored_start(ledge, ref, TRUE_SEQ, {"chosen": res.start_tau0})[0]
+    assert all(chosen <= scored_start(ledge, ref, TRUE_SEQ, {k: v})[0] + 1e-12 for k, v in starts.items())
     assert res.to_dict()["schedule_times"] == res.schedule_times.tolist()
 
 
@@ -221,7 +226,8 @@ def test_model_order_stops_after_orders_that_only_overfit():
     """The forward pass stops after ``patience`` orders that fit better than the best yet lose on BIC; a failed
     fit (worse than the best's) does not count, so a trace whose K = 1 and 2 fits failed still gets K = 4 tried
     (the model-order study saw three such 4-corner traces chosen as K = 0 under a plain count)."""
-    from featloc.detection import Candidate, stop_growing
+    from featloc.detection.model_order import stop_growing
+    from featloc.detection.results import Candidate
 
     def row(K, rss, bic):
         return Candidate(("flat",) * (K + 1), K, rss / 2, rss, 4 * K, bic, True, np.zeros(K))

@@ -7,9 +7,9 @@ import pinocchio as pin
 import pytest
 from conftest import fd_jacobian
 
-from featloc.dynamics import JointPD, ModeDynamics
-from featloc.hybrid import plastic_impulse
-from featloc.simulation import hybrid_system
+from featloc.model.dynamics import JointPD, ModeDynamics
+from featloc.model.hybrid import plastic_impulse
+from featloc.model.system import hybrid_system
 
 
 def _modes(scenario):
@@ -100,8 +100,8 @@ def test_plastic_impulse_removes_normal_velocity(ledge):
 def test_flight_mode_is_the_free_arm_and_its_derivatives_match(ledge, gravity):
     """Off the surface the arm moves under its controller alone (rnea balances the torque, no contact force),
     and D1f, D2f and D1^2 f match finite differences."""
-    from featloc.dynamics import FlightDynamics
-    from featloc.scenario import Mode
+    from featloc.model.dynamics import FlightDynamics
+    from featloc.model.scenario import Mode
 
     ctrl = JointPD.from_spec(ledge.controller)
     ctrl = JointPD(ctrl.kp, ctrl.kd, ctrl.desired, gravity)

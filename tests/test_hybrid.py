@@ -4,15 +4,16 @@ from __future__ import annotations
 
 import numpy as np
 
-from featloc.localization import build_problem, refine_grid
-from featloc.measurement import make_reference
-from featloc.simulation import hybrid_system
+from featloc.estimation.problem import build_problem
+from featloc.estimation.reference import make_reference
+from featloc.model.grid import refine_grid
+from featloc.model.system import hybrid_system
 
 
 def test_impulse_map_and_continuity(ledge, ledge_trace):
     trace, truth = ledge_trace
     system = hybrid_system(ledge, ledge.sequence)
-    from featloc.hybrid import simulate
+    from featloc.model.hybrid import simulate
 
     delta = np.array([[0.1, -0.5, 2.0], [0.0, 0.2, -0.3]])
     tau = np.array([0.2473, 0.3311])  # off the 1 ms grid
@@ -44,7 +45,7 @@ def test_cost_is_smooth_in_tau_across_grid_points(ledge, ledge_trace):
 def test_rk4_converges_at_fourth_order(ledge, ledge_trace):
     trace, truth = ledge_trace
     system = hybrid_system(ledge, ledge.sequence)
-    from featloc.hybrid import simulate
+    from featloc.model.hybrid import simulate
 
     t = trace.t[:101]
     ends = []

@@ -8,10 +8,12 @@ import numpy as np
 import pytest
 from conftest import LEDGE
 
-from featloc.cli import main
-from featloc.localization import LocalizationError, localize, modified_hessian
-from featloc.measurement import read_trace
-from featloc.scenario import MeasurementSpec
+from featloc.cli.main import main
+from featloc.estimation.localization import localize
+from featloc.estimation.results import LocalizationError
+from featloc.estimation.solver import modified_hessian
+from featloc.io.files import read_trace
+from featloc.model.scenario import MeasurementSpec
 
 
 @pytest.fixture(scope="module")
@@ -58,8 +60,8 @@ def test_noise_free_converges_to_truth(noise_free_result):
 def test_noisy_trace_converges(ledge, ledge_trace):
     """sigma = 0.005 rad, smoothed (sigma_G = 5 samples) and splined: converges, within 10 ms of the truth
     (seed 4 gives 7 ms on the first corner: the noisy accuracy is worse than the paper's, see issue 3)."""
-    from featloc.measurement import add_noise
-    from featloc.scenario import MeasurementSpec
+    from featloc.model.scenario import MeasurementSpec
+    from featloc.simulation.noise import add_noise
 
     trace, truth = ledge_trace
     noisy = add_noise(trace, 0.005, seed=4)
@@ -139,7 +141,7 @@ def test_cli_non_convergence_exit_status(tmp_path, capsys):
 
 def test_no_impulse_hypothesis(ledge):
     """A flat-only trace with the one-mode sequence: nothing to optimize, a converged result, no feature."""
-    from featloc.simulation import simulate_trace
+    from featloc.simulation.simulate import simulate_trace
 
     trace, _ = simulate_trace(ledge, [], sequence=("flat",))
     res = localize(ledge, trace, [], sequence=("flat",))
@@ -179,7 +181,7 @@ def test_a_stall_is_polished_on_a_finer_grid(ledge, ledge_trace):
 def test_a_failure_says_when_impulse_times_collapse():
     """At sigma = 0.1 rad a few runs press two impulse times together at the line search's minimum gap (seen:
     0.2666 and 0.2676 s); the reason says so instead of blaming the integration step."""
-    from featloc.localization import _collapsed
+    from featloc.estimation.solver import _collapsed
 
     assert "tau_1 and tau_2 are pressed together at the minimum gap (1 ms)" in _collapsed(
         np.array([0.2666, 0.2676]), 0.0, 0.38, 0.001)
@@ -190,8 +192,8 @@ def test_a_failure_says_when_impulse_times_collapse():
 def test_no_feature_hypothesis_takes_steepest_descent_steps(ledge, ledge_trace):
     """K = 0 with x0 fitted (a smoothed trace): the parameters are x0 alone, and a steepest-descent step must
     not look for impulse times to cap (found by the model-order study: it raised on an empty array)."""
-    from featloc.measurement import add_noise
-    from featloc.scenario import MeasurementSpec
+    from featloc.model.scenario import MeasurementSpec
+    from featloc.simulation.noise import add_noise
 
     trace, _ = ledge_trace
     sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
@@ -204,8 +206,9 @@ def test_no_feature_hypothesis_takes_steepest_descent_steps(ledge, ledge_trace):
 def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_trace, monkeypatch):
     """Found by the model-order study: a non-finite Hessian made a NaN Newton step and the cost check raised
     'impulse times must be finite'.  The optimizer must take a steepest-descent step instead."""
-    from featloc.localization import LocalizationProblem, build_problem, optimize
-    from featloc.measurement import make_reference
+    from featloc.estimation.problem import LocalizationProblem, build_problem
+    from featloc.estimation.reference import make_reference
+    from featloc.estimation.solver import optimize
 
     trace, truth = ledge_trace
     pb = build_problem(ledge, make_reference(trace, ledge.robot), substeps=1)
@@ -225,8 +228,8 @@ def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_t
 
 def _stress_case(ledge, seed: int):
     """A trace of the stress study (examples/stress_study.py): sigma = 0.1 rad, smoothed with sigma_G = 5."""
-    from featloc.scenario import MeasurementSpec
-    from featloc.simulation import simulate_trace
+    from featloc.model.scenario import MeasurementSpec
+    from featloc.simulation.simulate import simulate_trace
 
     trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.1, seed=seed)
     sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
@@ -252,8 +255,8 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     tau at that x0, checked here on the cost itself, independently of the adjoints."""
     import dataclasses
 
-    from featloc.localization import build_problem
-    from featloc.measurement import make_reference
+    from featloc.estimation.problem import build_problem
+    from featloc.estimation.reference import make_reference
 
     sc, trace, delta0 = _stress_case(ledge, 1060)
     # (at 30 iterations, since D1^2 f is evaluated at the RK4 midpoints, the held-x0 finish from where the joint

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from featloc.loss import Loss, as_loss, huber_thresholds
+from featloc.estimation.loss import Loss, as_loss, huber_thresholds
 
 
 def test_pseudo_huber_derivatives_match_finite_differences():

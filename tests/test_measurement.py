@@ -13,18 +13,12 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from featloc._io import atomic_savez, atomic_write_bytes, atomic_write_text
-from featloc.measurement import (
-    Reference,
-    Trace,
-    TraceError,
-    TraceWarning,
-    add_noise,
-    make_reference,
-    read_trace,
-    write_trace,
-)
-from featloc.robot import load_robot
+from featloc.estimation.reference import Reference, make_reference
+from featloc.io.atomic import atomic_savez, atomic_write_bytes, atomic_write_text
+from featloc.io.files import read_trace, write_trace
+from featloc.io.trace import Trace, TraceError, TraceWarning
+from featloc.model.robot import load_robot
+from featloc.simulation.noise import add_noise
 
 JOINTS = ("joint1", "joint2", "joint3")
 

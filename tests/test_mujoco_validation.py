@@ -13,7 +13,7 @@ import featloc
 
 pytest.importorskip("mujoco")
 
-from featloc import mujoco_validation as mv  # noqa: E402
+from featloc.simulation import mujoco as mv
 
 ROOT = Path(__file__).resolve().parent.parent
 SURFACES = ROOT / "examples" / "scenarios" / "surfaces"
@@ -69,7 +69,7 @@ def test_ledge_regression(robot, model):
     the errors there were -3.2 ms (finger) and +10.3 ms / 2.2 mm (Omni), see docs/mujoco.md."""
     from _common import LOCALIZE, scenario_path
 
-    from featloc.detection import detect
+    from featloc.detection.detector import detect
 
     sc = featloc.load_scenario(scenario_path("ledge", robot))
     run = mv.simulate_mujoco(sc)
@@ -96,7 +96,7 @@ def test_bump_omni_from_detection():
     Every corner within 3 ms and 1 mm of MuJoCo's truth (docs/mujoco.md)."""
     from _common import LOCALIZE, scenario_path
 
-    from featloc.detection import detect
+    from featloc.detection.detector import detect
 
     sc = featloc.load_scenario(scenario_path("bump", "omni"))
     run = mv.simulate_mujoco(sc)

@@ -8,14 +8,14 @@ import numpy as np
 import pytest
 from conftest import fd_jacobian
 
-from featloc import _native
-from featloc.adjoints import sensitivities
-from featloc.dynamics import JointPD, ModeDynamics, desired_arrays
-from featloc.hybrid import simulate
-from featloc.localization import build_problem
-from featloc.measurement import make_reference
-from featloc.scenario import Mode
-from featloc.simulation import simulate_trace
+from featloc.backend import native as _native
+from featloc.estimation.adjoints import sensitivities
+from featloc.estimation.problem import build_problem
+from featloc.estimation.reference import make_reference
+from featloc.model.dynamics import JointPD, ModeDynamics, desired_arrays
+from featloc.model.hybrid import simulate
+from featloc.model.scenario import Mode
+from featloc.simulation.simulate import simulate_trace
 
 pytestmark = pytest.mark.skipif(_native.mode_setting() == "off", reason="FEATLOC_NATIVE=0: Python path only")
 
@@ -184,7 +184,7 @@ def test_settings_and_build_errors(tmp_path, monkeypatch):
     with pytest.raises(_native.NativeSettingError, match="FEATLOC_THREADS"):
         _native.threads()
     # through the command line: one line, exit status 2 (an input error), no traceback
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     assert main(["native"]) == 2
     monkeypatch.delenv("FEATLOC_THREADS")

@@ -22,11 +22,14 @@ import pytest
 from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
-from featloc._io import atomic_write_text
-from featloc.hybrid import simulate
-from featloc.measurement import Trace, TraceWarning, read_trace, write_trace
-from featloc.scenario import ScenarioError, scenario_from_dict
-from featloc.simulation import consistent_state, hybrid_system, simulate_trace
+from featloc.io.atomic import atomic_write_text
+from featloc.io.files import read_trace, write_trace
+from featloc.io.scenario_toml import scenario_from_dict
+from featloc.io.trace import Trace, TraceWarning
+from featloc.model.hybrid import simulate
+from featloc.model.scenario import ScenarioError
+from featloc.model.system import consistent_state, hybrid_system
+from featloc.simulation.simulate import simulate_trace
 
 try:  # Python >= 3.11
     import tomllib

@@ -7,8 +7,16 @@ import dataclasses
 import numpy as np
 import pytest
 
-from featloc.measurement import Trace, make_reference
-from featloc.relaxation import RelaxationError, _box_qp, build_relaxed_problem, default_weights, mode_separation, relax
+from featloc.detection.relaxation import (
+    RelaxationError,
+    _box_qp,
+    build_relaxed_problem,
+    default_weights,
+    mode_separation,
+    relax,
+)
+from featloc.estimation.reference import make_reference
+from featloc.io.trace import Trace
 
 
 @pytest.fixture(scope="module")
@@ -198,8 +206,8 @@ def test_box_qp_matches_enumeration():
 @pytest.fixture(scope="module")
 def noisy_ledge(ledge):
     """The shipped ledge at sigma = 0.005 rad (seed 1), smoothed with sigma_G = 5 samples, as in the examples."""
-    from featloc.scenario import MeasurementSpec
-    from featloc.simulation import simulate_trace
+    from featloc.model.scenario import MeasurementSpec
+    from featloc.simulation.simulate import simulate_trace
 
     trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.005, seed=1)
     sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))

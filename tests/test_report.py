@@ -10,10 +10,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featloc import report, visualization
-from featloc._io import to_json
-from featloc.cli import main
-from featloc.measurement import write_trace
+from featloc.cli.main import main
+from featloc.io.atomic import to_json
+from featloc.io.files import write_trace
+from featloc.viz import figures as visualization
+from featloc.viz import report
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGE = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"

@@ -9,14 +9,7 @@ import pinocchio as pin
 import pytest
 import yourdfpy
 
-from featloc.robot import (
-    BUNDLED_ROBOTS,
-    BUNDLED_TIP_FRAMES,
-    Robot,
-    RobotError,
-    bundled_urdf,
-    load_robot,
-)
+from featloc.model.robot import BUNDLED_ROBOTS, BUNDLED_TIP_FRAMES, Robot, RobotError, bundled_urdf, load_robot
 
 L1 = L2 = 0.13335
 OMNI_STYLUS_TIP = 0.03
@@ -424,7 +417,7 @@ def test_error_negative_tip_radius():
 
 
 def test_error_example_robot_data_not_found(tmp_path, monkeypatch):
-    import featloc.robot as robot_mod
+    import featloc.model.robot as robot_mod
 
     monkeypatch.setattr(robot_mod, "_example_robot_data_candidates", lambda: [tmp_path])
     assert_raises_with(["finger_edu", "example-robot-data", str(tmp_path)], bundled_urdf, "finger_edu")
@@ -439,7 +432,7 @@ def test_error_example_robot_data_not_found(tmp_path, monkeypatch):
 
 
 def test_scaled_robot():
-    from featloc.robot import scaled_robot
+    from featloc.model.robot import scaled_robot
 
     robot = load_robot("omni", locked_joints=OMNI_PLANAR_LOCK, damping=[0.002, 0.003])
     q = np.array([-0.2, 0.4])

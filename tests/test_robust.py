@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 import featloc
-from featloc.localization import LocalizationError
-from featloc.measurement import add_outliers
-from featloc.scenario import MeasurementSpec
+from featloc.estimation.results import LocalizationError
+from featloc.model.scenario import MeasurementSpec
+from featloc.simulation.noise import add_outliers
 
 
 @pytest.fixture(scope="module")

@@ -8,11 +8,14 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from featloc.cli import with_convex
-from featloc.localization import LocalizationError, contact_point, localize
-from featloc.rolling import is_convex, is_roll, roll_mode, turn_angle, with_rolls
-from featloc.scenario import MeasurementSpec, Mode, ScenarioError, load_scenario
-from featloc.simulation import simulate_trace
+from featloc.cli.common import with_convex
+from featloc.estimation.localization import localize
+from featloc.estimation.results import LocalizationError
+from featloc.io.scenario_toml import load_scenario
+from featloc.model.rolling import is_convex, is_roll, roll_mode, turn_angle, with_rolls
+from featloc.model.scenario import MeasurementSpec, Mode, ScenarioError
+from featloc.model.surface import contact_point
+from featloc.simulation.simulate import simulate_trace
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGE_FINGER = ROOT / "examples" / "scenarios" / "surfaces" / "ledge_finger3r.toml"
@@ -129,8 +132,8 @@ def test_cli_convex_option(finger, tmp_path):
     """``featloc localize --convex chamfer``: the JSON has the chamfered sequence and one feature per corner."""
     import json
 
-    from featloc.cli import main
-    from featloc.measurement import write_trace
+    from featloc.cli.main import main
+    from featloc.io.files import write_trace
 
     trace, truth = _truth_trace(finger, "chamfer", (-0.006, 0.006))
     write_trace(tmp_path / "trace.csv", trace)

@@ -13,8 +13,9 @@ from rosbags.rosbag1 import Writer as Writer1  # noqa: E402
 from rosbags.rosbag2 import Writer as Writer2  # noqa: E402
 from rosbags.typesys import Stores, get_typestore  # noqa: E402
 
-from featloc.measurement import TraceError, TraceWarning, read_trace  # noqa: E402
-from featloc.rosbag import bag_topics, is_bag, read_bag  # noqa: E402
+from featloc.io.files import read_trace
+from featloc.io.rosbag import bag_topics, is_bag, read_bag
+from featloc.io.trace import TraceError, TraceWarning
 
 JS = "sensor_msgs/msg/JointState"
 T_START_NS = 1_700_000_000 * 1_000_000_000  # a wall-clock stamp: results must be relative to the first
@@ -54,7 +55,7 @@ def write_bag(path: Path, version: int, samples, *, topic="/joint_states", stamp
 @pytest.fixture(scope="module")
 def ledge_samples(ledge):
     """A short ledge trace as messages: names shuffled per message and an extra (gripper) joint."""
-    from featloc.simulation import simulate_trace
+    from featloc.simulation.simulate import simulate_trace
 
     trace, _ = simulate_trace(ledge, [0.03, 0.06], tf=0.1)
     rng = np.random.default_rng(0)
@@ -162,8 +163,8 @@ def test_bad_bag_files(tmp_path, ledge):
 def test_cli_localize_topic(tmp_path, ledge, ledge_samples, capsys, monkeypatch):
     """``featloc localize SCENARIO run.bag --topic /joint_states`` reads the bag (the optimizer is stubbed:
     its inputs are what this test is about)."""
-    import featloc.localization as loc
-    from featloc.cli import main
+    import featloc.estimation.localization as loc
+    from featloc.cli.main import main
 
     bag = write_bag(tmp_path / "run.bag", 1, ledge_samples[1])
     seen = {}
@@ -200,7 +201,7 @@ def two_topic_bag(tmp_path, ledge_samples):
 @pytest.fixture
 def stub_detect(monkeypatch):
     """Replace featloc.detection.detect by one that records the trace and stops with a DetectionError."""
-    from featloc import detection
+    from featloc.detection import detector as detection
 
     seen = []
 
@@ -220,7 +221,7 @@ def _check_topic_read(seen, trace, shift):
 
 @pytest.mark.parametrize("topic, shift", [("/joint_states", 0.0), ("/other_states", SHIFT)])
 def test_cli_detect_and_report_topic(tmp_path, ledge_samples, two_topic_bag, stub_detect, capsys, topic, shift):
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     bag, trace = str(two_topic_bag), ledge_samples[0]
     assert main(["detect", str(SCENARIO), bag, "--topic", topic]) == 2
@@ -233,7 +234,7 @@ def test_cli_detect_and_report_topic(tmp_path, ledge_samples, two_topic_bag, stu
 
 @pytest.mark.parametrize("command", ["detect", "report"])
 def test_cli_detect_and_report_topic_errors(tmp_path, two_topic_bag, stub_detect, capsys, command):
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     extra = ["--out", str(tmp_path / "rep"), "--quiet"] if command == "report" else []
     assert main([command, str(SCENARIO), str(two_topic_bag), *extra]) == 2  # two JointState topics, none chosen
@@ -254,8 +255,8 @@ def test_cli_detect_and_report_topic_errors(tmp_path, two_topic_bag, stub_detect
 
 def test_run_report_topic(tmp_path, ledge, ledge_samples, two_topic_bag, monkeypatch):
     """run_report(topic=) reads that topic (the localization is stubbed); a topic with a Trace object is an error."""
-    import featloc.localization as loc
-    from featloc import report
+    import featloc.estimation.localization as loc
+    from featloc.viz import report
 
     seen = {}
 
@@ -278,7 +279,7 @@ def test_cli_batch_topic(tmp_path, ledge_samples, stub_detect, capsys):
     manifest entry's own topic wins over --topic; without --topic the two-topic bag fails with the clear error."""
     import shutil
 
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     trace, samples = ledge_samples
     runs = tmp_path / "runs"
@@ -321,7 +322,7 @@ def test_batch_topic_needs_a_bag(tmp_path, capsys):
     """--topic on a batch without any bag trace is a bad input (exit 2, one line naming the option)."""
     import shutil
 
-    from featloc.cli import main
+    from featloc.cli.main import main
 
     runs = tmp_path / "runs"
     runs.mkdir()

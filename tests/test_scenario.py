@@ -14,8 +14,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from featloc.robot import bundled_urdf
-from featloc.scenario import (
+from featloc.io.scenario_toml import load_scenario, scenario_from_dict
+from featloc.model.robot import bundled_urdf
+from featloc.model.scenario import (
     ContactSpec,
     ControllerSpec,
     DesiredTrajectory,
@@ -24,8 +25,6 @@ from featloc.scenario import (
     Scenario,
     ScenarioError,
     SimulationSpec,
-    load_scenario,
-    scenario_from_dict,
 )
 
 JOINTS = ("joint1", "joint2", "joint3")
@@ -679,7 +678,8 @@ def test_relaxation_table_is_parsed_and_checked(tmp_path):
     """[relaxation] options reach detection; unknown keys and negative weights are rejected by name."""
     import shutil
 
-    from featloc.scenario import ScenarioError, load_scenario
+    from featloc.io.scenario_toml import load_scenario
+    from featloc.model.scenario import ScenarioError
 
     src = Path(__file__).resolve().parent.parent / "examples" / "scenarios"
     shutil.copy(src / "qd.csv", tmp_path / "qd.csv")

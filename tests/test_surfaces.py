@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT / "examples"))
 from _common import LOCALIZE, realism, scenario_path  # noqa: E402
 
-from featloc.localization import contact_point as surface_point  # noqa: E402
+from featloc.model.surface import contact_point as surface_point  # noqa: E402
 
 KINDS = {"ledge": 2, "bump": 4, "hole": 4, "friction": 1}
 CASES = [(k, r) for r in ("finger3r", "omni") for k in KINDS]

@@ -11,16 +11,19 @@ import numpy as np
 import pytest
 from scipy.ndimage import gaussian_filter1d
 
-from featloc.localization import build_problem, localize
-from featloc.measurement import Reference, Trace, add_noise, make_reference, scenario_reference
-from featloc.scenario import MeasurementSpec
-from featloc.uncertainty import (
+from featloc.estimation.localization import localize
+from featloc.estimation.problem import build_problem
+from featloc.estimation.reference import Reference, make_reference, scenario_reference
+from featloc.estimation.uncertainty import (
     ReferenceOperator,
     UncertaintyError,
     reference_gradient,
     sandwich_covariance,
     sandwich_from,
 )
+from featloc.io.trace import Trace
+from featloc.model.scenario import MeasurementSpec
+from featloc.simulation.noise import add_noise
 
 
 @pytest.fixture(scope="module")
@@ -142,18 +145,18 @@ def test_result_fields_on_section3(noisy):
 def test_std_method_sandwich_reports_it(noisy, monkeypatch):
     """With std="sandwich" the result's tau_std, covariance and features' SDs are the sandwich's, and the result
     says so; without a raw trace it falls back to the Hessian formula and says why; other values are refused."""
-    from featloc import localization
+    from featloc.estimation import localization, results
 
     sc, trace, res = noisy
     with pytest.raises(localization.LocalizationError, match="std must be"):
         localization.localize(sc, trace, res.tau0, std="bootstrap")
     problem = res.problem
-    real = localization._sandwich
+    real = results.sandwich_at
 
     def cached(pb, p, H):  # the module's sandwich at this result, computed once
         return (res.sandwich(), res.sandwich_note) if pb is problem else real(pb, p, H)
 
-    monkeypatch.setattr(localization, "_sandwich", cached)
+    monkeypatch.setattr(results, "sandwich_at", cached)
     p = problem.pack(res.tau, res.delta, res.x0)
     traj, adj = problem.derivatives(p)
     info = {"trajectory": traj, "adjoint": adj, "iterations": 0, "converged": True, "reason": "", "history": {}}

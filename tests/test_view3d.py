@@ -14,11 +14,11 @@ from urllib.parse import urlparse
 import numpy as np
 import pytest
 
-from featloc import view3d
-from featloc._io import to_json
-from featloc.cli import main
-from featloc.localization import localize
-from featloc.measurement import write_trace
+from featloc.cli.main import main
+from featloc.estimation.localization import localize
+from featloc.io.atomic import to_json
+from featloc.io.files import write_trace
+from featloc.viz import view3d
 
 ROOT = Path(__file__).resolve().parent.parent
 LEDGE = ROOT / "examples" / "scenarios" / "ledge_finger3r.toml"
@@ -169,7 +169,7 @@ def test_browser_renders_the_static_page(ledge, data, tmp_path):
 def test_robot_without_visuals_gets_simple_coloured_shapes(tmp_path):
     import re
 
-    from featloc.robot import load_robot
+    from featloc.model.robot import load_robot
 
     text = (ROOT / "urdf" / "finger3r.urdf").read_text()
     bare = re.sub(r"<visual>.*?</visual>", "", text, flags=re.S)

@@ -1,0 +1,354 @@
+"""Native kernels: the RK4 loops, linearizations and adjoint sweeps in C++ on Pinocchio's C++ API.
+
+The hot path of a localization is a few thousand small Pinocchio calls per sweep; from Python each costs more in
+glue than in dynamics.  ``_native.cpp`` ports :mod:`featloc.dynamics` (mode vector fields and their first and
+second derivatives), the inner loop of :func:`featloc.hybrid.simulate` and the backward sweep and state
+transitions of :func:`featloc.adjoints.sensitivities` line by line; the Python code remains the reference and
+the fallback, and ``tests/test_native.py`` checks that both agree to rounding.
+
+The library is compiled once per source/Pinocchio version with the system's C++ compiler, against the headers
+and libraries that the ``pin`` wheel ships and Eigen's headers from ``cmeel-eigen``, and cached in
+``$FEATLOC_CACHE_DIR`` (default ``~/.cache/featloc``).  ``FEATLOC_NATIVE`` selects: ``auto`` (default: use it
+when it builds, else warn once and use Python), ``0``/``off`` (Python only), ``1``/``require`` (raise when it
+cannot be built).  ``FEATLOC_THREADS`` sets the linearization's threads (default: up to 2 of the CPUs, 1 in a
+process-pool worker).
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import warnings
+import weakref
+from pathlib import Path
+
+import numpy as np
+
+SOURCE = Path(__file__).with_name("cpp") / "kernels.cpp"
+_DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
+            "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
+BUILD_TIMEOUT_S = 1800  # seen: 2-3.5 min on 2 cores; far beyond that the compiler is stuck, not slow
+_lock = threading.Lock()
+_state: dict = {}
+
+
+class NativeUnavailableError(RuntimeError):
+    """The native kernels could not be built or loaded (the message says why)."""
+
+
+class NativeSettingError(ValueError):
+    """``FEATLOC_NATIVE`` or ``FEATLOC_THREADS`` has a value featloc does not know (an input error)."""
+
+
+def mode_setting() -> str:
+    """``"auto"``, ``"off"`` or ``"require"`` from ``FEATLOC_NATIVE``."""
+    raw = os.environ.get("FEATLOC_NATIVE", "auto").strip().lower()
+    if raw in ("0", "off", "false", "no", "python"):
+        return "off"
+    if raw in ("1", "on", "require", "required", "true", "yes"):
+        return "require"
+    if raw in ("", "auto"):
+        return "auto"
+    raise NativeSettingError(f"FEATLOC_NATIVE={raw!r}: expected auto, 0/off or 1/require")
+
+
+def threads() -> int:
+    """Threads of the linearization sweep: ``FEATLOC_THREADS``, else 1 in a worker process of a pool (its siblings
+    fill the cores already), else ``min(2, CPUs)``."""
+    raw = os.environ.get("FEATLOC_THREADS")
+    if raw:
+        try:
+            value = int(raw)
+        except ValueError:
+            raise NativeSettingError(f"FEATLOC_THREADS={raw!r}: expected a positive integer") from None
+        if value < 1:
+            raise NativeSettingError(f"FEATLOC_THREADS={raw!r}: expected a positive integer")
+        return value
+    import multiprocessing
+
+    if multiprocessing.parent_process() is not None:
+        return 1
+    return max(1, min(2, os.cpu_count() or 1))
+
+
+def _pinocchio_prefix() -> Path:
+    import pinocchio
+
+    for parent in Path(pinocchio.__file__).resolve().parents:
+        if (parent / "include" / "pinocchio").is_dir() and (parent / "lib").is_dir():
+            return parent
+    raise NativeUnavailableError(f"Pinocchio's C++ headers were not found above {pinocchio.__file__} "
+                            "(the pip wheel 'pin' ships them)")
+
+
+def _eigen_include(prefix: Path) -> Path:
+    candidates = [os.environ.get("EIGEN_INCLUDE_DIR", ""), prefix / "include" / "eigen3"]
+    candidates += [Path(p) / "cmeel.prefix" / "include" / "eigen3" for p in sys.path if p]
+    candidates += ["/usr/include/eigen3", "/usr/local/include/eigen3"]
+    for c in candidates:
+        if c and (Path(c) / "Eigen" / "Core").is_file():
+            return Path(c)
+    raise NativeUnavailableError("Eigen's headers were not found (pip install cmeel-eigen, or set EIGEN_INCLUDE_DIR)")
+
+
+def _compiler() -> str:
+    cxx = os.environ.get("CXX") or shutil.which("c++") or shutil.which("g++") or shutil.which("clang++")
+    if not cxx:
+        raise NativeUnavailableError("no C++ compiler found (set CXX, or install g++)")
+    return cxx
+
+
+def build_command(output: Path) -> list[str]:
+    """The compiler command that builds the kernels into ``output``."""
+    prefix = _pinocchio_prefix()
+    lib = prefix / "lib"
+    libs = ["-lpinocchio_default"]
+    if any(lib.glob("libboost_serialization.so*")):
+        libs.append("-lboost_serialization")
+    return ([_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", "-w"] + [f"-D{d}" for d in _DEFINES]
+            + [f"-I{prefix / 'include'}", f"-I{_eigen_include(prefix)}", str(SOURCE), "-o", str(output),
+               f"-L{lib}"] + libs + [f"-Wl,-rpath,{lib}"])
+
+
+def cache_dir() -> Path:
+    """Where built kernels are kept (``FEATLOC_CACHE_DIR``, else ``$XDG_CACHE_HOME/featloc``)."""
+    raw = os.environ.get("FEATLOC_CACHE_DIR")
+    if raw:
+        return Path(raw)
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "featloc"
+
+
+def library_path() -> Path:
+    """The cached library's path for this source, Pinocchio and compiler (its name is their hash)."""
+    import pinocchio
+
+    key = hashlib.sha256()
+    key.update(SOURCE.read_bytes())
+    key.update(" ".join(build_command(Path("out.so"))).replace(str(SOURCE), "SOURCE").encode())  # not its folder
+    key.update(str(pinocchio.__version__).encode())
+    return cache_dir() / f"featloc_native_{key.hexdigest()[:16]}.so"
+
+
+def build(verbose: bool = True) -> Path:
+    """Compile the kernels if the cache has none for this configuration; returns the library's path.
+
+    Concurrent processes (batch workers) wait on a lock file instead of compiling twice; the library is
+    compiled to a temporary name and renamed into place, so a half-written file is never loaded."""
+    path = library_path()
+    if path.is_file():
+        return path
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        lock = open(path.parent / ".build.lock", "w")  # held across the build below
+    except OSError as exc:
+        raise NativeUnavailableError(f"the kernel cache {path.parent} is not writable ({exc}); set "
+                                     "FEATLOC_CACHE_DIR to a writable folder") from exc
+    with lock:
+        try:
+            import fcntl  # POSIX; elsewhere concurrent first builds just compile twice (the rename is atomic)
+
+            fcntl.flock(lock, fcntl.LOCK_EX)
+        except ImportError:
+            pass
+        if path.is_file():
+            return path
+        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
+        os.close(fd)
+        cmd = build_command(Path(tmp))
+        if verbose:
+            print(f"featloc: compiling the native kernels once (a few minutes) into {path}", file=sys.stderr,
+                  flush=True)
+        start = time.perf_counter()
+        try:
+            try:
+                proc = subprocess.run(cmd, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
+            except OSError as exc:
+                raise NativeUnavailableError(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
+            except subprocess.TimeoutExpired as exc:
+                raise NativeUnavailableError(f"compiling {SOURCE.name} took over {BUILD_TIMEOUT_S} s; "
+                                             "gave up") from exc
+            if proc.returncode != 0:
+                tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
+                raise NativeUnavailableError(f"compiling {SOURCE.name} failed (exit {proc.returncode}):\n{tail}")
+            os.replace(tmp, path)
+        finally:
+            if os.path.exists(tmp):
+                os.unlink(tmp)
+        if verbose:
+            print(f"featloc: native kernels built in {time.perf_counter() - start:.0f} s", file=sys.stderr,
+                  flush=True)
+    return path
+
+
+_D = ctypes.POINTER(ctypes.c_double)
+_SIGNATURES = {
+    "fl_last_error": (ctypes.c_char_p, []),
+    "fl_robot_new": (ctypes.c_void_p, [ctypes.c_char_p, ctypes.c_long]),
+    "fl_robot_free": (None, [ctypes.c_void_p]),
+    "fl_robot_nv": (ctypes.c_long, [ctypes.c_void_p]),
+    "fl_robot_hessian_form": (ctypes.c_long, [ctypes.c_void_p]),
+    "fl_point": (ctypes.c_int, [ctypes.c_void_p, _D, _D, _D, _D, _D, _D, _D, _D, ctypes.c_int, ctypes.c_double]),
+    "fl_simulate": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D,
+                                   _D]),
+    "fl_linearize": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, ctypes.c_int,
+                                    ctypes.c_double, ctypes.c_int]),
+    "fl_backward": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D]),
+    "fl_transition": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D]),
+}
+
+
+def load():
+    """The loaded library, building it first if needed; raises :class:`NativeUnavailableError`."""
+    with _lock:
+        if "lib" in _state:
+            return _state["lib"]
+        if "error" in _state:
+            raise _state["error"]
+        try:
+            lib = ctypes.CDLL(str(build()))
+            for name, (res, args) in _SIGNATURES.items():
+                fn = getattr(lib, name)
+                fn.restype, fn.argtypes = res, args
+        except NativeUnavailableError as exc:
+            _state["error"] = exc
+            raise
+        except (OSError, AttributeError) as exc:
+            _state["error"] = NativeUnavailableError(f"loading the native kernels failed: {exc}")
+            raise _state["error"] from exc
+        _state["lib"] = lib
+        return lib
+
+
+def kernels():
+    """The library when the native path is enabled and available, else ``None`` (warning once in auto mode)."""
+    setting = mode_setting()
+    if setting == "off":
+        return None
+    try:
+        return load()
+    except NativeUnavailableError as exc:
+        if setting == "require":
+            raise
+        if not _state.get("warned"):
+            _state["warned"] = True
+            warnings.warn(f"featloc: native kernels unavailable, using the Python path (about 30x slower): {exc}",
+                          RuntimeWarning, stacklevel=3)
+        return None
+
+
+def _ptr(a: np.ndarray | None):
+    return None if a is None else a.ctypes.data_as(_D)
+
+
+def _c(a) -> np.ndarray:
+    return np.ascontiguousarray(a, dtype=float)
+
+
+def _last_error(lib) -> str:
+    return lib.fl_last_error().decode(errors="replace")
+
+
+def _checked(lib, rc: int, what: str) -> int:
+    """``rc``, or the kernels' own message as a RuntimeError when it is negative (a failed call)."""
+    if rc < 0:
+        raise RuntimeError(f"native {what} failed: {_last_error(lib)}")
+    return rc
+
+
+class NativeRobot:
+    """A robot's model loaded into the kernels (one per :class:`featloc.dynamics.DynamicsWorkspace`: it holds
+    per-thread Pinocchio ``Data``, so it is not shared between Python threads)."""
+
+    def __init__(self, lib, robot) -> None:
+        self._lib = lib
+        handle = lib.fl_robot_new(robot.model.saveToString().encode(), int(robot.tip_frame_id))
+        if not handle:
+            raise NativeUnavailableError(f"the native kernels could not load the model: {_last_error(lib)}")
+        self.handle = handle
+        self.nv = int(lib.fl_robot_nv(handle))
+        # 0/1: the point Jacobian's derivative from Pinocchio's kinematic Hessian (checked at load against the
+        # pass-per-joint form), 2: that form itself
+        self.hessian_form = int(lib.fl_robot_hessian_form(handle))
+        self._finalizer = weakref.finalize(self, lib.fl_robot_free, handle)
+
+    def _check(self, rc: int, what: str) -> int:
+        return _checked(self._lib, rc, what)
+
+    def point(self, mode_params: np.ndarray, x, qd, qd_dot, derivatives: bool = True, second: bool = False,
+              central: bool = False, fd_step: float = 1e-6):
+        """``(f, A, ft, T)`` at one state (A, ft, T ``None`` unless asked)."""
+        n, nx = self.nv, 2 * self.nv
+        f = np.empty(nx)
+        A = np.empty((nx, nx)) if derivatives else None
+        ft = np.empty(nx) if derivatives else None
+        T = np.empty((n, nx, nx)) if (derivatives and second) else None
+        self._check(self._lib.fl_point(self.handle, _ptr(mode_params), _ptr(_c(x)), _ptr(_c(qd)), _ptr(_c(qd_dot)),
+                                       _ptr(f), _ptr(A), _ptr(ft), _ptr(T), int(central), float(fd_step)), "point")
+        return f, A, ft, T
+
+    def simulate(self, mode_params, nodes, qd_nodes, qd_mid, x0, xr_nodes=None, xr_mid=None, Q=None,
+                 step_costs: np.ndarray | None = None):
+        """RK4 through one segment: ``(X, F, J, finite)``; ``step_costs`` (m - 1,) receives each step's share
+        of J (the terms J sums, in order)."""
+        m, nx = nodes.size, 2 * self.nv
+        X = np.empty((m, nx))
+        F = np.empty((m, nx))
+        J = ctypes.c_double(0.0)
+        if xr_nodes is not None:
+            xr_nodes, xr_mid, Q = _c(xr_nodes), _c(xr_mid), _c(Q)
+        rc = self._check(self._lib.fl_simulate(
+            self.handle, _ptr(mode_params), m, _ptr(_c(nodes)), _ptr(_c(qd_nodes)), _ptr(_c(qd_mid)), _ptr(_c(x0)),
+            _ptr(xr_nodes), _ptr(xr_mid), _ptr(Q), _ptr(X), _ptr(F), ctypes.byref(J), _ptr(step_costs)),
+            "simulation")
+        return X, F, float(J.value), rc == 0
+
+    def linearize(self, mode_params, X, qd, qd_dot, second: bool = False, central: bool = False,
+                  fd_step: float = 1e-6, want_ft: bool = True):
+        """``(A, ft, T)`` at every row of ``X``: D1f (k, nx, nx), D2f (k, nx) and D1^2 a (k, n, nx, nx)."""
+        X = _c(X)
+        k, nx, n = X.shape[0], 2 * self.nv, self.nv
+        A = np.empty((k, nx, nx))
+        ft = np.empty((k, nx)) if want_ft else None
+        T = np.empty((k, n, nx, nx)) if second else None
+        self._check(self._lib.fl_linearize(self.handle, _ptr(mode_params), k, _ptr(X), _ptr(_c(qd)), _ptr(_c(qd_dot)),
+                                           _ptr(A), _ptr(ft), _ptr(T), int(central), float(fd_step), threads()),
+                    "linearization")
+        return A, ft, T
+
+
+def backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, Q):
+    """One segment of the backward psi/Omega sweep (quadratic cost), in place on ``psi`` and ``Om``."""
+    m, nx = A_nodes.shape[0], A_nodes.shape[1]
+    rc = lib.fl_backward(m, nx, _ptr(_c(h)), _ptr(_c(A_nodes)), _ptr(_c(A_mid)), _ptr(None if T_nodes is None else
+                                                                                      _c(T_nodes)),
+                         _ptr(None if T_mid is None else _c(T_mid)), _ptr(_c(e_nodes)), _ptr(_c(e_mid)), _ptr(_c(Q)),
+                         _ptr(psi), _ptr(Om))
+    _checked(lib, rc, "adjoint sweep")
+
+
+def transition(lib, h, A_nodes, A_mid) -> np.ndarray:
+    """Phi over one segment from its linearization."""
+    m, nx = A_nodes.shape[0], A_nodes.shape[1]
+    P = np.empty((nx, nx))
+    rc = lib.fl_transition(m, nx, _ptr(_c(h)), _ptr(_c(A_nodes)), _ptr(_c(A_mid)), _ptr(P))
+    _checked(lib, rc, "transition")
+    return P
+
+
+def status() -> dict:
+    """What the native path is: setting, library path (building it if needed), threads, or the reason it is off."""
+    info = {"setting": mode_setting(), "threads": threads(), "source": str(SOURCE)}
+    if info["setting"] == "off":
+        return {**info, "available": False, "reason": "FEATLOC_NATIVE=0"}
+    try:
+        load()
+    except NativeUnavailableError as exc:
+        return {**info, "available": False, "reason": str(exc)}
+    return {**info, "available": True, "library": str(library_path())}

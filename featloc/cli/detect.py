@@ -1,0 +1,50 @@
+"""``featloc detect``.
+"""
+
+from __future__ import annotations
+
+from featloc.detection.detector import detect
+from featloc.viz.figures import plot_detection
+
+# --------------------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------------------
+
+
+def cmd_detect(args) -> int:
+    from featloc.cli.common import exit_status, print_summary, with_convex, write_result
+    from featloc.io.files import read_trace
+    from featloc.io.scenario_toml import load_scenario
+
+    sc = with_convex(load_scenario(args.scenario), args)
+    trace = read_trace(args.trace, sc.robot, topic=args.topic)
+    res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
+    rel = res.relaxation
+    print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "
+          f"{rel.message}")
+    print(f"hypothesis: sequence {' -> '.join(res.sequence)}{' (given)' if res.sequence_given else ''}, "
+          f"tau0 = {[round(float(x), 4) for x in res.tau0]}")
+    loc = res.localization
+    print_summary(loc, "localization: ")
+    if args.json:
+        write_result(res, args.json)
+        print(f"wrote {args.json}")
+    if args.plot:
+        plot_detection(res, args.plot)
+        print(f"wrote {args.plot}")
+    return exit_status(loc, "detect")
+
+
+def register_cli(subparsers) -> None:
+    from featloc.cli.common import add_convex_argument, add_trace_arguments
+
+    d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
+    d.add_argument("scenario")
+    add_trace_arguments(d)
+    add_convex_argument(d)
+    d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    d.add_argument("--max-passes", type=int, default=1,
+                   help="warm-start linearization passes of the relaxation (before its Gauss-Newton phase)")
+    d.add_argument("--json", default=None)
+    d.add_argument("--plot", default=None)
+    d.set_defaults(func=cmd_detect)

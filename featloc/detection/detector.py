@@ -1,0 +1,168 @@
+"""Feature detection (paper Section II-A): from relaxed controls to a hybrid hypothesis, then localization.
+
+1. :func:`featloc.relaxation.relax` solves the relaxed problem (eqs. 1-2) over the scenario's mode library.
+2. The mode sequence is where each mode weight dominates (Fig. 4): the weights are averaged over
+   ``smoothing_window`` seconds, the argmax taken per control interval, stretches where the modes cannot be
+   told apart (their fields closer than ``ambiguity`` times the median separation) filled from their
+   neighbours, and runs shorter than ``min_segment`` seconds merged into their neighbours.  A scenario that
+   gives ``[features] sequence`` keeps it.
+3. Impulse times are the spikes of the (R_v-scaled) impulse input |v|: local maxima above ``threshold`` (1/2,
+   Fig. 5) of the maximum, matched to the mode changes within ``match_window`` seconds; a mode change with no
+   spike above the threshold keeps its switch time (a convex corner's impulse is ~10x weaker than a concave
+   one's and its spike drowns in noise).  With a given sequence that the detected one differs from, the
+   switches of the given sequence's schedule nearest to the weights (:func:`fit_schedule`) are matched instead.
+   ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
+4. :func:`featloc.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
+   hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
+   acceleration peaks, refined per feature among those candidate times by the same cost (:func:`refine_start`).
+
+:func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
+fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+from featloc.detection.hypotheses import (
+    _impulse_signal,
+    best_start,
+    equivalent_modes,
+    fit_schedule,
+    impulse_guesses,
+    impulse_magnitudes,
+    mode_segments,
+    refine_start,
+    scored_start,
+    start_hypotheses,
+)
+from featloc.detection.relaxation import relax
+from featloc.detection.results import DetectionError, DetectionResult
+from featloc.estimation.localization import localize
+
+
+def detection_reference(scenario, trace):
+    from featloc.estimation.reference import scenario_reference
+
+    return scenario_reference(scenario, trace)
+
+
+_RELAX_KEYS = ("modes", "Q", "R", "max_passes", "max_iter", "inner_max_iter", "tol", "gtol", "inner_tol",
+               "q_weight", "r_mode", "r_impulse", "impulse_time", "position_weight")
+
+
+_HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0.015, "smoothing_window": 0.01,
+                        "ambiguity": 0.35}
+
+
+def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float | None = None,
+           match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
+           min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
+           localize_options: dict | None = None, refine: bool = True,
+           **options) -> DetectionResult:
+    """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
+
+    ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
+    Relaxation options (``Q``, ``R``, ``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``,
+    ``position_weight``, ``max_passes``, ...) go to :func:`featloc.relaxation.relax`; ``localize_options`` to
+    :func:`featloc.localization.localize`.  ``refine``: refine the cheapest first guess per feature
+    (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").
+    """
+    start = time.perf_counter()
+    # the scenario's [relaxation] table fills in what the call does not give
+    cfg = dict(getattr(scenario, "relaxation", {}) or {})
+    hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
+    threshold = hyp["threshold"] if threshold is None else threshold
+    match_window = hyp["match_window"] if match_window is None else match_window
+    min_segment = hyp["min_segment"] if min_segment is None else min_segment
+    smoothing_window = hyp["smoothing_window"] if smoothing_window is None else smoothing_window
+    ambiguity = hyp["ambiguity"] if ambiguity is None else ambiguity
+    options = {**cfg, **options}
+    unknown = set(options) - set(_RELAX_KEYS)
+    if unknown:
+        raise DetectionError(f"unknown detection option(s) {sorted(unknown)}")
+    if reference is None:
+        reference = detection_reference(scenario, trace)
+    rel = relax(scenario, reference=reference, **options)
+    t = rel.t_controls
+    detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
+                                       min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
+                                       impulse_signal=_impulse_signal(rel))
+    given = tuple(sequence) if sequence is not None else scenario.sequence
+    schedule = None
+    if given is not None:
+        seq = tuple(given)
+        K = len(seq) - 1
+        try:  # the given sequence's schedule nearest to the relaxed weights
+            schedule = fit_schedule(t, rel.weights, rel.modes, seq, separation=rel.separation,
+                                    ambiguity=ambiguity, impulse_signal=_impulse_signal(rel),
+                                    equivalent=equivalent_modes(scenario, rel.modes), min_segment=min_segment)
+        except (DetectionError, KeyError):
+            schedule = None
+        if detected == seq:
+            tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
+        elif K and schedule is not None:
+            tau0, spikes = impulse_guesses(rel, schedule, threshold=threshold, match_window=match_window)
+        elif K:
+            tau0, spikes = impulse_guesses(rel, None, threshold=threshold, n_impulses=K)
+        else:
+            tau0, spikes = np.zeros(0), impulse_guesses(rel, [], threshold=threshold)[1]
+    else:
+        seq = detected
+        tau0, spikes = impulse_guesses(rel, switches, threshold=threshold, match_window=match_window)
+    delta0 = impulse_magnitudes(rel, tau0, impulse_window)
+    result = DetectionResult(seq, tau0, delta0, t, rel.weights, rel.v, rel.modes, switches, spikes, rel,
+                             sequence_given=given is not None, schedule_times=schedule)
+    starts = {}
+    try:
+        starts = start_hypotheses(result, reference, len(seq) - 1)
+        pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
+                              + [switches, spikes] + ([] if schedule is None else [schedule]))
+        result.start_tau0, result.start_delta0, result.start = _refined_start(
+            scenario, reference, seq, starts, pool if refine else None)
+    except (DetectionError, ValueError):
+        result.start_tau0, result.start_delta0 = tau0, delta0
+    if localize_result:
+        opts = dict(localize_options or {})
+
+        def fit(tau, delta):
+            return localize(scenario, trace, tau, delta, sequence=seq, reference=reference, substeps=substeps,
+                            **opts)
+
+        result.localization = fit(result.start_tau0, result.start_delta0)
+        if not result.localization.converged and len(starts) > 1:
+            # the cost-scored start is a heuristic: when its fit fails, the other hypotheses get their turn, in
+            # the order of their cost (seen: the Omni bump's cheapest start led to a stall, the next converged)
+            ranked = []
+            for name, tau in starts.items():
+                try:
+                    ranked.append((scored_start(scenario, reference, seq, {name: tau})[0], name))
+                except DetectionError:
+                    continue
+            for _, name in sorted(ranked):
+                if name == result.start.split(",")[0]:
+                    continue
+                tau_s, delta_s, label = _refined_start(scenario, reference, seq, {name: starts[name]},
+                                                       pool if refine else None)
+                res = fit(tau_s, delta_s)
+                if res.converged or res.cost < result.localization.cost:
+                    result.localization = res
+                    result.start_tau0, result.start_delta0 = tau_s, delta_s
+                    result.start = f"{label} (the cheaper start's fit did not converge)"
+                if res.converged:
+                    break
+    result.elapsed_s = time.perf_counter() - start
+    return result
+
+
+def _refined_start(scenario, reference, seq, starts: dict, pool) -> tuple[np.ndarray, np.ndarray, str]:
+    """The cheapest of ``starts`` (:func:`best_start`), refined per feature among ``pool``'s times
+    (:func:`refine_start`) unless ``pool`` is None: ``(tau0, delta0, label)``."""
+    tau, delta, label = best_start(scenario, reference, seq, starts)
+    if pool is not None and len(seq) > 1:
+        _, tau_r, delta_r, changed = refine_start(scenario, reference, seq, tau, pool)
+        if changed:
+            return tau_r, delta_r, f"{label}, refined per feature"
+    return tau, delta, label

@@ -1,0 +1,189 @@
+"""The impulsive hybrid optimizer (Sec. II-B-2): steepest descent, then Newton, Armijo, order-preserving.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from featloc.estimation.problem import LocalizationProblem
+from featloc.estimation.results import LocalizationError
+from featloc.model.hybrid import check_times
+
+
+def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float | str = 1.0):
+    """Section II-B-2: eigenvalues close to zero or negative are replaced, ``H = P lambda* P^T``.
+
+    ``replacement`` is the new value (the paper's 1) or ``"abs"`` for ``max(|lambda|, threshold * max|lambda|)``.
+    Returns (H*, positive_definite) where the flag says no eigenvalue needed replacing."""
+    lam, P = np.linalg.eigh(0.5 * (H + H.T))
+    scale = max(np.max(np.abs(lam)), 1e-300)
+    bad = lam <= threshold * scale
+    if replacement == "abs":
+        lam_star = np.where(bad, np.maximum(np.abs(lam), threshold * scale), lam)
+    else:
+        lam_star = np.where(bad, float(replacement), lam)
+    return (P * lam_star) @ P.T, not bool(np.any(bad))
+
+
+def _max_feasible_step(tau: np.ndarray, dtau: np.ndarray, t0: float, tf: float, margin: float) -> float:
+    """Largest alpha keeping t0 + margin < tau_1 + alpha dtau_1 < ... < tf - margin (order preserved)."""
+    alpha = np.inf
+    bounds = np.concatenate(([t0 + margin], tau, [tf - margin]))
+    moves = np.concatenate(([0.0], dtau, [0.0]))
+    gaps = np.diff(bounds)
+    closing = -np.diff(moves)  # rate at which each gap shrinks
+    sel = closing > 0
+    if np.any(sel):
+        alpha = np.min((gaps[sel] - margin) / closing[sel])
+    return max(float(alpha), 0.0)
+
+
+def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, max_iter: int = 60,
+             steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
+             eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
+             max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
+             stall_iterations: int = 3, stall_rtol: float = 1e-12, callback=None) -> tuple[np.ndarray, dict]:
+    """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
+
+    ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
+    Hessian with non-positive eigenvalues replaced (Newton where the Hessian is positive definite, the paper's
+    quasi-Newton otherwise) when its Armijo line search succeeds, else a steepest-descent step; where the
+    Hessian is indefinite both are tried and the lower cost wins.  An integer reproduces the paper's fixed
+    count (10 in Section III).  ``eig_replacement``: the value for replaced eigenvalues, a number (the paper
+    uses 1) or ``"abs"`` (default: their magnitude, floored at ``eig_threshold`` times the largest, which
+    keeps the step's scale right when tau and delta curvatures differ by orders of magnitude).
+    Returns ``(p, info)`` with the history and the last adjoint result.
+    """
+    t0, tf = float(problem.grid[0]), float(problem.grid[-1])
+    K = problem.K
+    tau0 = check_times(tau0, t0, tf, K)
+    delta0 = np.asarray(delta0, float)
+    if delta0.shape != (K, problem.m):
+        raise LocalizationError(f"delta0 must have shape ({K}, {problem.m}) (one impulse of {problem.m} "
+                                f"components per impulse time), got {delta0.shape}")
+    if not np.all(np.isfinite(delta0)):
+        raise LocalizationError("delta0 contains non-finite values")
+    ws = problem.system.modes[0].workspace()
+    p = problem.pack(tau0, delta0)
+    dt_grid = float(np.min(np.diff(problem.grid)))
+    margin = min_gap if min_gap is not None else 2.0 * dt_grid
+    if max_tau_step is None:
+        max_tau_step = 0.02 * (tf - t0)
+    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": [], "substeps": []}
+    n_samples = np.asarray(problem.reference.samples.t).size
+    substeps = int(round((problem.grid.size - 1) / max(n_samples - 1, 1)))
+    sd_alpha = np.inf
+    converged, reason = False, f"maximum number of iterations ({max_iter}) reached"
+    traj, res = None, None
+    it = 0
+    try:
+        traj, res = problem.derivatives(p, hessian=True, ws=ws)
+        for it in range(max_iter + 1):
+            J, g = traj.cost, res.grad
+            gn = float(np.linalg.norm(g))
+            hist["cost"].append(J)
+            hist["grad_norm"].append(gn)
+            hist["tau"].append(p[:K].tolist())
+            hist["substeps"].append(substeps)
+            if callback is not None:
+                callback(it, p, J, gn)
+            if not (np.isfinite(J) and np.isfinite(gn)):
+                reason = "cost or gradient became non-finite"
+                break
+            if gn < tol:
+                converged, reason = True, f"gradient norm {gn:.3g} < tol {tol:g}"
+                hist["step"].append(0.0)
+                hist["method"].append("converged")
+                break
+            if it == max_iter:
+                hist["step"].append(0.0)
+                hist["method"].append("stop")
+                break
+            costs = hist["cost"]
+            if len(costs) > stall_iterations and \
+                    costs[-stall_iterations - 1] - J <= stall_rtol * max(abs(J), 1e-300):
+                # the last iterations changed J by a relative amount at the rounding level: the gradient cannot
+                # get smaller at this integration step (its accuracy is O(h^4)); stop instead of crawling
+                reason = (f"stalled: J changed by less than {stall_rtol:g} (relative) over {stall_iterations} "
+                          f"iterations at |DJ| = {gn:.3g} > tol {tol:g}; " + (
+                              "the adjoint gradient's accuracy is limited by the integration step (more substeps "
+                              "make it finer)" if gn <= 100 * tol else
+                              "far above the gradient's integration-error floor: J is nearly flat or constrained "
+                              "along some direction of the parameters"))
+                hist["step"].append(0.0)
+                hist["method"].append("stalled")
+                break
+            if np.all(np.isfinite(res.hess)):
+                Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
+                z_newton = -np.linalg.solve(Hs, g)
+            else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
+                z_newton, pd = np.full_like(g, np.nan), False
+            # automatic: the (modified) Newton step first, steepest descent when its line search fails
+            use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
+            best = None  # (J_new, alpha, z, method, trajectory)
+            for method in (("newton", "steepest") if use_newton else ("steepest",)):
+                z = z_newton if method == "newton" else -g
+                slope = float(g @ z)
+                if not np.isfinite(slope) or slope >= 0:
+                    continue
+                a_max = _max_feasible_step(p[:K], z[:K], t0, tf, margin)
+                if method == "newton":
+                    alpha = 1.0
+                    if not pd:
+                        # a quasi-Newton step comes from a model that is not convex there: trust it no further
+                        # in tau than a steepest-descent trial (seen: one such step moved tau_2 by 83 ms onto
+                        # tau_1, a collapse the line search then cannot undo)
+                        alpha = min(alpha, max_tau_step / max(np.max(np.abs(z[:K]), initial=0.0), 1e-300))
+                else:
+                    # steepest descent has no natural step length: cap the trial move of tau and delta
+                    cap = max_tau_step / max(np.max(np.abs(z[:K]), initial=0.0), 1e-300)
+                    cap = min(cap, max_delta_step / max(np.max(np.abs(z[K:]), initial=0.0), 1e-300))
+                    alpha = min(sd_alpha, cap)
+                alpha = min(alpha, 0.95 * a_max)
+                for _ in range(max_backtracks):
+                    try:
+                        trial = problem.trajectory(p + alpha * z, ws)
+                        Jn = trial.cost
+                    except (FloatingPointError, ValueError):  # divergence, or times no longer valid
+                        trial, Jn = None, np.inf
+                    if np.isfinite(Jn) and Jn <= J + armijo_c * alpha * slope:
+                        if method == "steepest":
+                            sd_alpha = alpha * 4.0
+                        if best is None or Jn < best[0]:
+                            best = (Jn, alpha, z, method if (method == "steepest" or pd) else "quasi-newton",
+                                    trial)
+                        break
+                    alpha *= 0.5
+                if best is not None and (pd or not use_newton):
+                    break  # a positive-definite Newton step is taken as is
+            if best is None:
+                reason = (f"line search found no decrease at |DJ| = {gn:.3g} (the adjoint gradient's accuracy "
+                          "is limited by the integration step: more substeps make it finer)")
+                hist["step"].append(0.0)
+                hist["method"].append("failed")
+                break
+            _, alpha, z, method, trial = best
+            hist["step"].append(float(alpha * np.linalg.norm(z)))
+            hist["method"].append(method)
+            p = p + alpha * z
+            traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=trial)  # the accepted trial's trajectory
+    except FloatingPointError as exc:
+        reason = f"simulation diverged: {exc}"
+    if not converged:
+        reason += _collapsed(p[:K], t0, tf, margin)
+    return p, {"history": hist, "converged": converged, "reason": reason, "iterations": it,
+               "trajectory": traj, "adjoint": res}
+
+
+def _collapsed(tau: np.ndarray, t0: float, tf: float, margin: float) -> str:
+    """Why a failed run stopped where it did when the line search's order constraint holds it there: impulse
+    times pressed together (or against the horizon) at the minimum gap.  Empty when none is."""
+    bounds = np.concatenate(([t0], tau, [tf]))
+    tight = np.flatnonzero(np.diff(bounds) <= 1.5 * margin)
+    if not tight.size:
+        return ""
+    k = int(tight[0])
+    what = ("tau_1 and the start of the trace" if k == 0 else f"tau_{k} and the end of the trace" if k == tau.size
+            else f"tau_{k} and tau_{k + 1}")
+    return (f"; {what} are pressed together at the minimum gap ({margin * 1e3:.3g} ms): the data do not support "
+            "the segment between them (a sequence with fewer features may fit)")

@@ -1,0 +1,47 @@
+"""Model-selection and noise statistics shared by localization and detection: BIC, autocorrelation time.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from featloc.estimation.problem import LocalizationProblem
+from featloc.model.hybrid import HybridTrajectory
+
+
+def bic_terms(reference, smoothing_sigma: float) -> tuple[int, float, float]:
+    """``(n_obs, n_eff, dt)`` of the BIC of fits to ``reference``: the measured scalar residuals, their effective
+    number after a Gaussian smoothing of ``smoothing_sigma`` samples (``n_obs / (2 sqrt(pi) sigma_G)``), and the
+    sample step."""
+    t = np.asarray(reference.samples.t, float)
+    n_obs = int(np.count_nonzero(reference.weights)) * t.size
+    return n_obs, n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * float(smoothing_sigma)), float(np.median(np.diff(t)))
+
+
+def bic(cost: float, n_params: int, reference, smoothing_sigma: float) -> float:
+    """``n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` (see :func:`bic_terms`); +inf for a fit
+    without a finite cost.  The model-order selection's criterion (docs/detection.md)."""
+    n_obs, n_eff, dt = bic_terms(reference, smoothing_sigma)
+    rss = 2.0 * cost / dt
+    if not np.isfinite(rss):
+        return math.inf
+    return n_eff * math.log(max(rss, 1e-300) / n_obs) + n_params * math.log(n_eff)
+
+
+def integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationProblem, t: np.ndarray) -> float:
+    """Mean integrated autocorrelation time ``1 + 2 sum_k rho_k`` of the weighted residuals at the samples,
+    summed up to the first non-positive autocorrelation (a standard truncation for positive correlation)."""
+    r = (traj.states(t) - np.asarray(problem.reference(t))) * np.sqrt(problem.weights)
+    r = r[:, problem.weights > 0]
+    r = r - r.mean(axis=0)
+    times = []
+    for col in r.T:
+        var = col @ col
+        if var <= 0:
+            continue
+        acf = np.correlate(col, col, mode="full")[col.size - 1:] / var
+        cut = np.argmax(acf[1:] <= 0) + 1 if np.any(acf[1:] <= 0) else acf.size
+        times.append(1.0 + 2.0 * acf[1:cut].sum())
+    return float(np.mean(times)) if times else 1.0

@@ -1,0 +1,1 @@
+"""Inputs and outputs: traces (CSV, NPZ, ROS bags), the scenario TOML, atomic writes."""

@@ -1,0 +1,1 @@
+"""Immutable descriptions: the robot (URDF -> Pinocchio), the scenario, mode dynamics, the hybrid system."""

@@ -1,0 +1,1 @@
+"""Figures, the Meshcat 3D view and the report folder."""
