@@ -86,7 +86,7 @@ def test_plastic_impulse_removes_normal_velocity(ledge):
     for md in _modes(ledge):
         x = _states(ledge, 1, seed=7)[0]
         n = md.nv
-        d = plastic_impulse(md, x)
+        d = plastic_impulse(md, x, md.workspace())
         J = robot.tip_jacobian(x[:n])
         assert abs(md.normal @ J @ (x[n:] + d)) < 1e-12
         # the tangential part is what remains of the velocity projected in the mass metric: no energy gain

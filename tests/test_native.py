@@ -9,6 +9,8 @@ import pytest
 from conftest import fd_jacobian
 
 from featloc.backend import native as _native
+from featloc.backend.python import PYTHON
+from featloc.backend.select import backend_of
 from featloc.estimation.adjoints import sensitivities
 from featloc.estimation.problem import build_problem
 from featloc.estimation.reference import make_reference
@@ -97,8 +99,8 @@ def problem_pair(ledge):
 
 def _python_ws(pb, monkeypatch):
     monkeypatch.setenv("FEATLOC_NATIVE", "0")
-    ws = pb.system.modes[0].workspace()
-    assert ws.native() is None
+    ws = pb.system.workspace()
+    assert backend_of(ws.dynamics) is PYTHON
     monkeypatch.undo()
     return ws
 
@@ -106,8 +108,8 @@ def _python_ws(pb, monkeypatch):
 def test_trajectory_and_cost_match_python(problem_pair, monkeypatch):
     pb, p = problem_pair
     ws_py = _python_ws(pb, monkeypatch)
-    ws_nat = pb.system.modes[0].workspace()
-    assert ws_nat.native() is not None
+    ws_nat = pb.system.workspace()
+    assert backend_of(ws_nat.dynamics).name == "native"
     a = pb.trajectory(p, ws_nat)
     b = pb.trajectory(p, ws_py)
     for sa, sb in zip(a.segments, b.segments, strict=True):
@@ -126,13 +128,13 @@ def test_first_segment_reuse_is_exact(problem_pair):
     integrated before, a trajectory is bit for bit what a fresh workspace gives, and its first segment is one
     kernel pass over the same nodes."""
     pb, p = problem_pair
-    ws = pb.system.modes[0].workspace()
-    nat, mode = ws.native(), pb.system.modes[0]
+    ws = pb.system.workspace()
+    nat, mode = backend_of(ws.dynamics).robot, pb.system.modes[0]
     for tau1 in (0.25, 0.2, 0.31, 0.0004, 0.2405, 0.25):  # shorter, longer, inside the first step, on a node
         q = p.copy()
         q[0] = tau1
         a = pb.trajectory(q, ws)
-        b = pb.trajectory(q, pb.system.modes[0].workspace())
+        b = pb.trajectory(q, pb.system.workspace())
         assert a.cost == b.cost
         for sa, sb in zip(a.segments, b.segments, strict=True):
             for name in ("t", "x", "f", "xr_nodes", "xr_mid"):
@@ -156,7 +158,7 @@ def test_first_segment_reuse_is_exact(problem_pair):
 
     pbx = dataclasses.replace(pb, estimate_x0=True)
     q = np.concatenate((p, pb.x0 + 0.01))
-    assert pbx.trajectory(q, ws).cost == pbx.trajectory(q, pb.system.modes[0].workspace()).cost
+    assert pbx.trajectory(q, ws).cost == pbx.trajectory(q, pb.system.workspace()).cost
     assert pbx.trajectory(q, ws).cost != pb.trajectory(p, ws).cost
 
 
@@ -164,7 +166,7 @@ def test_first_segment_reuse_is_exact(problem_pair):
 def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
     pb, p = problem_pair
     ws_py = _python_ws(pb, monkeypatch)
-    ws_nat = pb.system.modes[0].workspace()
+    ws_nat = pb.system.workspace()
     results = []
     for ws in (ws_nat, ws_py):
         traj = pb.trajectory(p, ws)

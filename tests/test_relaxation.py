@@ -34,9 +34,9 @@ def _random_controls(prob, seed=0):
     return rng.uniform(0.2, 0.8, (prob.K, prob.N - 1)), rng.normal(0.0, 20.0, (prob.K, prob.n))
 
 
-def _cost_and_grad(prob, z, lin=None):
+def _cost_and_grad(prob, z, lin=None, ws=None):
     u, v = prob.split(z)
-    X, ll = prob.rollout(u, v, linearization=lin)
+    X, ll = prob.rollout(u, v, ws or prob.workspace(), linearization=lin)
     return prob.cost_terms(X, u, v)[0], prob.gradient(X, ll, u, v)
 
 
@@ -46,7 +46,7 @@ def test_adjoint_gradient_matches_finite_differences(short_problem, linearized):
     prob, _ = short_problem
     u, v = _random_controls(prob)
     z = prob.join(u, v)
-    lin = prob.rollout(u, v)[1] if linearized else None
+    lin = prob.rollout(u, v, prob.workspace())[1] if linearized else None
     _, g = _cost_and_grad(prob, z, lin)
     rng = np.random.default_rng(1)
     KN = prob.K * (prob.N - 1)
@@ -62,7 +62,7 @@ def test_linearized_rollout_is_exact_at_its_linearization_point(short_problem):
     """Linearized along a rollout, the model reproduces that rollout: the sequential-linearization fixed point."""
     prob, _ = short_problem
     u, v = _random_controls(prob, seed=2)
-    X, lin = prob.rollout(u, v)
+    X, lin = prob.rollout(u, v, prob.workspace())
     Xl, _ = prob.rollout(u, v, linearization=lin)
     assert np.allclose(Xl, X, rtol=0, atol=1e-10 * np.max(np.abs(X)))
     # and differs from it for other controls (the test can fail)
@@ -127,7 +127,7 @@ def test_step_jacobians_match_finite_differences(short_problem):
     perturbation to first order: the linear forward sweep equals central differences of the rollout."""
     prob, _ = short_problem
     u, v = _random_controls(prob, seed=4)
-    X, lin = prob.rollout(u, v)
+    X, lin = prob.rollout(u, v, prob.workspace())
     M, B = prob.control_jacobians(u, lin)
     rng = np.random.default_rng(5)
     du, dv = rng.normal(0.0, 0.1, u.shape), rng.normal(0.0, 5.0, v.shape)
@@ -136,10 +136,11 @@ def test_step_jacobians_match_finite_differences(short_problem):
     for k in range(prob.K):
         dX[k + 1] = M[k] @ dX[k] + B[k] @ dw[k]
     eps = 1e-5
-    fd = (prob.rollout(u + eps * du, v + eps * dv)[0] - prob.rollout(u - eps * du, v - eps * dv)[0]) / (2 * eps)
+    ws = prob.workspace()
+    fd = (prob.rollout(u + eps * du, v + eps * dv, ws)[0] - prob.rollout(u - eps * du, v - eps * dv, ws)[0]) / (2 * eps)
     assert np.allclose(dX, fd, rtol=1e-5, atol=1e-6 * np.max(np.abs(fd)))
     # the states-only rollout (line-search trial points) is the same trajectory
-    assert np.allclose(prob.rollout(u, v, derivatives=False)[0], X, rtol=1e-12, atol=1e-12)
+    assert np.allclose(prob.rollout(u, v, prob.workspace(), derivatives=False)[0], X, rtol=1e-12, atol=1e-12)
 
 
 def test_gauss_newton_step_solves_the_dense_lq_problem(short_problem):
@@ -150,10 +151,10 @@ def test_gauss_newton_step_solves_the_dense_lq_problem(short_problem):
     K, nb, nx = prob.K, prob.N - 1, 2 * prob.n
     rng = np.random.default_rng(6)
     u, v = rng.uniform(0.45, 0.55, (K, nb)), rng.normal(0.0, 20.0, (K, prob.n))
-    X, lin = prob.rollout(u, v)
+    X, lin = prob.rollout(u, v, prob.workspace())
     # a reference near this rollout and a weak mode penalty keep the step inside the bounds
     prob = dataclasses.replace(prob, xr=X + rng.normal(0.0, 1e-3, X.shape), Ru=1e-3 * prob.Ru)
-    X, lin = prob.rollout(u, v)
+    X, lin = prob.rollout(u, v, prob.workspace())
     du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
     assert np.all((u + du > 0) & (u + du < 1)), "the test needs an interior step"
     M, B = prob.control_jacobians(u, lin)

@@ -14,10 +14,15 @@ BACKEND_NAMES = ("auto", "native", "python")
 
 
 class Backend(Protocol):
-    """RK4 segments with the cost's quadrature, linearizations along a trajectory, the backward psi/Omega sweep
-    and state transitions (paper Sec. II-B and II-C)."""
+    """Vector fields at single states, RK4 segments with the cost's quadrature, linearizations along a
+    trajectory, the backward psi/Omega sweep and state transitions (paper Sec. II-B and II-C)."""
 
     name: str
+
+    def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True
+              ) -> tuple[np.ndarray, np.ndarray | None]:
+        """The vector field f and (when ``derivatives``) D1f at one state (the relaxation's Heun steps)."""
+        ...
 
     def segment(self, mode, i: int, nodes: np.ndarray, x: np.ndarray, ws, xr_nodes=None, xr_mid=None, loss=None,
                 step_costs: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, float]:

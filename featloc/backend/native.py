@@ -31,6 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
+from featloc.backend.python import PYTHON
+from featloc.model.dynamics import desired_arrays
+
 SOURCE = Path(__file__).with_name("cpp") / "kernels.cpp"
 _DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
             "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
@@ -226,9 +229,11 @@ def load():
         return lib
 
 
-def kernels():
-    """The library when the native path is enabled and available, else ``None`` (warning once in auto mode)."""
-    setting = mode_setting()
+def kernels(setting: str | None = None):
+    """The library when the native path is enabled and available, else ``None`` (warning once in auto mode).
+
+    ``setting``: ``"auto"``, ``"off"`` or ``"require"`` (default: :func:`mode_setting`, from ``FEATLOC_NATIVE``)."""
+    setting = mode_setting() if setting is None else setting
     if setting == "off":
         return None
     try:
@@ -352,3 +357,79 @@ def status() -> dict:
     except NativeUnavailableError as exc:
         return {**info, "available": False, "reason": str(exc)}
     return {**info, "available": True, "library": str(library_path())}
+
+
+_NO_KERNEL_WARNED: set[type] = set()
+
+
+class NativeBackend:
+    """The hot path in the C++ kernels, for one robot (one :class:`NativeRobot`, so one per workspace).
+
+    A mode class the kernels do not implement (``mode.native_params()`` is None, e.g. a new
+    :class:`~featloc.model.dynamics.ModeDynamics` subclass) and a non-quadratic loss's cost terms run on the
+    Python backend, with a warning once per mode class: the same algorithm, about 25x slower."""
+
+    name = "native"
+
+    def __init__(self, lib, robot) -> None:
+        self.lib = lib
+        self.robot = NativeRobot(lib, robot)
+
+    @staticmethod
+    def _params(mode):
+        params = mode.native_params()
+        if params is None and type(mode) not in _NO_KERNEL_WARNED:
+            _NO_KERNEL_WARNED.add(type(mode))
+            warnings.warn(f"featloc: {type(mode).__name__} has no native kernel (native_params() is None); its "
+                          "segments run on the Python backend, about 25x slower", RuntimeWarning, stacklevel=4)
+        return params
+
+    def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True):
+        """:meth:`featloc.backend.python.PythonBackend.point` in the kernels."""
+        params = self._params(mode)
+        if params is None:
+            return PYTHON.point(mode, x, t, ws, derivatives)
+        qd, qd_dot = ws.desired(mode.controller.desired, t)
+        f, A, _, _ = self.robot.point(params, x, qd, qd_dot, derivatives=derivatives, fd_step=mode.fd_step)
+        return f, A
+
+    def segment(self, mode, i: int, nodes: np.ndarray, x: np.ndarray, ws, xr_nodes=None, xr_mid=None, loss=None,
+                step_costs: np.ndarray | None = None):
+        """:meth:`featloc.backend.python.PythonBackend.segment` in the kernels."""
+        params = self._params(mode)
+        if params is None or (xr_nodes is not None and not loss.quadratic):
+            return PYTHON.segment(mode, i, nodes, x, ws, xr_nodes, xr_mid, loss, step_costs)
+        mids = nodes[:-1] + 0.5 * np.diff(nodes)
+        desired = mode.controller.desired
+        Q = loss.weights if xr_nodes is not None else None
+        X, F, J, finite = self.robot.simulate(params, nodes, desired_arrays(desired, nodes)[0],
+                                              desired_arrays(desired, mids)[0], x, xr_nodes, xr_mid, Q, step_costs)
+        if not finite:
+            raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
+        return X, F, J
+
+    def linearize(self, mode, X: np.ndarray, t: np.ndarray, ws, *, second: bool = False, central: bool = False,
+                  want_ft: bool = True):
+        """:meth:`featloc.backend.python.PythonBackend.linearize` in the kernels (two threads)."""
+        params = self._params(mode)
+        if params is None:
+            return PYTHON.linearize(mode, X, t, ws, second=second, central=central, want_ft=want_ft)
+        qd, qd_dot = desired_arrays(mode.controller.desired, t)
+        A, ft, T = self.robot.linearize(params, X, qd, qd_dot, second=second, central=central, fd_step=mode.fd_step,
+                                        want_ft=want_ft)
+        return A, ft, (T if second else None)
+
+    def backward(self, psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, loss):
+        """:meth:`featloc.backend.python.PythonBackend.backward` in the kernels (the quadratic cost only)."""
+        if not loss.quadratic:
+            return PYTHON.backward(psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, loss)
+        psi = np.array(psi, dtype=float)
+        hessian = Om is not None
+        Om = np.array(Om, dtype=float) if hessian else np.zeros((psi.size, psi.size))
+        backward(self.lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None, T_mid if hessian else None,
+                 e_nodes, e_mid, loss.weights)
+        return psi, (Om if hessian else None)
+
+    def transition(self, h, A_nodes, A_mid) -> np.ndarray:
+        """:meth:`featloc.backend.python.PythonBackend.transition` in the kernels."""
+        return transition(self.lib, h, A_nodes, A_mid)

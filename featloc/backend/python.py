@@ -18,6 +18,13 @@ class PythonBackend:
 
     name = "python"
 
+    def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True):
+        """``(f, A)`` at one state: the vector field and, when ``derivatives``, D1f (else None)."""
+        if not derivatives:
+            return mode.f(x, t, ws), None
+        f, A, _ = mode.derivatives(x, t, ws)
+        return f, A
+
     def segment(self, mode, i: int, nodes: np.ndarray, x: np.ndarray, ws, xr_nodes=None, xr_mid=None, loss=None,
                 step_costs: np.ndarray | None = None):
         """RK4 through segment ``i`` of ``mode`` on ``nodes`` from ``x``: ``(X, F, J)``.

@@ -27,12 +27,12 @@ import time
 import numpy as np
 
 from featloc.detection.hypotheses import (
-    _impulse_signal,
     best_start,
     equivalent_modes,
     fit_schedule,
     impulse_guesses,
     impulse_magnitudes,
+    impulse_signal,
     mode_segments,
     refine_start,
     scored_start,
@@ -89,7 +89,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     t = rel.t_controls
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
-                                       impulse_signal=_impulse_signal(rel))
+                                       impulse_signal=impulse_signal(rel))
     given = tuple(sequence) if sequence is not None else scenario.sequence
     schedule = None
     if given is not None:
@@ -97,7 +97,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         K = len(seq) - 1
         try:  # the given sequence's schedule nearest to the relaxed weights
             schedule = fit_schedule(t, rel.weights, rel.modes, seq, separation=rel.separation,
-                                    ambiguity=ambiguity, impulse_signal=_impulse_signal(rel),
+                                    ambiguity=ambiguity, impulse_signal=impulse_signal(rel),
                                     equivalent=equivalent_modes(scenario, rel.modes), min_segment=min_segment)
         except (DetectionError, KeyError):
             schedule = None

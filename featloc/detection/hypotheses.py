@@ -157,7 +157,7 @@ def equivalent_modes(scenario, names) -> dict[str, tuple[str, ...]]:
 EDGE = 0.01  # s: spikes this close to the ends are the initial-state mismatch, not impulses
 
 
-def _impulse_signal(relaxation: RelaxationResult, edge: float = EDGE) -> np.ndarray:
+def impulse_signal(relaxation: RelaxationResult, edge: float = EDGE) -> np.ndarray:
     """|sqrt(R_v) v| per control interval, zero within ``edge`` seconds of the ends (there v absorbs the
     mismatch between x_r(t0) and the model's initial transient; localization needs tau inside the horizon)."""
     Rv = np.diag(relaxation.R)[len(relaxation.modes) - 1:]
@@ -173,7 +173,7 @@ def impulse_guesses(relaxation: RelaxationResult, switch_times, *, threshold: fl
     """Impulse times matched to ``switch_times`` (or the ``n_impulses`` largest spikes when
     ``switch_times`` is None) and the spikes above the threshold."""
     t = relaxation.t_controls
-    s = _impulse_signal(relaxation)
+    s = impulse_signal(relaxation)
     dt = float(np.median(np.diff(t)))
     peaks, _ = find_peaks(s, distance=max(int(round(min_separation / dt)), 1))
     high = peaks[s[peaks] >= threshold * s.max()] if s.max() > 0 else peaks[:0]

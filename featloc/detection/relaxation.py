@@ -69,6 +69,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import minimize
 
+from featloc.backend.select import backend_of
 from featloc.model.dynamics import JointPD, ModeDynamics
 
 
@@ -205,18 +206,22 @@ class RelaxedProblem:
         """Mode weights c (K, N) from the free weights u (K, N-1)."""
         return np.column_stack((u, 1.0 - u.sum(axis=1)))
 
-    def fields(self, X: np.ndarray, ws=None) -> tuple[np.ndarray, np.ndarray]:
-        """Every mode's F (K+1, N, nx) and D1F (K+1, N, nx, nx) at the nodes ``X`` (Pinocchio)."""
-        ws = ws or self.modes[0].workspace()
+    def workspace(self, backend: str | None = None):
+        """A dynamics workspace for this problem's modes (``backend``: :mod:`featloc.backend.select`)."""
+        return self.modes[0].workspace(backend)
+
+    def fields(self, X: np.ndarray, ws) -> tuple[np.ndarray, np.ndarray]:
+        """Every mode's F (K+1, N, nx) and D1F (K+1, N, nx, nx) at the nodes ``X``."""
+        point = backend_of(ws).point
         N, nx = self.N, self.xr.shape[1]
         F = np.empty((X.shape[0], N, nx))
         A = np.empty((X.shape[0], N, nx, nx))
         for k in range(X.shape[0]):
             for i, mode in enumerate(self.modes):
-                F[k, i], A[k, i], _ = mode.derivatives(X[k], self.t[k], ws)
+                F[k, i], A[k, i] = point(mode, X[k], self.t[k], ws)
         return F, A
 
-    def linearization_along(self, X: np.ndarray, ws=None) -> Linearization:
+    def linearization_along(self, X: np.ndarray, ws) -> Linearization:
         """Linearize every mode along the nodes ``X`` (both Heun stages use the node values: the first pass)."""
         F, A = self.fields(X, ws)
         return Linearization(X[:-1], F[:-1], A[:-1], X[1:], F[1:], A[1:])
@@ -231,13 +236,15 @@ class RelaxedProblem:
         evaluated (about 4x cheaper: for cost-only trial points) and the second item is ``None``."""
         if linearization is not None:
             return self.linear_rollout(u, v, linearization)
+        if ws is None:
+            raise ValueError("a rollout on the exact fields needs a workspace (RelaxedProblem.workspace())")
         if not derivatives:
             return self._states(u, v, ws), None
         K, N, n = self.K, self.N, self.n
         nx = 2 * n
         h, t = self.h, self.t
         c = self.mix(u)
-        ws = ws or self.modes[0].workspace()
+        point = backend_of(ws).point
         X = np.empty((K + 1, nx))
         Xt = np.empty((K, nx))
         F1, A1 = np.empty((K, N, nx)), np.empty((K, N, nx, nx))
@@ -245,12 +252,12 @@ class RelaxedProblem:
         x = X[0] = self.x0
         for k in range(K):
             for i, mode in enumerate(self.modes):
-                F1[k, i], A1[k, i], _ = mode.derivatives(x, t[k], ws)
+                F1[k, i], A1[k, i] = point(mode, x, t[k], ws)
             f1 = c[k] @ F1[k]
             f1[n:] += v[k]
             xt = Xt[k] = x + h[k] * f1
             for i, mode in enumerate(self.modes):
-                F2[k, i], A2[k, i], _ = mode.derivatives(xt, t[k + 1], ws)
+                F2[k, i], A2[k, i] = point(mode, xt, t[k + 1], ws)
             f2 = c[k] @ F2[k]
             f2[n:] += v[k]
             x = x + 0.5 * h[k] * (f1 + f2)
@@ -259,19 +266,19 @@ class RelaxedProblem:
             X[k + 1] = x
         return X, Linearization(X[:-1].copy(), F1, A1, Xt, F2, A2)
 
-    def _states(self, u: np.ndarray, v: np.ndarray, ws=None) -> np.ndarray:
+    def _states(self, u: np.ndarray, v: np.ndarray, ws) -> np.ndarray:
         """The exact Heun rollout's nodes only (fields, no Jacobians)."""
         K, n = self.K, self.n
         h, t = self.h, self.t
         c = self.mix(u)
-        ws = ws or self.modes[0].workspace()
+        point = backend_of(ws).point
         X = np.empty((K + 1, 2 * n))
         x = X[0] = self.x0
         for k in range(K):
-            f1 = sum(c[k, i] * mode.f(x, t[k], ws) for i, mode in enumerate(self.modes))
+            f1 = sum(c[k, i] * point(mode, x, t[k], ws, False)[0] for i, mode in enumerate(self.modes))
             f1[n:] += v[k]
             xt = x + h[k] * f1
-            f2 = sum(c[k, i] * mode.f(xt, t[k + 1], ws) for i, mode in enumerate(self.modes))
+            f2 = sum(c[k, i] * point(mode, xt, t[k + 1], ws, False)[0] for i, mode in enumerate(self.modes))
             f2[n:] += v[k]
             x = x + 0.5 * h[k] * (f1 + f2)
             if not np.all(np.isfinite(x)):
@@ -581,7 +588,7 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
         raise RelaxationError("max_passes + max_iter must be >= 1")
     prob = build_relaxed_problem(scenario, reference, modes=modes, stride=stride, Q=Q, R=R, **weight_options)
     K, N, n = prob.K, prob.N, prob.n
-    ws = prob.modes[0].workspace()
+    ws = prob.workspace()
     bounds = [(0.0, float(np.sqrt(r))) for _ in range(K) for r in prob.Ru] + [(None, None)] * (K * n)
     hist: dict[str, list] = {"cost": [], "grad_norm": [], "inner_iterations": [], "step": [], "method": [],
                              "predicted": []}

@@ -21,10 +21,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from featloc.backend import native as _native
+from featloc.backend.select import backend_of
 from featloc.estimation.loss import Loss, as_loss
-from featloc.model.dynamics import DynamicsWorkspace, desired_arrays
-from featloc.model.hybrid import HybridSystem, HybridTrajectory
+from featloc.model.hybrid import HybridSystem, HybridTrajectory, HybridWorkspace
 
 
 @dataclass(eq=False)
@@ -38,81 +37,37 @@ class AdjointResult:
     Phi: np.ndarray | None  # (K-1, nx, nx) Phi(tau_{k+1}, tau_k)
 
 
-def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: DynamicsWorkspace,
+def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: HybridWorkspace,
                             second_order: bool, accurate: bool = False, first_segment: bool = True):
     """A = D1f (and the tensor D1^2 a) at every node and step midpoint of every segment; D2f at segment ends.
+
+    D1^2 f is evaluated at every RK4 stage time: midpoint values averaged from the nodes would halve the cost,
+    but the smoothed friction makes D1^2 f vary within a step where the tip slides slowly (at the Section III
+    start that put the tau_2 diagonal 51 % off at 2 RK4 steps per sample, 2 % with the midpoints evaluated).
 
     ``first_segment=False``: the first segment only at its last node, ``(A[-1:], None, None, None, None,
     [ft, ft])``: before tau_1 no parameter moves the state, so psi and Omega are needed from tau_1 on (Section
     II-B-3 uses them at the tau_k only), and the impulse terms at tau_1 read A and D2f at x(tau_1^-)."""
+    backend = backend_of(ws.dynamics)
     out = []
-    native = ws.native()
     for seg in traj.segments:
         mode = system.modes[seg.mode]
         if seg.mode == 0 and not first_segment and len(traj.segments) > 1:
-            out.append(_last_node_linearization(native, mode, seg, ws))
+            A, ft, _ = backend.linearize(mode, seg.x[-1:], seg.t[-1:], ws.dynamics)
+            out.append((A, None, None, None, None, [ft[0], ft[0]]))
             continue
         xm = seg.x_mid()
         tm = seg.t[:-1] + 0.5 * seg.h
-        m, nx = seg.x.shape
-        params = mode.native_params() if native is not None else None
-        if params is not None:
-            out.append(_native_linearization(native, mode, params, seg, xm, tm, second_order, accurate))
-            continue
-        A_nodes = np.empty((m, nx, nx))
-        A_mid = np.empty((m - 1, nx, nx))
-        ft_ends = []
-        for k in range(m):
-            _, A_nodes[k], ft = mode.derivatives(seg.x[k], seg.t[k], ws)
-            if k == 0 or k == m - 1:
-                ft_ends.append(ft)
-        for k in range(m - 1):
-            A_mid[k] = mode.derivatives(xm[k], tm[k], ws)[1]
-        if second_order:
-            # D1^2 f by forward differences of the analytic D1f (``accurate``: central differences) at every RK4
-            # stage time.  Midpoint values averaged from the nodes would halve the cost, but the smoothed friction
-            # makes D1^2 f vary within a step where the tip slides slowly: at the Section III start that put the
-            # tau_2 diagonal 51 % off at 2 RK4 steps per sample (2 % with the midpoints evaluated).
-            n = nx // 2
-            T_nodes = np.empty((m, n, nx, nx))
-            for k in range(m):
-                T_nodes[k] = mode.second_derivative(seg.x[k], seg.t[k], ws, A=A_nodes[k], central=accurate)
-            T_mid = np.array([mode.second_derivative(xm[k], tm[k], ws, A=A_mid[k], central=accurate)
-                              for k in range(m - 1)])
-        else:
-            T_nodes = T_mid = None
-        out.append((A_nodes, A_mid, T_nodes, T_mid, xm, ft_ends))
+        A_nodes, ft, T_nodes = backend.linearize(mode, seg.x, seg.t, ws.dynamics, second=second_order,
+                                                 central=accurate)
+        A_mid, _, T_mid = backend.linearize(mode, xm, tm, ws.dynamics, second=second_order, central=accurate,
+                                            want_ft=False)
+        out.append((A_nodes, A_mid, T_nodes, T_mid, xm, [ft[0], ft[-1]]))
     return out
 
 
-def _last_node_linearization(native, mode, seg, ws: DynamicsWorkspace):
-    """D1f and D2f at a segment's last node only (see :func:`_segment_linearizations`)."""
-    params = mode.native_params() if native is not None else None
-    if params is not None:
-        qd, qd_dot = desired_arrays(mode.controller.desired, seg.t[-1:])
-        A, ft, _ = native.linearize(params, seg.x[-1:], qd, qd_dot, fd_step=mode.fd_step)
-        ft = ft[0]
-    else:
-        _, A, ft = mode.derivatives(seg.x[-1], seg.t[-1], ws)
-        A = A[None]
-    return A, None, None, None, None, [ft, ft]
-
-
-def _native_linearization(native, mode, params, seg, xm, tm, second_order: bool, accurate: bool):
-    """:func:`_segment_linearizations` for one segment by the native kernels (same quantities, same scheme)."""
-    qd, qd_dot = desired_arrays(mode.controller.desired, seg.t)
-    A_nodes, ft, T_nodes = native.linearize(params, seg.x, qd, qd_dot, second=second_order, central=accurate,
-                                            fd_step=mode.fd_step)
-    qd, qd_dot = desired_arrays(mode.controller.desired, tm)
-    A_mid, _, T_mid = native.linearize(params, xm, qd, qd_dot, second=second_order, central=accurate,
-                                       fd_step=mode.fd_step, want_ft=False)
-    if not second_order:
-        T_nodes = T_mid = None
-    return A_nodes, A_mid, T_nodes, T_mid, xm, [ft[0], ft[-1]]
-
-
 def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | Loss | None = None,
-                  hessian: bool = True, ws: DynamicsWorkspace | None = None,
+                  hessian: bool = True, ws: HybridWorkspace | None = None,
                   accurate: bool = False, initial_state: bool = False) -> AdjointResult:
     """Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) of J at the trajectory ``traj``.
 
@@ -120,11 +75,11 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     Hessian blocks ``Omega(t0)`` and ``row(tau_i) Phi(tau_i, t0)``, as for an impulse at ``t0`` with ``E = I``.
 
     ``accurate`` evaluates ``D1^2 f`` by central instead of forward differences (about twice the cost)."""
-    ws = ws or system.modes[0].workspace()
+    ws = system.workspace() if ws is None else ws
+    backend = backend_of(ws.dynamics)
     segs = traj.segments
     K = system.n_impulses
     nx = system.nx
-    n = nx // 2
     E = system.impulse.E
     mdim = E.shape[1]
     loss = as_loss(np.ones(nx) if weights is None else weights)
@@ -137,50 +92,14 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     Om = np.zeros((nx, nx))
     psi_at = np.zeros((K, nx))
     Om_at = np.zeros((K, nx, nx)) if hessian else None
-    Qm = np.diag(loss.weights) if loss.quadratic else None
     dl = loss.grad
-
-    # the native sweeps when this workspace runs the kernels (the backward one for the quadratic cost only)
-    lib = _native.kernels() if ws.native() is not None else None
-
-    def g_psi(p, A, e):
-        return -dl(e) - p @ A
-
-    def g_Om(p, O, A, T, e):
-        L = Qm if Qm is not None else np.diag(loss.curvature(e))
-        return -L - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
 
     for s in range(len(segs) - 1, s_last - 1, -1):
         seg = segs[s]
         A_nodes, A_mid, T_nodes, T_mid, xm, _ = lin[s]
-        e_nodes = seg.x - seg.xr_nodes
-        e_mid = xm - seg.xr_mid
-        h = seg.h
-        if lib is not None and Qm is not None:
-            _native.backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None,
-                             T_mid if hessian else None, e_nodes, e_mid, loss.weights)
-        else:
-            for k in range(len(h) - 1, -1, -1):
-                hk = h[k]
-                if hessian:
-                    k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                    K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1], e_nodes[k + 1])
-                    p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
-                    k2 = g_psi(p2, A_mid[k], e_mid[k])
-                    K2 = g_Om(p2, O2, A_mid[k], T_mid[k], e_mid[k])
-                    p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
-                    k3 = g_psi(p3, A_mid[k], e_mid[k])
-                    K3 = g_Om(p3, O3, A_mid[k], T_mid[k], e_mid[k])
-                    p4, O4 = psi - hk * k3, Om - hk * K3
-                    k4 = g_psi(p4, A_nodes[k], e_nodes[k])
-                    K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k], e_nodes[k])
-                    Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
-                else:
-                    k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                    k2 = g_psi(psi - 0.5 * hk * k1, A_mid[k], e_mid[k])
-                    k3 = g_psi(psi - 0.5 * hk * k2, A_mid[k], e_mid[k])
-                    k4 = g_psi(psi - hk * k3, A_nodes[k], e_nodes[k])
-                psi = psi - hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
+        psi, Om_s = backend.backward(psi, Om if hessian else None, seg.h, A_nodes, A_mid, T_nodes, T_mid,
+                                     seg.x - seg.xr_nodes, xm - seg.xr_mid, loss)
+        Om = Om_s if hessian else Om
         if s > 0:
             psi_at[s - 1] = psi
             if hessian:
@@ -206,17 +125,7 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
 
     # ---- state transitions between consecutive impulses (forward RK4 on the same nodes) ------------
     def segment_transition(k: int) -> np.ndarray:
-        A_nodes, A_mid = lin[k][0], lin[k][1]
-        if lib is not None:
-            return _native.transition(lib, segs[k].h, A_nodes, A_mid)
-        P = np.eye(nx)
-        for j, hj in enumerate(segs[k].h):
-            k1 = A_nodes[j] @ P
-            k2 = A_mid[j] @ (P + 0.5 * hj * k1)
-            k3 = A_mid[j] @ (P + 0.5 * hj * k2)
-            k4 = A_nodes[j + 1] @ (P + hj * k3)
-            P = P + hj / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-        return P
+        return backend.transition(segs[k].h, lin[k][0], lin[k][1])
 
     Phi = np.zeros((max(K - 1, 0), nx, nx))
     for k in range(1, K):

@@ -5,15 +5,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from featloc.estimation.uncertainty import sandwich_at
 from featloc.model.hybrid import HybridTrajectory
-
-if TYPE_CHECKING:  # pragma: no cover - the problem module imports these results
-    from featloc.estimation.problem import LocalizationProblem
 
 
 class LocalizationError(ValueError):
@@ -77,7 +73,7 @@ class LocalizationResult:
     sandwich_note: str = ""  # how the sandwich treated x0, or why it could not be computed
     noise_sigma: float = float("nan")  # raw noise SD estimated from the raw residuals (sandwich), rad
     covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
-    problem: LocalizationProblem | None = field(default=None, repr=False)  # the problem solved (for sandwich())
+    problem: object | None = field(default=None, repr=False)  # the LocalizationProblem solved (for sandwich())
     _noise: object = field(default=None, init=False, repr=False)
 
     def sandwich(self):

@@ -42,7 +42,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
              steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
              eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
              max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
-             stall_iterations: int = 3, stall_rtol: float = 1e-12, callback=None) -> tuple[np.ndarray, dict]:
+             stall_iterations: int = 3, stall_rtol: float = 1e-12, callback=None,
+             backend: str | None = None) -> tuple[np.ndarray, dict]:
     """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
 
     ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
@@ -52,7 +53,9 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     count (10 in Section III).  ``eig_replacement``: the value for replaced eigenvalues, a number (the paper
     uses 1) or ``"abs"`` (default: their magnitude, floored at ``eig_threshold`` times the largest, which
     keeps the step's scale right when tau and delta curvatures differ by orders of magnitude).
-    Returns ``(p, info)`` with the history and the last adjoint result.
+    ``backend``: what runs the simulations and sweeps (``"auto"``, ``"native"``, ``"python"``; None:
+    ``FEATLOC_NATIVE``; :mod:`featloc.backend.select`).  Returns ``(p, info)`` with the history and the last
+    adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K
@@ -63,7 +66,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                                 f"components per impulse time), got {delta0.shape}")
     if not np.all(np.isfinite(delta0)):
         raise LocalizationError("delta0 contains non-finite values")
-    ws = problem.system.modes[0].workspace()
+    ws = problem.system.workspace(backend)  # one per call tree: it also keeps the first segment's flow
     p = problem.pack(tau0, delta0)
     dt_grid = float(np.min(np.diff(problem.grid)))
     margin = min_gap if min_gap is not None else 2.0 * dt_grid

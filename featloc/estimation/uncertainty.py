@@ -169,7 +169,7 @@ def gradient_noise_jacobian(problem, p: np.ndarray, op: ReferenceOperator | None
     """``B = d/dp (dJ/dy)`` (n_p, N n) by central differences of :func:`reference_gradient` in ``p``."""
     op = op or ReferenceOperator(problem.reference)
     steps = _fd_steps(problem, p) if steps is None else np.broadcast_to(np.asarray(steps, float), p.shape)
-    ws = problem.system.modes[0].workspace()
+    ws = problem.system.workspace()
     rows = []
     for i in range(p.size):
         e = np.zeros_like(p)

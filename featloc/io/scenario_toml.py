@@ -13,7 +13,7 @@ import numpy as np
 
 from featloc.model.robot import Robot, RobotError, load_robot
 from featloc.model.scenario import (
-    _ALLOWED,
+    ALLOWED_KEYS,
     CONTROLLER_KINDS,
     ContactSpec,
     ControllerSpec,
@@ -23,9 +23,9 @@ from featloc.model.scenario import (
     Scenario,
     ScenarioError,
     SimulationSpec,
-    _fmt_names,
-    _is_number,
-    _label,
+    format_names,
+    is_number,
+    key_label,
 )
 from featloc.util import suggest
 
@@ -47,15 +47,15 @@ class _Reader:
         self.source = source
 
     def error(self, section: str | None, key: str | None, msg: str) -> ScenarioError:
-        return ScenarioError(f"{self.source}: {_label(section, key)}: {msg}")
+        return ScenarioError(f"{self.source}: {key_label(section, key)}: {msg}")
 
     def keys(self, d: Mapping, section: str | None, allowed_for: str | None = None) -> None:
-        allowed = _ALLOWED[section if allowed_for is None else allowed_for]
+        allowed = ALLOWED_KEYS[section if allowed_for is None else allowed_for]
         for k in d:
             if k not in allowed:
                 where = "top level" if section is None else f"[{section}]"
                 raise self.error(section, str(k), f"unknown key{suggest(str(k), allowed)}; allowed keys "
-                                 f"in {where}: {_fmt_names(allowed)}")
+                                 f"in {where}: {format_names(allowed)}")
 
     def table(self, d: Mapping, key: str, required: bool = False) -> dict:
         v = d.get(key, _MISSING)
@@ -79,7 +79,7 @@ class _Reader:
         v, given = self._get(d, section, key, default)
         if not given:
             return v
-        if not _is_number(v) or not math.isfinite(v):
+        if not is_number(v) or not math.isfinite(v):
             raise self.error(section, key, f"expected a finite number{unit}, got {v!r}")
         return float(v)
 
@@ -108,7 +108,7 @@ class _Reader:
         if not isinstance(v, list):
             raise self.error(section, key, f"expected a list of {what}, got {type(v).__name__} {v!r}")
         for i, x in enumerate(v):
-            if not _is_number(x) or not math.isfinite(x):
+            if not is_number(x) or not math.isfinite(x):
                 raise self.error(section, key, f"entry {i + 1}: expected a finite number, got {x!r}")
         return [float(x) for x in v]
 
@@ -132,7 +132,7 @@ class _Reader:
         out = {}
         for k, x in v.items():
             if value_kind == "number":
-                if not _is_number(x) or not math.isfinite(x):
+                if not is_number(x) or not math.isfinite(x):
                     raise self.error(section, key, f"{k}: expected a finite number (rad), got {x!r}")
                 out[k] = float(x)
             else:
@@ -189,7 +189,7 @@ def _load_robot(r: _Reader, d: dict, base_dir: Path) -> Robot:
         joints = tuple(robot.joint_names)
         if len(damping) != robot.nv:
             raise r.error(sec, "damping", f"expected {robot.nv} numbers (one per free joint: "
-                          f"{_fmt_names(joints)}), got {len(damping)}")
+                          f"{format_names(joints)}), got {len(damping)}")
         neg = [i for i, x in enumerate(damping) if x < 0]
         if neg:
             raise r.error(sec, "damping", f"must be >= 0 (N·m·s/rad), got {damping[neg[0]]:g} for joint "
@@ -227,13 +227,13 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
     kind = r.string(c, sec, "kind", "joint_pd")
     if kind not in CONTROLLER_KINDS:
         raise r.error(sec, "kind", f"unknown controller kind {kind!r}{suggest(kind, CONTROLLER_KINDS)}; "
-                      f"supported: {_fmt_names(CONTROLLER_KINDS)}")
-    kp = r.numbers(c, sec, "kp", what=f"gains (one per free joint: {_fmt_names(joints)})")
-    kd = r.numbers(c, sec, "kd", what=f"gains (one per free joint: {_fmt_names(joints)})")
+                      f"supported: {format_names(CONTROLLER_KINDS)}")
+    kp = r.numbers(c, sec, "kp", what=f"gains (one per free joint: {format_names(joints)})")
+    kd = r.numbers(c, sec, "kd", what=f"gains (one per free joint: {format_names(joints)})")
     for key, gains in (("kp", kp), ("kd", kd)):
         if len(gains) != robot.nv:
             raise r.error(sec, key, f"expected {robot.nv} numbers (one per free joint: "
-                          f"{_fmt_names(joints)}), got {len(gains)}")
+                          f"{format_names(joints)}), got {len(gains)}")
     grav = r.boolean(c, sec, "gravity_compensation", False)
     desired_rel = r.string(c, sec, "desired")
     desired_path = Path(desired_rel)
@@ -314,7 +314,7 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
 
     if sequence is not None and tau and len(tau) != len(sequence) - 1:
         raise r.error("simulation", "tau", f"{len(tau)} impulse time(s) for a sequence of {len(sequence)} "
-                      f"modes ({_fmt_names(sequence)}); expected {len(sequence) - 1} (one per transition)")
+                      f"modes ({format_names(sequence)}); expected {len(sequence) - 1} (one per transition)")
 
     return Scenario(name=name, path=None if path is None else Path(path), robot=robot, controller=controller,
                     modes=modes, sequence=None if sequence is None else tuple(sequence), default=default,

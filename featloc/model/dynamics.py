@@ -103,9 +103,11 @@ class ModeDynamics:
     def nx(self) -> int:
         return 2 * self.robot.model.nv
 
-    def workspace(self) -> DynamicsWorkspace:
-        """A fresh workspace (Pinocchio Data and buffers) for evaluating this robot's modes."""
-        return DynamicsWorkspace(self.robot)
+    def workspace(self, backend: str | None = None) -> DynamicsWorkspace:
+        """A fresh workspace (Pinocchio Data and buffers) for evaluating this robot's modes; ``backend``
+        (``"auto"``, ``"native"``, ``"python"``; None: ``FEATLOC_NATIVE``) runs its hot path
+        (:mod:`featloc.backend.select`)."""
+        return DynamicsWorkspace(self.robot, backend)
 
     def native_params(self) -> np.ndarray | None:
         """This mode's parameters for the native kernels (``featloc/_native.cpp``), or ``None`` for a subclass
@@ -159,16 +161,14 @@ class ModeDynamics:
         ws.J, ws.w, ws.s, ws.lam, ws.Jn, ws.Jw = J, w, s, lam, Jn, Jw
         return a, lam
 
-    def f(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> np.ndarray:
+    def f(self, x: np.ndarray, t: float, ws: DynamicsWorkspace) -> np.ndarray:
         """``f_i(x, t) = (v, a)``, paper eq. (3)."""
-        ws = ws or self.workspace()
         n = self.nv
         a, _ = self._solve(ws, x[:n], x[n:], t, inverse=False)
         return np.concatenate((x[n:], a))
 
-    def contact_force(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None) -> float:
+    def contact_force(self, x: np.ndarray, t: float, ws: DynamicsWorkspace) -> float:
         """Normal reaction ``lambda`` (N; positive when the surface pushes the tip along the normal)."""
-        ws = ws or self.workspace()
         n = self.nv
         return float(self._solve(ws, x[:n], x[n:], t, inverse=False)[1])
 
@@ -228,9 +228,8 @@ class ModeDynamics:
         sol = ws.b[:, None] * ((ws.Jn @ MinvR - dc) / ws.denom) - MinvR
         return a, sol[:, :n], sol[:, n:2 * n], sol[:, 2 * n]
 
-    def derivatives(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None):
+    def derivatives(self, x: np.ndarray, t: float, ws: DynamicsWorkspace):
         """``(f, D1f, D2f)``: the vector field, its Jacobian in x (nx, nx) and its partial in t (nx,)."""
-        ws = ws or self.workspace()
         n = self.nv
         a, da_dq, da_dv, da_dt = self._accel_jacobians(ws, x[:n], x[n:], t)
         A = np.zeros((2 * n, 2 * n))
@@ -241,7 +240,7 @@ class ModeDynamics:
         ft[n:] = da_dt
         return np.concatenate((x[n:], a)), A, ft
 
-    def second_derivative(self, x: np.ndarray, t: float, ws: DynamicsWorkspace | None = None,
+    def second_derivative(self, x: np.ndarray, t: float, ws: DynamicsWorkspace,
                           A: np.ndarray | None = None, central: bool = False) -> np.ndarray:
         """``D1^2 a``: tensor (n, nx, nx) with ``T[j, k, l] = d^2 a_j / dx_k dx_l``.
 
@@ -250,7 +249,6 @@ class ModeDynamics:
         given) by default, central differences when ``central``.  ``psi o D1^2 f`` of eq. (16) is
         ``einsum('j,jkl', psi[n:], T)``.
         """
-        ws = ws or self.workspace()
         n = self.nv
         nx = 2 * n
         T = np.empty((n, nx, nx))
@@ -325,6 +323,7 @@ class DynamicsWorkspace:
     """Mutable buffers for evaluating mode dynamics (the 'data' of the model/data split)."""
 
     robot: object
+    backend_name: str | None = None  # "auto" | "native" | "python"; None: FEATLOC_NATIVE
     data: pin.Data = field(init=False)
     zero: np.ndarray = field(init=False)
     rhs: np.ndarray = field(init=False)
@@ -335,6 +334,18 @@ class DynamicsWorkspace:
     diag: tuple = field(init=False)
     eye: np.ndarray = field(init=False)
     dJTw: np.ndarray = field(init=False)
+    desired_cache: dict = field(init=False)  # (q_d, qdot_d) by time, see desired()
+    backend: object = field(init=False)  # the resolved featloc.backend.base.Backend (featloc.backend.select)
+    # the last KKT solve of a mode's _solve, read by its derivatives at the same state
+    Minv: np.ndarray | None = field(init=False, default=None)
+    b: np.ndarray | None = field(init=False, default=None)
+    denom: float | None = field(init=False, default=None)
+    J: np.ndarray | None = field(init=False, default=None)
+    w: np.ndarray | None = field(init=False, default=None)
+    s: np.ndarray | None = field(init=False, default=None)
+    lam: float | None = field(init=False, default=None)
+    Jn: np.ndarray | None = field(init=False, default=None)
+    Jw: np.ndarray | None = field(init=False, default=None)
 
     def __post_init__(self) -> None:
         n = self.robot.model.nv
@@ -350,36 +361,17 @@ class DynamicsWorkspace:
         self.diag = np.diag_indices(n)
         self.eye = np.eye(n)
         self.dJTw = np.zeros((n, n))
-        self._desired: dict = {}
-        # what algorithms keep between calls on this workspace (hybrid.simulate's first segment)
-        self.memo: dict = {}
-        self._native = None
-        self._native_checked = False
-
-    def native(self):
-        """This workspace's :class:`featloc._native.NativeRobot`, or ``None`` when the native path is off or
-        unavailable (decided once per workspace)."""
-        if not self._native_checked:
-            from featloc.backend import native as _native
-
-            lib = _native.kernels()
-            self._native_checked = True
-            if lib is not None:
-                try:
-                    self._native = _native.NativeRobot(lib, self.robot)
-                except _native.NativeUnavailableError:  # e.g. a joint with nq != nv: this robot stays on Python
-                    if _native.mode_setting() == "require":
-                        raise
-        return self._native
+        self.desired_cache = {}
+        self.backend = None
 
     def desired(self, desired, t: float):
         """(q_d(t), qdot_d(t)), cached by time: the RK4 stages, the derivative sweeps and every optimizer
         iteration evaluate the spline at the same grid times, and a scalar spline call costs more than f."""
         key = (id(desired), t)
-        hit = self._desired.get(key)
+        hit = self.desired_cache.get(key)
         if hit is None or hit[2] is not desired:
-            if len(self._desired) > 200_000:  # bounded: grids of a few thousand nodes repeat, tau nodes don't
-                self._desired.clear()
+            if len(self.desired_cache) > 200_000:  # bounded: grids of a few thousand nodes repeat, tau nodes don't
+                self.desired_cache.clear()
             hit = (np.asarray(desired.q(t), float), np.asarray(desired.qdot(t), float), desired)
-            self._desired[key] = hit
+            self.desired_cache[key] = hit
         return hit[0], hit[1]

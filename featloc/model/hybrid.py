@@ -13,8 +13,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from featloc.backend.select import backend_of
 from featloc.estimation.loss import Loss, as_loss
-from featloc.model.dynamics import DynamicsWorkspace, ModeDynamics, desired_arrays
+from featloc.model.dynamics import DynamicsWorkspace, ModeDynamics
 
 
 @dataclass(frozen=True, eq=False)
@@ -43,13 +44,12 @@ class ImpulseMap:
         return x + self.E @ delta
 
 
-def plastic_impulse(mode: ModeDynamics, x: np.ndarray, ws: DynamicsWorkspace | None = None) -> np.ndarray:
+def plastic_impulse(mode: ModeDynamics, x: np.ndarray, ws: DynamicsWorkspace) -> np.ndarray:
     """Velocity jump of a plastic impact onto ``mode``'s segment: ``v+`` is the projection of ``v-`` onto the
     constraint ``n . J v = 0`` in the mass-matrix metric, ``v+ = v- - M^-1 Jn^T (Jn M^-1 Jn^T)^-1 Jn v-``.
     Returns ``delta = v+ - v-`` (n,)."""
     import pinocchio as pin
 
-    ws = ws or mode.workspace()
     robot = mode.robot
     n = robot.model.nv
     q, v = x[:n], x[n:]
@@ -76,6 +76,11 @@ class HybridSystem:
     @property
     def nx(self) -> int:
         return self.modes[0].nx
+
+    def workspace(self, backend: str | None = None) -> HybridWorkspace:
+        """The data of :func:`simulate` and the adjoint sweeps on this system (``backend``: see
+        :mod:`featloc.backend.select`)."""
+        return HybridWorkspace(self.modes[0].workspace(backend))
 
 
 @dataclass(eq=False)
@@ -156,7 +161,7 @@ def check_times(tau: np.ndarray, t0: float, tf: float, n_impulses: int) -> np.nd
 
 
 def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray, reference=None,
-             weights: np.ndarray | Loss | None = None, ws: DynamicsWorkspace | None = None) -> HybridTrajectory:
+             weights: np.ndarray | Loss | None = None, ws: HybridWorkspace | None = None) -> HybridTrajectory:
     """Integrate the impulsive hybrid system over ``[grid[0], grid[-1]]``.
 
     ``tau`` (K,) impulse times, ``delta`` (K, m) impulse magnitudes (or ``None`` for plastic impacts onto the
@@ -171,7 +176,7 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     plastic = delta is None
     if not plastic:
         delta = np.asarray(delta, float).reshape(K, system.impulse.m)
-    ws = ws or system.modes[0].workspace()
+    ws = system.workspace() if ws is None else ws
     nx = system.nx
     loss = as_loss(np.ones(nx) if weights is None else weights)
     bounds = np.concatenate(([t0], tau, [tf]))
@@ -180,101 +185,52 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     x_minus = np.empty((K, nx))
     x_plus = np.empty((K, nx))
     deltas = np.empty((K, system.impulse.m)) if plastic else delta
-    J = 0.0
-    with np.errstate(over="ignore", invalid="ignore"):  # divergence is detected and reported below
-        J = _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws)
+    J = _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws)
     return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
 
 
-def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws) -> float:
+def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments,
+               ws: HybridWorkspace) -> float:
     """RK4 through every segment (fills ``segments``, ``x_minus``, ``x_plus``); returns J."""
-    nx = system.nx
-    Q = loss.weights if loss.quadratic else None  # the quadratic cost inline: it is evaluated 4x per step
+    backend = backend_of(ws.dynamics)
     J = 0.0
     for i, mode in enumerate(system.modes):
         if i > 0:
             x_minus[i - 1] = x
             if plastic:
-                deltas[i - 1] = plastic_impulse(mode, x, ws)
+                deltas[i - 1] = plastic_impulse(mode, x, ws.dynamics)
             x = system.impulse.apply(x, deltas[i - 1])
             x_plus[i - 1] = x
         nodes = segment_nodes(grid, bounds[i], bounds[i + 1])
-        m = nodes.size
-        native = ws.native() if (Q is not None or reference is None) else None
-        params = mode.native_params() if native is not None else None
-        if i == 0 and params is not None and reference is not None and len(system.modes) > 1:
-            seg, J_seg = _head_segment(mode, params, native, x, nodes, grid, reference, Q, ws)
-            J += J_seg
-            x = seg.x[-1].copy()
-            segments.append(seg)
-            continue
-        h = np.diff(nodes)
-        mids = nodes[:-1] + 0.5 * h
-        if reference is not None:
-            xr_nodes = np.asarray(reference(nodes))
-            xr_mid = np.asarray(reference(mids))
+        if i == 0 and reference is not None and len(system.modes) > 1:
+            seg, J_seg = _head_segment(backend, mode, x, nodes, grid, reference, loss, ws)
         else:
-            xr_nodes = np.zeros((m, nx))
-            xr_mid = np.zeros((m - 1, nx))
-        if params is not None:
-            X, F, J_seg = _native_run(native, mode, params, i, nodes, x,
-                                      *((xr_nodes, xr_mid, Q) if reference is not None else ()))
-            J += J_seg
-            x = X[-1].copy()
-            segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
-            continue
-        X = np.empty((m, nx))
-        F = np.empty((m, nx))
-        X[0] = x
-        for k in range(m - 1):
-            hk, tk = h[k], nodes[k]
-            k1 = mode.f(x, tk, ws)
-            x2 = x + 0.5 * hk * k1
-            k2 = mode.f(x2, tk + 0.5 * hk, ws)
-            x3 = x + 0.5 * hk * k2
-            k3 = mode.f(x3, tk + 0.5 * hk, ws)
-            x4 = x + hk * k3
-            k4 = mode.f(x4, tk + hk, ws)
             if reference is not None:
-                e1, e2, e3, e4 = x - xr_nodes[k], x2 - xr_mid[k], x3 - xr_mid[k], x4 - xr_nodes[k + 1]
-                if Q is not None:
-                    J += hk / 12.0 * (Q @ (e1 * e1) + 2 * Q @ (e2 * e2) + 2 * Q @ (e3 * e3) + Q @ (e4 * e4))
-                else:
-                    J += hk / 6.0 * (loss.value(e1) + 2 * loss.value(e2) + 2 * loss.value(e3) + loss.value(e4))
-            F[k] = k1
-            x = x + hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4)
-            X[k + 1] = x
-        if not (np.all(np.isfinite(X)) and np.isfinite(J)):
-            raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
-        F[m - 1] = mode.f(x, nodes[-1], ws)
-        segments.append(Segment(i, nodes, X, F, xr_nodes, xr_mid))
+                xr_nodes = np.asarray(reference(nodes))
+                xr_mid = np.asarray(reference(nodes[:-1] + 0.5 * np.diff(nodes)))
+                X, F, J_seg = backend.segment(mode, i, nodes, x, ws.dynamics, xr_nodes, xr_mid, loss)
+            else:
+                X, F, J_seg = backend.segment(mode, i, nodes, x, ws.dynamics)
+                xr_nodes, xr_mid = np.zeros_like(X), np.zeros((len(X) - 1, X.shape[1]))
+            seg = Segment(i, nodes, X, F, xr_nodes, xr_mid)
+        J += J_seg
+        x = seg.x[-1].copy()
+        segments.append(seg)
     return J
 
 
-def _native_run(native, mode, params, i: int, nodes, x, xr_nodes=None, xr_mid=None, Q=None, step_costs=None):
-    """RK4 through segment ``i`` on ``nodes`` from ``x`` by the kernels: ``(X, F, J)``; a FloatingPointError
-    when it diverged."""
-    mids = nodes[:-1] + 0.5 * np.diff(nodes)
-    desired = mode.controller.desired
-    X, F, J, finite = native.simulate(params, nodes, desired_arrays(desired, nodes)[0],
-                                      desired_arrays(desired, mids)[0], x, xr_nodes, xr_mid, Q, step_costs)
-    if not finite:
-        raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
-    return X, F, J
-
-
 @dataclass(eq=False)
-class _Head:
+class HeadFlow:
     """The first mode's flow from x0 on the grid's nodes, as far as a simulation has needed it.
 
     No parameter moves the state before tau_1 (x0 is fixed unless estimated), and RK4 on the same nodes from
     the same x0 repeats itself bit for bit, so each trial of the line search only has to integrate the step
-    into tau_1.  ``Jcum[j]`` is the cost of the steps before node j, summed in the kernel's order."""
+    into tau_1.  ``Jcum[j]`` is the cost of the steps before node j, summed in the backend's order."""
 
     mode: object
     reference: object
     grid: np.ndarray
-    key: bytes  # x0 and Q
+    key: bytes  # x0 and the loss
     X: np.ndarray  # (G, nx) valid for rows < n
     F: np.ndarray
     xr: np.ndarray
@@ -283,37 +239,46 @@ class _Head:
     n: int = 1
 
 
-def _head_segment(mode, params, native, x0, nodes, grid, reference, Q, ws) -> tuple[Segment, float]:
+@dataclass(eq=False)
+class HybridWorkspace:
+    """The data of :func:`simulate` and :func:`featloc.estimation.adjoints.sensitivities` on one hybrid
+    system: the dynamics workspace (whose backend runs the hot path) and the first segment's cached flow."""
+
+    dynamics: DynamicsWorkspace
+    head: HeadFlow | None = None
+
+
+def _head_segment(backend, mode, x0, nodes, grid, reference, loss, ws: HybridWorkspace) -> tuple[Segment, float]:
     """Segment 0 from the workspace's cached head: the grid steps up to the last node before tau_1 (integrated
     once, extended when tau_1 moves later), then the step into tau_1."""
-    key = x0.tobytes() + Q.tobytes()
-    head = ws.memo.get("hybrid.head")
+    key = x0.tobytes() + loss.weights.tobytes() + (b"" if loss.huber is None else loss.huber.tobytes())
+    head = ws.head
     if head is None or head.mode is not mode or head.reference is not reference or head.grid is not grid \
             or head.key != key:
         G, nx = grid.size, x0.size
-        head = _Head(mode, reference, grid, key, np.empty((G, nx)), np.empty((G, nx)), np.empty((G, nx)),
-                     np.empty((G - 1, nx)), np.zeros(G))
+        head = HeadFlow(mode, reference, grid, key, np.empty((G, nx)), np.empty((G, nx)), np.empty((G, nx)),
+                        np.empty((G - 1, nx)), np.zeros(G))
         head.X[0] = x0
         head.xr[0] = reference(grid[0])
-        ws.memo["hybrid.head"] = head
+        ws.head = head
     last = nodes.size - 2  # index of the last grid node before tau_1: nodes[:-1] is grid[:last + 1]
     if head.n <= last:
         a = head.n - 1
         ext = grid[a:last + 1]
         xr_n, xr_m = np.asarray(reference(ext)), np.asarray(reference(ext[:-1] + 0.5 * np.diff(ext)))
         steps = np.empty(ext.size - 1)
-        X, F, _ = _native_run(native, mode, params, 0, ext, head.X[a], xr_n, xr_m, Q, steps)
+        X, F, _ = backend.segment(mode, 0, ext, head.X[a], ws.dynamics, xr_n, xr_m, loss, steps)
         head.X[a:last + 1], head.F[a:last + 1], head.xr[a:last + 1] = X, F, xr_n
         head.xr_mid[a:last] = xr_m
-        for j in range(steps.size):  # the kernel's summation order, so J is what one pass would give
+        for j in range(steps.size):  # the backend's summation order, so J is what one pass would give
             head.Jcum[a + j + 1] = head.Jcum[a + j] + steps[j]
         head.n = last + 1
     end = nodes[-2:]
     mid = end[:1] + 0.5 * np.diff(end)
     xr_end, xr_mid_end = np.asarray(reference(end[1:])), np.asarray(reference(mid))
     step = np.empty(1)
-    X2, F2, _ = _native_run(native, mode, params, 0, end, head.X[last], np.vstack((head.xr[last], xr_end[0])),
-                            xr_mid_end, Q, step)
+    X2, F2, _ = backend.segment(mode, 0, end, head.X[last], ws.dynamics, np.vstack((head.xr[last], xr_end[0])),
+                                xr_mid_end, loss, step)
     seg = Segment(0, nodes, np.vstack((head.X[:last + 1], X2[1:])), np.vstack((head.F[:last], F2)),
                   np.vstack((head.xr[:last + 1], xr_end)), np.vstack((head.xr_mid[:last], xr_mid_end)))
     return seg, float(head.Jcum[last] + step[0])

@@ -63,13 +63,13 @@ class ScenarioError(ValueError):
     """An invalid scenario; the message names the file and the key."""
 
 
-def _label(section: str | None, key: str | None = None) -> str:
+def key_label(section: str | None, key: str | None = None) -> str:
     if section is None:
         return key or "<top level>"
     return f"[{section}]" if key is None else f"[{section}] {key}"
 
 
-def _is_number(v) -> bool:
+def is_number(v) -> bool:
     return isinstance(v, numbers.Real) and not isinstance(v, bool)
 
 
@@ -79,7 +79,7 @@ def _ro(a, dtype=float) -> np.ndarray:
     return a
 
 
-def _fmt_names(names: Sequence[str]) -> str:
+def format_names(names: Sequence[str]) -> str:
     return ", ".join(names)
 
 
@@ -110,11 +110,11 @@ class Mode:
         sec = f"modes.{self.name}"
         if not isinstance(self.name, str) or not self.name:
             raise ScenarioError(f"[modes]: mode names must be non-empty strings, got {self.name!r}")
-        if not _is_number(self.angle_deg) or not math.isfinite(self.angle_deg):
-            raise ScenarioError(f"{_label(sec, 'angle_deg')}: expected a finite number (degrees), "
+        if not is_number(self.angle_deg) or not math.isfinite(self.angle_deg):
+            raise ScenarioError(f"{key_label(sec, 'angle_deg')}: expected a finite number (degrees), "
                                 f"got {self.angle_deg!r}")
-        if not _is_number(self.friction) or not math.isfinite(self.friction) or self.friction < 0:
-            raise ScenarioError(f"{_label(sec, 'friction')}: expected a finite number >= 0 (Coulomb "
+        if not is_number(self.friction) or not math.isfinite(self.friction) or self.friction < 0:
+            raise ScenarioError(f"{key_label(sec, 'friction')}: expected a finite number >= 0 (Coulomb "
                                 f"coefficient), got {self.friction!r}")
         object.__setattr__(self, "angle_deg", float(self.angle_deg))
         object.__setattr__(self, "friction", float(self.friction))
@@ -250,7 +250,7 @@ class ControllerSpec:
         if self.kind not in CONTROLLER_KINDS:
             raise ScenarioError(f"[controller] kind: unknown controller kind {self.kind!r}"
                                 f"{suggest(str(self.kind), CONTROLLER_KINDS)}; supported: "
-                                f"{_fmt_names(CONTROLLER_KINDS)}")
+                                f"{format_names(CONTROLLER_KINDS)}")
         for key in ("kp", "kd"):
             a = np.array(getattr(self, key), dtype=float)
             if a.ndim != 1 or not np.all(np.isfinite(a)):
@@ -277,10 +277,10 @@ class ContactSpec:
 
     def __post_init__(self):
         eps, beta = self.friction_smoothing, self.baumgarte
-        if not _is_number(eps) or not math.isfinite(eps) or eps <= 0:
+        if not is_number(eps) or not math.isfinite(eps) or eps <= 0:
             raise ScenarioError(f"[contact] friction_smoothing: expected a finite number > 0 (m/s), "
                                 f"got {eps!r}")
-        if not _is_number(beta) or not math.isfinite(beta) or beta < 0:
+        if not is_number(beta) or not math.isfinite(beta) or beta < 0:
             raise ScenarioError(f"[contact] baumgarte: expected a finite number >= 0 (1/s), got {beta!r}")
         object.__setattr__(self, "friction_smoothing", float(eps))
         object.__setattr__(self, "baumgarte", float(beta))
@@ -296,7 +296,7 @@ class MeasurementSpec:
 
     def __post_init__(self):
         s = self.smoothing_sigma
-        if not _is_number(s) or not math.isfinite(s) or s < 0:
+        if not is_number(s) or not math.isfinite(s) or s < 0:
             raise ScenarioError(f"[measurement] smoothing_sigma: expected a finite number >= 0 (samples), "
                                 f"got {s!r}")
         if isinstance(self.measured_joints, str):
@@ -307,9 +307,9 @@ class MeasurementSpec:
                 raise ScenarioError(f"[measurement] measured_joints: expected joint names, got {n!r}")
         dup = sorted({n for n in names if names.count(n) > 1})
         if dup:
-            raise ScenarioError(f"[measurement] measured_joints: duplicate joint(s) {_fmt_names(dup)}")
+            raise ScenarioError(f"[measurement] measured_joints: duplicate joint(s) {format_names(dup)}")
         vw = self.velocity_weight
-        if not _is_number(vw) or not math.isfinite(vw) or vw < 0:
+        if not is_number(vw) or not math.isfinite(vw) or vw < 0:
             raise ScenarioError(f"[measurement] velocity_weight: expected a finite number >= 0, got {vw!r}")
         object.__setattr__(self, "smoothing_sigma", float(s))
         object.__setattr__(self, "measured_joints", names)
@@ -330,7 +330,7 @@ class SimulationSpec:
 
     def __post_init__(self):
         def finite(key, v):
-            if not _is_number(v) or not math.isfinite(v):
+            if not is_number(v) or not math.isfinite(v):
                 raise ScenarioError(f"[simulation] {key}: expected a finite number, got {v!r}")
             return float(v)
 
@@ -419,9 +419,9 @@ class Scenario:
         # features
         if not isinstance(self.default, str) or self.default not in modes:
             raise ScenarioError(f"[features] default: {self.default!r} is not a mode"
-                                f"{suggest(str(self.default), modes)}; modes: {_fmt_names(list(modes))}")
+                                f"{suggest(str(self.default), modes)}; modes: {format_names(list(modes))}")
         if self.convex not in CONVEX_MODELS:
-            raise ScenarioError(f"[features] convex: expected one of {_fmt_names(list(CONVEX_MODELS))}, got "
+            raise ScenarioError(f"[features] convex: expected one of {format_names(list(CONVEX_MODELS))}, got "
                                 f"{self.convex!r}")
         if self.sequence is not None:
             seq = self.sequence
@@ -441,10 +441,10 @@ class Scenario:
             a = getattr(ctrl, key)
             if a.shape != (nv,):
                 raise ScenarioError(f"[controller] {key}: expected {nv} numbers (one per free joint: "
-                                    f"{_fmt_names(joints)}), got {a.size}")
+                                    f"{format_names(joints)}), got {a.size}")
         if ctrl.desired.n != nv:
             raise ScenarioError(f"[controller] desired: {ctrl.desired.n} joint column(s), expected {nv} "
-                                f"(one per free joint: {_fmt_names(joints)})")
+                                f"(one per free joint: {format_names(joints)})")
         for key, typ in (("contact", ContactSpec), ("measurement", MeasurementSpec),
                          ("simulation", SimulationSpec)):
             if not isinstance(getattr(self, key), typ):
@@ -452,11 +452,11 @@ class Scenario:
         for name in self.measurement.measured_joints:
             if name not in joints:
                 raise ScenarioError(f"[measurement] measured_joints: unknown joint {name!r}"
-                                    f"{suggest(name, joints)}; free joints: {_fmt_names(joints)}")
+                                    f"{suggest(name, joints)}; free joints: {format_names(joints)}")
         sim = self.simulation
         if sim.q0 is not None and sim.q0.shape != (nv,):
             raise ScenarioError(f"[simulation] q0: expected {nv} numbers (one per free joint: "
-                                f"{_fmt_names(joints)}) or [] for q_d(t0), got {sim.q0.size}")
+                                f"{format_names(joints)}) or [] for q_d(t0), got {sim.q0.size}")
         if sim.tf is None:
             tf = ctrl.desired.tf
             if tf <= sim.t0:
@@ -506,7 +506,7 @@ def _check_sequence(seq: tuple, modes: Mapping[str, Mode]) -> None:
     for i, m in enumerate(seq):
         if not isinstance(m, str) or m not in modes:
             raise ScenarioError(f"[features] sequence: entry {i + 1} {m!r} is not a mode"
-                                f"{suggest(str(m), modes)}; modes: {_fmt_names(list(modes))}")
+                                f"{suggest(str(m), modes)}; modes: {format_names(list(modes))}")
         if i and m == seq[i - 1]:
             raise ScenarioError(f"[features] sequence: entries {i} and {i + 1} are both {m!r}; consecutive "
                                 "segments must be different modes (no transition otherwise)")
@@ -516,7 +516,7 @@ def _check_sequence(seq: tuple, modes: Mapping[str, Mode]) -> None:
 # Loading
 # --------------------------------------------------------------------------------------------------------
 
-_ALLOWED: dict[str | None, tuple[str, ...]] = {
+ALLOWED_KEYS: dict[str | None, tuple[str, ...]] = {
     None: ("name", "robot", "controller", "modes", "features", "contact", "measurement", "simulation",
            "relaxation"),
     "relaxation": ("q_weight", "position_weight", "r_mode", "r_impulse", "impulse_time", "Q", "R", "max_passes",

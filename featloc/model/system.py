@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from featloc.model.dynamics import JointPD, ModeDynamics
-from featloc.model.hybrid import HybridSystem, ImpulseMap
+from featloc.model.dynamics import DynamicsWorkspace, JointPD, ModeDynamics
+from featloc.model.hybrid import HybridSystem, ImpulseMap, plastic_impulse
 
 
 def hybrid_system(scenario, sequence) -> HybridSystem:
@@ -21,10 +21,10 @@ def hybrid_system(scenario, sequence) -> HybridSystem:
     return HybridSystem(tuple(cache[s] for s in sequence), ImpulseMap.velocity(scenario.robot.nv))
 
 
-def consistent_state(mode: ModeDynamics, q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """``(q, v+)`` with ``v`` projected onto the mode's sliding constraint (mass-matrix metric)."""
-    from featloc.model.hybrid import plastic_impulse
-
+def consistent_state(mode: ModeDynamics, q: np.ndarray, v: np.ndarray, ws: DynamicsWorkspace | None = None
+                     ) -> np.ndarray:
+    """``(q, v+)`` with ``v`` projected onto the mode's sliding constraint (mass-matrix metric).  ``ws``: a
+    workspace to evaluate in (default: one made for this call)."""
     x = np.concatenate((q, v))
-    x[len(q):] += plastic_impulse(mode, x)
+    x[len(q):] += plastic_impulse(mode, x, mode.workspace() if ws is None else ws)
     return x
