@@ -38,7 +38,7 @@ from featloc.detection.hypotheses import (
     scored_start,
     start_hypotheses,
 )
-from featloc.detection.relaxation import relax
+from featloc.detection.relaxation import RelaxationResult, relax
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
 
@@ -60,7 +60,7 @@ _HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0
 def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float | None = None,
            match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
            min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
-           localize_options: dict | None = None, refine: bool = True,
+           localize_options: dict | None = None, refine: bool = True, relaxation: RelaxationResult | None = None,
            **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
 
@@ -68,7 +68,9 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     Relaxation options (``Q``, ``R``, ``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``,
     ``position_weight``, ``max_passes``, ...) go to :func:`featloc.relaxation.relax`; ``localize_options`` to
     :func:`featloc.localization.localize`.  ``refine``: refine the cheapest first guess per feature
-    (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").
+    (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").  ``relaxation``: a
+    :class:`~featloc.detection.relaxation.RelaxationResult` of this trace to reuse instead of relaxing again
+    (:class:`Detector` does this: relax once, predict with several thresholds).
     """
     start = time.perf_counter()
     # the scenario's [relaxation] table fills in what the call does not give
@@ -85,7 +87,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         raise DetectionError(f"unknown detection option(s) {sorted(unknown)}")
     if reference is None:
         reference = detection_reference(scenario, trace)
-    rel = relax(scenario, reference=reference, **options)
+    rel = relax(scenario, reference=reference, **options) if relaxation is None else relaxation
     t = rel.t_controls
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
@@ -166,3 +168,34 @@ def _refined_start(scenario, reference, seq, starts: dict, pool) -> tuple[np.nda
         if changed:
             return tau_r, delta_r, f"{label}, refined per feature"
     return tau, delta, label
+
+
+class Detector:
+    """Detection in the fit/predict shape of ``ruptures``: :meth:`fit` solves the relaxation once (the
+    expensive part), :meth:`predict` reads hypotheses off it with any thresholds and localizes on request.
+
+    >>> det = Detector(scenario).fit(trace)                    # doctest: +SKIP
+    >>> [det.predict(threshold=th).tau0 for th in (0.3, 0.5)]  # doctest: +SKIP
+    """
+
+    def __init__(self, scenario, **relax_options) -> None:
+        self.scenario = scenario
+        self.relax_options = relax_options
+        self.trace = None
+        self.reference_ = None
+        self.relaxation_: RelaxationResult | None = None
+
+    def fit(self, trace, reference=None) -> Detector:
+        """Relax the hybrid problem on ``trace`` (eqs. 1-2); returns self."""
+        self.trace = trace
+        self.reference_ = detection_reference(self.scenario, trace) if reference is None else reference
+        self.relaxation_ = relax(self.scenario, reference=self.reference_, **self.relax_options)
+        return self
+
+    def predict(self, *, localize_result: bool = False, **hypothesis_options) -> DetectionResult:
+        """The hypothesis (sequence, tau0, delta0) for these options (``threshold``, ``sequence``,
+        ``min_segment``, ...), from the fitted relaxation; localized when ``localize_result``."""
+        if self.relaxation_ is None:
+            raise DetectionError("Detector.predict before fit(trace)")
+        return detect(self.scenario, self.trace, reference=self.reference_, relaxation=self.relaxation_,
+                      localize_result=localize_result, **hypothesis_options)

@@ -417,7 +417,8 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
                                 [], tau_std, delta_std, float(s2), H, elapsed, traj,
                                 residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
                                 tau_std_hessian=tau_std, delta_std_hessian=delta_std,
-                                std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem)
+                                std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem,
+                                grad=None if res is None else np.array(res.grad))
     if std_method == "sandwich":
         nc = result.sandwich()
         if nc is not None:

@@ -74,7 +74,47 @@ class LocalizationResult:
     noise_sigma: float = float("nan")  # raw noise SD estimated from the raw residuals (sandwich), rad
     covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
     problem: object | None = field(default=None, repr=False)  # the LocalizationProblem solved (for sandwich())
+    grad: np.ndarray | None = field(default=None, repr=False)  # DJ at the result, ordered as x
     _noise: object = field(default=None, init=False, repr=False)
+
+    # scipy.optimize.OptimizeResult's names, for readers who know them
+    @property
+    def x(self) -> np.ndarray:
+        """The parameters: ``(tau_1..tau_K, delta_1, ..., delta_K)``, then ``x0`` when it was fitted."""
+        parts = [np.asarray(self.tau, float).ravel(), np.asarray(self.delta, float).ravel()]
+        if self.problem is not None and getattr(self.problem, "estimate_x0", False) and self.x0 is not None:
+            parts.append(np.asarray(self.x0, float).ravel())
+        return np.concatenate(parts)
+
+    @property
+    def fun(self) -> float:
+        """J at the result (eq. 4): :attr:`cost`."""
+        return self.cost
+
+    @property
+    def jac(self) -> np.ndarray | None:
+        """DJ at the result, ordered as :attr:`x`."""
+        return self.grad
+
+    @property
+    def hess(self) -> np.ndarray | None:
+        """The Hessian at the result (Theorems 1-3), ordered as :attr:`x`: :attr:`hessian`."""
+        return self.hessian
+
+    @property
+    def nit(self) -> int:
+        """Iterations: :attr:`iterations`."""
+        return self.iterations
+
+    @property
+    def success(self) -> bool:
+        """Whether the optimizer converged: :attr:`converged`."""
+        return self.converged
+
+    @property
+    def message(self) -> str:
+        """Why it stopped: :attr:`reason`."""
+        return self.reason
 
     def sandwich(self):
         """The sandwich covariance (:func:`featloc.uncertainty.sandwich_covariance`) at this result, computed
