@@ -1,4 +1,4 @@
-"""Micro-benchmark of one mode's dynamics evaluations (featloc.dynamics.ModeDynamics).
+"""Micro-benchmark of one mode's dynamics evaluations (featloc.model.dynamics.ModeDynamics).
 
 Times (median over repeats, microseconds per call):
 
@@ -76,7 +76,7 @@ def rel_diff(a, b, floor_frac=1e-3):
 
 
 def native_section(md, x, t, truth, sc, k: int, repeat: int, t_f: float, t_d: float, t_sf: float) -> None:
-    """The native kernels (featloc/_native.cpp) per state, batched as adjoints.py calls them, vs the Python path
+    """The native kernels (backend/cpp/kernels.cpp) per state, batched as adjoints.py calls them, vs the Python path
     per call above: f inside one native RK4 segment, D1f and D1f + D1^2 a (forward differences) per state."""
     from featloc.backend import native as _native
     from featloc.model.dynamics import desired_arrays

@@ -1,4 +1,4 @@
-"""Benchmark of feature localization (featloc.localization), measured in one run.
+"""Benchmark of feature localization (featloc.estimation.localization), measured in one run.
 
 (a) ours (``localize``: steepest descent then Newton on the adjoint gradient and Hessian) vs
     ``scipy.optimize.minimize(method="BFGS")`` with finite-difference gradients of ``pb.cost`` -- same problem

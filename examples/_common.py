@@ -8,7 +8,7 @@ the truth and writes a report folder (figures, 3D page, result JSON, trace, trut
 Positions are reported **on the surface**: with ``[robot] tip_radius = r`` the tip centre slides on a line
 offset by ``r`` along the segment normal, so a corner on the surface is the intersection of the two segment
 lines each moved by ``r`` against its normal, and a friction boundary (no corner) is the point under the tip
-centre, ``c - r n`` (:func:`featloc.localization.contact_point`; what ``Feature.position`` holds).  The truth of
+centre, ``c - r n`` (:func:`featloc.model.surface.contact_point`; what ``Feature.position`` holds).  The truth of
 a simulated trace gives the same surface points (``Truth.positions``; the tip centres are
 ``Truth.tip_positions``), so the two compare like for like.  See ``docs/surfaces.md``.
 """

@@ -4,7 +4,7 @@ At a convex corner featloc's rigid model has a kink of the tip-centre path and a
 MuJoCo's sphere instead rolls around the edge (its centre on an arc of radius r, ~ r * angle / speed long) or,
 when the pressing cannot supply the centripetal force ``m_n v^2 / r``, leaves the surface and lands later.  This
 study varies only what a user of featloc controls and measures, per case, the time and position errors of every
-feature against MuJoCo's truth (``featloc.mujoco_validation``) together with what MuJoCo's tip did at the convex
+feature against MuJoCo's truth (``featloc.simulation.mujoco``) together with what MuJoCo's tip did at the convex
 corner: the roll-over interval (the tip centre in the wedge of the two face normals, where the closest surface
 point is the edge), the lift-off (gap > 10 um: start, landing, height), the measured normal force before the
 corner, and the rolling criterion ``m_n v^2 / (r F)`` (> 1: the pressing cannot keep the sphere on the edge).

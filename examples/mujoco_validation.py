@@ -1,7 +1,7 @@
 """Validate featloc against MuJoCo: the surface scenarios simulated by an independent physics engine.
 
 For each surface (ledge, bump, hole, friction) and robot (finger3r, omni) the scenario's robot, surface, tip
-sphere, PD controller and desired path are simulated in MuJoCo (``featloc.mujoco_validation``: soft contact,
+sphere, PD controller and desired path are simulated in MuJoCo (``featloc.simulation.mujoco``: soft contact,
 Coulomb cone, 0.1 ms steps), the joint angles are sampled at 1 kHz (optionally with seeded Gaussian noise), and
 featloc detects and localizes the features with its rigid hybrid model (``featloc.detect``: detection, the
 cost-scored first guess, localization, the next start when that fit fails; ``--convex`` sets how convex corners
@@ -66,7 +66,7 @@ def run_scenario(sc, kind: str, robot: str, *, noise: float = 0.0, seed: int = 1
                  contact: ContactParams | None = None, from_truth: bool = True, keep_run: bool = False,
                  convex: str = "auto") -> dict:
     """:func:`run_case` for a loaded scenario ``sc`` (e.g. a variant of a surface scenario); with ``keep_run``
-    the :class:`featloc.mujoco_validation.MujocoRun` is returned too, as ``"run"`` (not JSON)."""
+    the :class:`featloc.simulation.mujoco.MujocoRun` is returned too, as ``"run"`` (not JSON)."""
     start = time.perf_counter()
     run = simulate_mujoco(sc, contact=contact, noise=noise, seed=seed)
     sim_s = time.perf_counter() - start

@@ -3,7 +3,7 @@
 For each noise SD sigma in 0 ... 0.1 rad, ``--trials`` noisy traces of the Section III ledge are smoothed
 (sigma_G = 5 samples), splined and localized from tau0 = (0.270, 0.350).  Prints, per sigma: the convergence
 count, the bias and SD of each tau estimate, and the mean standard errors predicted by the Hessian formula and by the
-sandwich (featloc.uncertainty: the raw noise propagated through the filter and spline); fits the SD
+sandwich (featloc.estimation.uncertainty: the raw noise propagated through the filter and spline); fits the SD
 against sigma with a line through the origin (the paper: linear, unbiased); saves Fig. 9 and a JSON.
 
     python examples/noise_study.py [--trials 30] [--sigmas 0,0.02,0.04,0.06,0.08,0.1] [--workers 2] [--out noise_study]

@@ -254,7 +254,7 @@ def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
     """
     import warnings
 
-    from featloc.detection.detector import detect
+    from featloc.detection import detect
     from featloc.io.files import read_trace
     from featloc.io.scenario_toml import load_scenario
 

@@ -125,25 +125,46 @@ def test_sweep_from_tau1_equals_full_sweep(ledge, ledge_trace, K):
     assert short.grad.size == P and short.hess.shape == (P, P)
 
 
-def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace):
-    """Section II-C: one backward sweep whatever K; the count of D1f evaluations is the same for K=1 and K=4."""
+class _CountingBackend:
+    """A backend that counts the states it linearizes and the steps it sweeps back over, then delegates."""
+
+    def __init__(self, inner):
+        self.inner, self.name = inner, inner.name
+        self.states = self.steps = 0
+
+    def linearize(self, mode, X, t, ws, **kw):
+        self.states += len(X)
+        return self.inner.linearize(mode, X, t, ws, **kw)
+
+    def backward(self, psi, Om, h, *args):
+        self.steps += len(h)
+        return self.inner.backward(psi, Om, h, *args)
+
+    def __getattr__(self, name):
+        return getattr(self.inner, name)
+
+
+@pytest.mark.parametrize("backend", ["python", "auto"])
+def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace, backend):
+    """Section II-C: one backward sweep whatever K; the states linearized and the steps swept back over are the
+    same for K=1 and K=4 but for the extra nodes at the impulse times, on either backend (the counts are of the
+    backend's calls, which both backends receive)."""
+    from featloc.backend.select import backend_of
+
     counts = {}
     for K in (1, 4):
         pb, p = _problem(ledge, ledge_trace, K, substeps=1)
-        traj = pb.trajectory(p)
-        calls = {"n": 0}
-        for md in set(pb.system.modes):
-            orig = md.derivatives
-
-            def counted(*a, _orig=orig, _calls=calls, **k):
-                _calls["n"] += 1
-                return _orig(*a, **k)
-
-            object.__setattr__(md, "derivatives", counted)
-        sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=False)
-        counts[K] = calls["n"]
-    # nodes grow by one per extra impulse (tau is an extra node); nothing else
-    assert counts[4] - counts[1] <= 2 * 3 + 3
+        ws = pb.system.workspace(backend)
+        counter = ws.dynamics.backend = _CountingBackend(backend_of(ws.dynamics))
+        traj = pb.trajectory(p, ws)
+        sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=False, ws=ws)
+        counts[K] = (counter.states, counter.steps)
+    assert counts[1][0] > 100 and counts[1][1] > 100  # the sweeps ran through the counted backend
+    # nodes grow by one per extra impulse (tau is an extra node), in the nodes and the step midpoints
+    assert counts[4][0] - counts[1][0] <= 2 * 3 + 3
+    assert counts[4][1] - counts[1][1] <= 3
+    # ... whereas the first segment (before tau_1, moved by no parameter) is not swept: fewer steps than nodes
+    assert counts[4][1] < len(pb.grid) - 1
 
 
 def test_huber_gradient_and_hessian_match_finite_differences(ledge, ledge_trace):

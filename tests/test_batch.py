@@ -165,6 +165,7 @@ def test_process_pool_single_threaded_blas(folder, tmp_path, monkeypatch):
     assert "OPENBLAS_NUM_THREADS" not in os.environ and os.environ["OMP_NUM_THREADS"] == "3"
 
 
+@pytest.mark.dask
 def test_dask_local_cluster(folder, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=1, threads_per_worker=2, processes=False, dashboard_address=None,
@@ -175,6 +176,7 @@ def test_dask_local_cluster(folder, tmp_path):
     assert json.loads((tmp_path / "out" / "b.json").read_text())["batch"]["substeps"] == 2
 
 
+@pytest.mark.dask
 def test_dask_bad_address(folder, tmp_path, monkeypatch):
     pytest.importorskip("distributed")
     monkeypatch.setattr(batch, "DASK_CONNECT_TIMEOUT", "1s")
@@ -185,7 +187,7 @@ def test_dask_bad_address(folder, tmp_path, monkeypatch):
 
 def test_run_job_wiring(tmp_path, ledge, monkeypatch):
     """The real run_job with detection stubbed: scenario and trace are read, the JSON has the result."""
-    from featloc.detection import detector as detection
+    from featloc import detection
     from featloc.io.files import write_trace
     from featloc.simulation.simulate import simulate_trace
 

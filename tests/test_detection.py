@@ -50,7 +50,7 @@ def test_noise_free_ledge(clean):
     assert loc.converged, loc.reason
     assert np.all(np.abs(loc.tau - truth.tau) < 1e-3), loc.tau
     assert [(f.from_mode, f.to_mode) for f in loc.features] == [("flat", "slope"), ("slope", "flat")]
-    assert res.relaxation.elapsed_s < 30.0  # seconds, not minutes (typically 2-5 s on 2 cores)
+    assert res.relaxation.converged, res.relaxation.message  # (timing is benchmarks/detect.py's)
 
 
 def test_noisy_ledge(open_ledge, ledge_trace):

@@ -12,8 +12,9 @@ import pytest
 import featloc
 
 pytest.importorskip("mujoco")
+from featloc.simulation import mujoco as mv  # noqa: E402
 
-from featloc.simulation import mujoco as mv
+pytestmark = [pytest.mark.mujoco, pytest.mark.slow]
 
 ROOT = Path(__file__).resolve().parent.parent
 SURFACES = ROOT / "examples" / "scenarios" / "surfaces"

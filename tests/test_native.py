@@ -1,4 +1,4 @@
-"""Native kernels (featloc/_native.cpp): the same numbers as the Python reference path, and their own
+"""Native kernels (featloc/backend/cpp/kernels.cpp): the same numbers as the Python reference path, and their own
 derivatives against finite differences.  These tests fail, not skip, when the kernels cannot be built: set
 FEATLOC_NATIVE=0 to run the suite on the Python path alone."""
 

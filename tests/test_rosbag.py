@@ -201,7 +201,7 @@ def two_topic_bag(tmp_path, ledge_samples):
 @pytest.fixture
 def stub_detect(monkeypatch):
     """Replace featloc.detection.detect by one that records the trace and stops with a DetectionError."""
-    from featloc.detection import detector as detection
+    from featloc import detection
 
     seen = []
 

@@ -1,9 +1,9 @@
 """Native kernels: the RK4 loops, linearizations and adjoint sweeps in C++ on Pinocchio's C++ API.
 
 The hot path of a localization is a few thousand small Pinocchio calls per sweep; from Python each costs more in
-glue than in dynamics.  ``_native.cpp`` ports :mod:`featloc.dynamics` (mode vector fields and their first and
-second derivatives), the inner loop of :func:`featloc.hybrid.simulate` and the backward sweep and state
-transitions of :func:`featloc.adjoints.sensitivities` line by line; the Python code remains the reference and
+glue than in dynamics.  ``_native.cpp`` ports :mod:`featloc.model.dynamics` (mode vector fields and their first and
+second derivatives), the inner loop of :func:`featloc.model.hybrid.simulate` and the backward sweep and state
+transitions of :func:`featloc.estimation.adjoints.sensitivities` line by line; the Python code remains the reference and
 the fallback, and ``tests/test_native.py`` checks that both agree to rounding.
 
 The library is compiled once per source/Pinocchio version with the system's C++ compiler, against the headers
@@ -268,7 +268,7 @@ def _checked(lib, rc: int, what: str) -> int:
 
 
 class NativeRobot:
-    """A robot's model loaded into the kernels (one per :class:`featloc.dynamics.DynamicsWorkspace`: it holds
+    """A robot's model loaded into the kernels (one per :class:`featloc.model.dynamics.DynamicsWorkspace`: it holds
     per-thread Pinocchio ``Data``, so it is not shared between Python threads)."""
 
     def __init__(self, lib, robot) -> None:

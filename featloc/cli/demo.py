@@ -15,7 +15,7 @@ from featloc.io.atomic import atomic_write_text, to_json
 def cmd_demo(args) -> int:
     """Simulate the Section III ledge with noise; detect its features from the trace alone (relaxation, Sec.
     II-A: mode sequence and first guesses), localize them (Sec. II-B), print and save the result."""
-    from featloc.detection.detector import detect
+    from featloc.detection import detect
     from featloc.io.files import write_trace
     from featloc.io.scenario_toml import load_scenario
     from featloc.model.scenario import MeasurementSpec

@@ -3,7 +3,6 @@
 
 from __future__ import annotations
 
-from featloc.detection.detector import detect
 from featloc.viz.figures import plot_detection
 
 # --------------------------------------------------------------------------------------------------------
@@ -18,6 +17,8 @@ def cmd_detect(args) -> int:
 
     sc = with_convex(load_scenario(args.scenario), args)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
+    from featloc.detection import detect  # looked up per call: featloc.detection.detect is the entry point
+
     res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
     rel = res.relaxation
     print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "

@@ -1,6 +1,6 @@
 """Feature detection (paper Section II-A): from relaxed controls to a hybrid hypothesis, then localization.
 
-1. :func:`featloc.relaxation.relax` solves the relaxed problem (eqs. 1-2) over the scenario's mode library.
+1. :func:`featloc.detection.relaxation.relax` solves the relaxed problem (eqs. 1-2) over the scenario's mode library.
 2. The mode sequence is where each mode weight dominates (Fig. 4): the weights are averaged over
    ``smoothing_window`` seconds, the argmax taken per control interval, stretches where the modes cannot be
    told apart (their fields closer than ``ambiguity`` times the median separation) filled from their
@@ -12,7 +12,7 @@
    one's and its spike drowns in noise).  With a given sequence that the detected one differs from, the
    switches of the given sequence's schedule nearest to the weights (:func:`fit_schedule`) are matched instead.
    ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
-4. :func:`featloc.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
+4. :func:`featloc.estimation.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
    hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
    acceleration peaks, refined per feature among those candidate times by the same cost (:func:`refine_start`).
 
@@ -66,8 +66,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
 
     ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
     Relaxation options (``Q``, ``R``, ``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``,
-    ``position_weight``, ``max_passes``, ...) go to :func:`featloc.relaxation.relax`; ``localize_options`` to
-    :func:`featloc.localization.localize`.  ``refine``: refine the cheapest first guess per feature
+    ``position_weight``, ``max_passes``, ...) go to :func:`featloc.detection.relaxation.relax`; ``localize_options`` to
+    :func:`featloc.estimation.localization.localize`.  ``refine``: refine the cheapest first guess per feature
     (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").  ``relaxation``: a
     :class:`~featloc.detection.relaxation.RelaxationResult` of this trace to reuse instead of relaxing again
     (:class:`Detector` does this: relax once, predict with several thresholds).

@@ -9,7 +9,7 @@ of impulses (Section II-C): every gradient and Hessian entry is then assembled f
 With the additive impulse map ``x(tau^+) = x(tau^-) + E delta``, ``psi`` and ``Omega`` are continuous across
 impulses.  Notation: ``f-`` and ``f+`` are the vector fields before and after impulse k at ``x(tau_k^-)`` and
 ``x(tau_k^+)``, ``X^k = f- - f+`` (eq. 9), ``Delta^k = E`` (eq. 14), ``D1l = (x - x_r)^T Q`` for the paper's
-quadratic cost (``featloc.loss``: ``Q rho'(e)`` and ``D1^2 l = diag(Q rho''(e))`` for the robust one).
+quadratic cost (``featloc.estimation.loss``: ``Q rho'(e)`` and ``D1^2 l = diag(Q rho''(e))`` for the robust one).
 
 The diagonal time-time term uses ``dX/dtau = A- f- + dt f- - A+ f- - dt f+``; the paper's Theorem 1 prints the
 ``D2 f`` terms with the opposite sign, which the finite-difference tests rule out.

@@ -35,7 +35,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     keeps the paper's ``x0 = x_r(t0)`` otherwise, where fitting it only adds parameters whose adjoint gradient
     is limited by the integration error.
 
-    ``loss="huber"`` replaces the paper's quadratic cost by the robust pseudo-Huber cost (:mod:`featloc.loss`)
+    ``loss="huber"`` swaps the paper's quadratic cost by the robust pseudo-Huber cost (:mod:`~featloc.estimation.loss`)
     for traces with outliers (momentary contact loss, glitches): its thresholds are ``huber_scale`` robust SDs
     (1.4826 MAD) of each residual component at the initial guess.  Standard errors then still come from the
     Hessian of that cost and the residual variance, which is an approximation for a non-quadratic cost.
@@ -54,11 +54,11 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
 
     ``std``: the standard errors reported as ``tau_std`` / ``delta_std`` (beyond the paper): ``"hessian"``,
     sqrt(diag(H^-1 s^2 tau_int)), or ``"sandwich"``, the raw noise propagated through the reference's filter
-    and spline (:mod:`featloc.uncertainty`; about two simulations per parameter more, and closer to the Monte
+    and spline (:mod:`featloc.estimation.uncertainty`; about two simulations per parameter more, and closer to the Monte
     Carlo spread only with positions-only Q: ``docs/architecture.md``).  Either way ``result.sandwich()``
     computes the other on request.
 
-    ``convex``: how a convex corner is crossed (:mod:`featloc.rolling`; beyond the paper), by default the
+    ``convex``: how a convex corner is crossed (:mod:`featloc.model.rolling`; beyond the paper), by default the
     scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  Otherwise the kink model
     is fitted first from ``tau0`` (one time per corner of ``sequence``), and each convex corner of that fit is
     then crossed as ``"chamfer"``: a round tip (``[robot] tip_radius > 0``) rolling over it, as two kinks of
@@ -337,7 +337,7 @@ def _hold_x0(problem: LocalizationProblem, p: np.ndarray, info: dict, options: d
 def _features(robot, problem: LocalizationProblem, traj: HybridTrajectory, tau: np.ndarray,
               cov: np.ndarray) -> list[Feature]:
     """One feature per corner: at an impulse time, or for a chamfered or flown-over corner
-    (:mod:`featloc.rolling`) from both its switches (the edge is where the two faces' lines through the contact
+    (:mod:`featloc.model.rolling`) from both its switches (the edge is where the two faces' lines through the contact
     points at both meet, its time the crossing of the corner's bisector, its variance that of the switches' mean
     time)."""
     from featloc.model.rolling import is_roll

@@ -29,7 +29,7 @@ class LocalizationProblem:
 
     @property
     def loss(self) -> Loss:
-        """The running cost: quadratic with Q = diag(weights), or the robust pseudo-Huber (featloc.loss)."""
+        """The running cost: quadratic with Q = diag(weights), or the robust pseudo-Huber (featloc.estimation.loss)."""
         return Loss(self.weights, self.huber)
 
     @property

@@ -62,7 +62,7 @@ class Reference:
     prepared samples): ``raw`` (the measured trace before conversion and smoothing, in measured coordinates),
     ``smoothing_sigma`` (the Gaussian filter's SD in samples, ``mode="nearest"``) and ``q_from_measured``
     (the linear map to model coordinates, ``q_model = q_from_measured @ q_raw``).  With them the reference is
-    a known linear function of the raw samples, which :mod:`featloc.uncertainty` uses to propagate the
+    a known linear function of the raw samples, which :mod:`featloc.estimation.uncertainty` uses to propagate the
     measurement noise to the estimates.
     """
 

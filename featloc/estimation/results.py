@@ -62,7 +62,7 @@ class LocalizationResult:
     x0: np.ndarray | None = None  # the initial state used (estimated when estimate_x0)
     # Standard errors by two methods; tau_std / delta_std (and the features' SDs) are the ones named by std_method:
     #   "hessian":  sqrt(diag(H^-1 s^2 tau_int)), the residual variance times their correlation time
-    #   "sandwich": the raw noise propagated through the filter and spline of the reference (featloc.uncertainty);
+    #   "sandwich": the raw noise propagated through the filter and spline of the reference (estimation.uncertainty);
     #               computed by localize(std="sandwich"), else on request by sandwich()
     tau_std_hessian: np.ndarray | None = None
     delta_std_hessian: np.ndarray | None = None
@@ -117,10 +117,10 @@ class LocalizationResult:
         return self.reason
 
     def sandwich(self):
-        """The sandwich covariance (:func:`featloc.uncertainty.sandwich_covariance`) at this result, computed
+        """The sandwich covariance (:func:`featloc.estimation.uncertainty.sandwich_covariance`) at this result, computed
         once (about two simulations per parameter) and cached; fills ``tau_std_sandwich``,
         ``delta_std_sandwich``, ``noise_sigma`` and ``sandwich_note``.  Returns the
-        :class:`featloc.uncertainty.NoiseCovariance`, or ``None`` when it cannot be computed (no raw trace,
+        :class:`featloc.estimation.uncertainty.NoiseCovariance`, or ``None`` when it cannot be computed (no raw trace,
         robust cost, a Hessian that is not positive definite, ...: ``sandwich_note`` says why).  It does not
         change ``tau_std``, which stays the method named by ``std_method``."""
         if self.tau_std_sandwich is not None:  # computed already (NaN when it could not be)

@@ -2,7 +2,7 @@
 
 The least-squares cost (paper eq. 4) compares the model with a reference ``x_r`` that is not measured itself:
 it is a Gaussian filter of the raw joint samples, splined, with ``qdot_r`` the spline's derivative
-(:func:`featloc.measurement.make_reference`).  ``x_r`` is therefore a *linear* function of the raw samples
+(:func:`featloc.estimation.reference.make_reference`).  ``x_r`` is therefore a *linear* function of the raw samples
 ``y`` (N samples x n joints), ``x_r(t) = S(t) y``, and white noise on ``y`` enters the cost strongly correlated
 in time, with the velocity half a derivative of the noise.  The usual ``s^2 H^-1`` (times a scalar correlation
 time) cannot describe that.
@@ -63,7 +63,7 @@ class UncertaintyError(ValueError):
 class ReferenceOperator:
     """``x_r(t) = S(t) y``: the reference of ``reference`` as a linear map of its raw samples ``y`` (N, n).
 
-    Replicates :func:`featloc.measurement.make_reference`: ``q_model = y C^T`` (``C = q_from_measured``), the
+    Replicates :func:`featloc.estimation.reference.make_reference`: ``q_model = y C^T`` (``C = q_from_measured``), the
     Gaussian filter along time (``F``, scipy's ``mode="nearest"``, built by filtering an identity), the
     interpolating spline of the reference's degree (not-a-knot, ``make_interp_spline`` through an identity:
     its value and derivative basis ``b(t)``, ``b'(t)``).  Then ``q_r(t) = b(t) F y C^T`` and
@@ -127,7 +127,7 @@ class ReferenceOperator:
 
 def quadrature(traj) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """``(t, x, w)``: the times, states and weights of the cost's quadrature along ``traj`` (a
-    :class:`featloc.hybrid.HybridTrajectory`): per RK4 step ``h/6`` at both nodes and ``4h/6`` at the
+    :class:`featloc.model.hybrid.HybridTrajectory`): per RK4 step ``h/6`` at both nodes and ``4h/6`` at the
     midpoint (cubic Hermite state, as the adjoint sweep uses), segment by segment (an impulse time appears
     twice, with ``x(tau^-)`` and ``x(tau^+)``)."""
     ts, xs, ws = [], [], []
@@ -251,7 +251,7 @@ def unavailable_reason(problem) -> str | None:
 
 
 def _onto_first_segment(problem, x: np.ndarray) -> np.ndarray:
-    """``x`` with its velocity projected onto the first segment, as :func:`featloc.localization.build_problem`
+    """``x`` with its velocity projected onto the first segment, as :func:`featloc.estimation.problem.build_problem`
     makes ``x0`` from ``x_r(t0)`` (no fit)."""
     from featloc.model.system import consistent_state
 
@@ -260,7 +260,7 @@ def _onto_first_segment(problem, x: np.ndarray) -> np.ndarray:
 
 
 def _reference_x0(problem) -> np.ndarray:
-    """The initial state :func:`featloc.localization.build_problem` takes from the reference (no fit)."""
+    """The initial state :func:`featloc.estimation.problem.build_problem` takes from the reference (no fit)."""
     return _onto_first_segment(problem, np.asarray(problem.reference(problem.grid[0]), float).ravel())
 
 
@@ -278,8 +278,8 @@ def sandwich_covariance(problem, p: np.ndarray, hessian: np.ndarray | None = Non
                         x0_source: str | None = None, sigma2: float | None = None) -> NoiseCovariance:
     """The linearized noise-propagation covariance ``sigma^2 H^-1 B B^T H^-1`` of ``p`` (see the module).
 
-    ``problem``: a :class:`featloc.localization.LocalizationProblem` with a quadratic cost and a reference
-    from :func:`featloc.measurement.make_reference`; ``p`` its parameters at the optimum; ``hessian``: the
+    ``problem``: a :class:`featloc.estimation.localization.LocalizationProblem` with a quadratic cost and a reference
+    from :func:`featloc.estimation.reference.make_reference`; ``p`` its parameters at the optimum; ``hessian``: the
     adjoint Hessian of J at ``p`` (recomputed when ``None`` or when the joint x0 parametrization is needed).
     ``x0_source``: ``"estimated"``, ``"held"`` or ``"reference"`` (default: estimated when the problem
     estimates x0, reference when its x0 is the reference's, held otherwise).  ``sigma2``: the raw noise

@@ -1,7 +1,7 @@
 """Measured joint traces and the continuous reference trajectory ``x_r(t)`` (paper Section III).
 
 Pipeline (paper Sec. III): joint angles sampled at discrete times (a :class:`Trace`, read from CSV or NPZ)
--> conversion to model coordinates (:meth:`featloc.robot.Robot.measured_to_model`, e.g. the PHANTOM Omni's
+-> conversion to model coordinates (:meth:`featloc.model.robot.Robot.measured_to_model`, e.g. the PHANTOM Omni's
 absolute elbow encoder) -> optional Gaussian smoothing along time (``sigma`` in samples) -> an interpolating
 spline, whose derivative supplies the joint velocities.  :class:`Reference` is the result,
 ``x_r(t) = (q_r(t), qdot_r(t))``, the reference of the least-squares cost (paper eq. 4).
@@ -229,7 +229,7 @@ def _is_npz(path: Path) -> bool:
 
 def read_trace(path: str | Path, robot: Robot | None = None, *, topic: str | None = None) -> Trace:
     """Read a joint trace from a CSV or NPZ file (see the module docstring for the formats), or from the
-    ``sensor_msgs/JointState`` messages of a ROS 1 / ROS 2 bag (:func:`featloc.rosbag.read_bag`; ``topic``
+    ``sensor_msgs/JointState`` messages of a ROS 1 / ROS 2 bag (:func:`featloc.io.rosbag.read_bag`; ``topic``
     chooses the topic, default: the bag's only JointState topic).
 
     With ``robot``, the trace must have one column per free joint (``robot.joint_names``, in any order by

@@ -1,6 +1,6 @@
 """Joint traces from ROS 1 and ROS 2 bags (``sensor_msgs/JointState``), read with the ``rosbags`` package.
 
-``featloc.measurement.read_trace`` dispatches here for bag paths (see :func:`is_bag`): a ROS 1 ``.bag`` file,
+``featloc.io.files.read_trace`` dispatches here for bag paths (see :func:`is_bag`): a ROS 1 ``.bag`` file,
 or a ROS 2 bag (its folder with ``metadata.yaml``, or a ``.db3`` / ``.mcap`` file inside such a folder).
 Install the reader with ``pip install 'featloc[ros]'``.  See ``docs/rosbag.md``.
 
@@ -14,7 +14,7 @@ Install the reader with ``pip install 'featloc[ros]'``.  See ``docs/rosbag.md``.
   (duplicates are an error).
 * Only ``position`` is used (radians for revolute joints); velocities and efforts are ignored.
 
-Every problem raises :class:`featloc.measurement.TraceError` naming the bag, the topic and the message.
+Every problem raises :class:`featloc.io.files.TraceError` naming the bag, the topic and the message.
 """
 
 from __future__ import annotations
@@ -161,7 +161,7 @@ def read_bag(path: str | Path, robot: Robot | None = None, *, topic: str | None 
 
     With ``robot`` the trace has one column per free joint in ``robot.joint_names`` order (extra joints in
     the messages are ignored).  ``topic`` defaults to the bag's only ``JointState`` topic.  Raises
-    :class:`TraceError`; warns (:class:`featloc.measurement.TraceWarning`) when the angles look like degrees.
+    :class:`TraceError`; warns (:class:`featloc.io.files.TraceWarning`) when the angles look like degrees.
     """
     path = Path(path)
     where = str(path)

@@ -48,7 +48,7 @@ class JointPD:
 
     @classmethod
     def from_spec(cls, spec) -> JointPD:
-        """Build from a :class:`featloc.scenario.ControllerSpec`."""
+        """Build from a :class:`featloc.model.scenario.ControllerSpec`."""
         if spec.kind != "joint_pd":
             raise ValueError(f"controller kind {spec.kind!r} is not supported (only 'joint_pd')")
         return cls(np.asarray(spec.kp, float), np.asarray(spec.kd, float), spec.desired,
@@ -61,7 +61,7 @@ class ModeDynamics:
 
     Parameters
     ----------
-    robot: a :class:`featloc.robot.Robot` (its reduced Pinocchio model, tip frame and joint damping).
+    robot: a :class:`featloc.model.robot.Robot` (its reduced Pinocchio model, tip frame and joint damping).
     tangent, normal: unit 3-vectors of the segment in the world x–z plane.
     friction: Coulomb coefficient ``mu``.
     controller: the joint controller.
@@ -110,7 +110,7 @@ class ModeDynamics:
         return DynamicsWorkspace(self.robot, backend)
 
     def native_params(self) -> np.ndarray | None:
-        """This mode's parameters for the native kernels (``featloc/_native.cpp``), or ``None`` for a subclass
+        """This mode's parameters for the native kernels (``backend/cpp/kernels.cpp``), or ``None`` for a subclass
         they do not implement (its own Python ``_solve`` then runs)."""
         contact = _NATIVE_KINDS.get(type(self))
         if contact is None:

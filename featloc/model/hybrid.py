@@ -167,7 +167,7 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     ``tau`` (K,) impulse times, ``delta`` (K, m) impulse magnitudes (or ``None`` for plastic impacts onto the
     next mode, used to simulate realistic truth).  When ``reference`` (callable x_r(t), vectorised) is given,
     the cost ``J = int 1/2 (x - x_r)^T Q (x - x_r) dt`` with ``Q = diag(weights)`` is integrated with RK4;
-    ``weights`` may also be a :class:`featloc.loss.Loss` (e.g. the robust pseudo-Huber cost).
+    ``weights`` may also be a :class:`featloc.estimation.loss.Loss` (e.g. the robust pseudo-Huber cost).
     """
     grid = np.asarray(grid, float)
     t0, tf = float(grid[0]), float(grid[-1])

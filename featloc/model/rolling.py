@@ -14,13 +14,13 @@ the mean angle of the two faces between them.  The centre path then has two kink
 theta, its largest distance from the arc falls from ``r (1/cos(theta/2) - 1)`` to ``r (1/cos(theta/4) - 1)``,
 and it touches the arc where the corner's bisector crosses it.  A chamfered corner has two impulse times, a
 quarter of the roll (``r theta / (4 |u|)``) either side of its middle.  The corner is where the two faces' lines
-through the contact points at both kinks meet (:func:`featloc.localization.contact_point`), its time when the
+through the contact points at both kinks meet (:func:`featloc.model.surface.contact_point`), its time when the
 centre crosses the corner's bisector.  Whether a corner is convex follows from the faces and the direction of
 travel.
 
 A heavier arm flies off a convex edge instead (seen in MuJoCo: the Omni's tip up to 0.9 mm off for 38-76 ms,
 and a kink came out ~10 ms late, near the landing).  The *flight* mode is the arm without contact
-(:class:`featloc.dynamics.FlightDynamics`) from a lift-off to a plastic landing on the next face; the same two
+(:class:`featloc.model.dynamics.FlightDynamics`) from a lift-off to a plastic landing on the next face; the same two
 impulse times and the same feature rule apply.  ``localize(convex="auto")`` keeps the kink fit or a choice
 of chamfer or flight per convex corner, whichever converged fit has the least BIC.
 """

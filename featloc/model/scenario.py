@@ -88,7 +88,7 @@ def format_names(names: Sequence[str]) -> str:
 # --------------------------------------------------------------------------------------------------------
 
 
-CONVEX_MODELS = ("kink", "chamfer", "flight", "auto")  # how a convex corner is crossed (featloc.rolling)
+CONVEX_MODELS = ("kink", "chamfer", "flight", "auto")  # how a convex corner is crossed (featloc.model.rolling)
 
 
 @dataclass(frozen=True)
@@ -98,7 +98,7 @@ class Mode:
     The angle is measured from +x towards +z; ``tangent = (cos a, 0, sin a)``, ``normal = (-sin a, 0, cos a)``
     (the tangent rotated by +90° in the x–z plane, pointing away from the surface for a finger above it).
     ``friction`` is the Coulomb coefficient.  ``contact = False`` is a *flight* off the surface (no constraint;
-    :mod:`featloc.rolling` inserts one after a convex corner), the angle then being the face it left.
+    :mod:`featloc.model.rolling` inserts one after a convex corner), the angle then being the face it left.
     """
 
     name: str
@@ -288,7 +288,7 @@ class ContactSpec:
 
 @dataclass(frozen=True)
 class MeasurementSpec:
-    """How measured traces become the reference (see :func:`featloc.measurement.make_reference`)."""
+    """How measured traces become the reference (see :func:`featloc.estimation.reference.make_reference`)."""
 
     smoothing_sigma: float = 0.0  # Gaussian filter sigma in samples (0 = none)
     measured_joints: tuple[str, ...] = ()  # empty = all joints measured
@@ -386,7 +386,7 @@ class Scenario:
     simulation: SimulationSpec = SimulationSpec()
     source: str | None = None  # where the scenario came from, for messages (defaults to path)
     relaxation: Mapping[str, object] = dataclasses.field(default_factory=lambda: MappingProxyType({}))  # detect()
-    convex: str = "kink"  # [features] convex: how the tip crosses a convex corner (featloc.rolling)
+    convex: str = "kink"  # [features] convex: how the tip crosses a convex corner (featloc.model.rolling)
 
     def __post_init__(self):
         src = self._src()

@@ -5,7 +5,7 @@ impacts, smoothed Coulomb friction), so a fit to its own traces proves little.  
 experiment in MuJoCo and returns a :class:`featloc.Trace` of joint angles sampled at the scenario's rate with a
 ground truth measured in MuJoCo's state:
 
-* **robot**: the MJCF is built from the *reduced* Pinocchio model of :class:`featloc.robot.Robot` (its
+* **robot**: the MJCF is built from the *reduced* Pinocchio model of :class:`featloc.model.robot.Robot` (its
   kinematic tree, joint placements and axes, link masses, centres of mass and inertias, joint damping), so
   locked joints (the Omni's waist and gimbal) are already merged into their parents exactly as featloc sees
   them.  :func:`tip_position` and :func:`mass_matrix` expose MuJoCo's forward kinematics and joint-space
@@ -64,7 +64,7 @@ def _mujoco() -> ModuleType:
     try:
         import mujoco
     except ImportError as exc:  # pragma: no cover - depends on the environment
-        raise ImportError("featloc.mujoco_validation needs MuJoCo: pip install 'featloc[mujoco]' "
+        raise ImportError("featloc.simulation.mujoco needs MuJoCo: pip install 'featloc[mujoco]' "
                           f"(the mujoco extra; import failed: {exc})") from exc
     return mujoco
 
@@ -236,7 +236,7 @@ class Surface:
 
     ``corners`` (K, 2) are the breakpoints on the surface (a corner, or a friction boundary where two
     consecutive segments have the same angle), ``angles`` (K+1,) the segment angles (rad, from +x towards +z,
-    as :class:`featloc.scenario.Mode`), ``friction`` (K+1,) the Coulomb coefficients, ``names`` the modes.
+    as :class:`featloc.model.scenario.Mode`), ``friction`` (K+1,) the Coulomb coefficients, ``names`` the modes.
     ``x_range`` is the x extent of the modelled surface (the first and last segments are extended to it).
     """
 

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import dataclasses
 import html
-import importlib.util
+import importlib
 import inspect
 import json
 import sys
@@ -45,7 +45,12 @@ def progress(iterable=None, *, total=None, desc=None, quiet=False, unit="it", le
 
 
 def detection_available() -> bool:
-    return importlib.util.find_spec("featloc.detection.detector") is not None
+    """Whether :mod:`featloc.detection` imports here (without it a report needs ``tau0``)."""
+    try:
+        importlib.import_module("featloc.detection")
+    except ImportError:
+        return False
+    return True
 
 
 @dataclasses.dataclass
@@ -116,7 +121,7 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
             if not detection_available():
                 raise ValueError("featloc report: feature detection (featloc.detection) is not available in this "
                                  "install: give the initial impulse times with --tau0")
-            from featloc.detection.detector import detect
+            from featloc.detection import detect
 
             bar.set_postfix_str("detecting")
             opts = dict(detect_options or {})

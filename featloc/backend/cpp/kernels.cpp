@@ -1,9 +1,9 @@
 // featloc native kernels: the RK4 loops of the hybrid trajectory, the linearizations (D1f, D2f, D1^2f) and the
-// adjoint sweeps, in C++ on Pinocchio's C++ API.  A line-by-line port of featloc/dynamics.py (ModeDynamics,
-// FlightDynamics), featloc/hybrid.py (_integrate) and featloc/adjoints.py (the backward sweep and Phi); the
+// adjoint sweeps, in C++ on Pinocchio's C++ API.  A line-by-line port of featloc/model/dynamics.py (ModeDynamics,
+// FlightDynamics), featloc/model/hybrid.py (_integrate) and featloc/estimation/adjoints.py (the backward sweep and Phi); the
 // Python code stays the reference, and tests/test_native.py compares the two to rounding.
 //
-// Called through ctypes (featloc/_native.py) on C-contiguous float64 arrays; every matrix is row-major.
+// Called through ctypes (featloc/backend/native.py) on C-contiguous float64 arrays; every matrix is row-major.
 // Mode parameters: [contact, tangent(3), normal(3), mu, eps, beta, gravity_compensation, kp(n), gain(n)].
 
 #if __has_include(<pinocchio/multibody/model.hpp>)  // Pinocchio 3
