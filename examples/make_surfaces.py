@@ -213,7 +213,7 @@ friction_smoothing = 0.05
 baumgarte = 20.0
 
 [measurement]
-smoothing_sigma = 0.0
+smoothing_sigma = "auto"  # from the noise estimated on each trace (0: none)
 
 [simulation]
 t0 = 0.0

@@ -22,6 +22,7 @@ Exit status: 0 when every trace converged, 1 when some did not converge or faile
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import json
 import os
@@ -67,6 +68,7 @@ class Job:
     scenario: str
     trace: str
     topic: str | None = None
+    smoothing: float | str | None = None  # [measurement] smoothing_sigma override ("auto" or samples)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -263,7 +265,7 @@ def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            sc = load_scenario(job.scenario)
+            sc = load_scenario(job.scenario).with_smoothing(job.smoothing)
             trace = read_trace(job.trace, sc.robot, topic=job.topic)
             det = detect(sc, trace, substeps=substeps)
         loc = det.localization
@@ -362,10 +364,12 @@ def _dask_results(jobs: list[Job], scheduler: str, substeps: int, task) -> Itera
 
 
 def run_batch(source, out, *, workers: int | None = None, scheduler: str | None = None, substeps: int = 2,
-              quiet: bool = False, task: Callable | None = None, topic: str | None = None) -> BatchSummary:
+              quiet: bool = False, task: Callable | None = None, topic: str | None = None,
+              smoothing: float | str | None = None) -> BatchSummary:
     """Run every job of ``source`` (folder or manifest) not yet finished in ``out``; see the module doc.
 
     ``topic``: the ``JointState`` topic of the bag traces that do not give their own (see :func:`discover`).
+    ``smoothing``: ``[measurement] smoothing_sigma`` for every job (``"auto"`` or samples; None: the scenario's).
     ``task(job, substeps) -> (row, json_text)`` defaults to :func:`run_job` (tests substitute a cheap one;
     it must be importable by the workers).
     """
@@ -373,6 +377,8 @@ def run_batch(source, out, *, workers: int | None = None, scheduler: str | None 
 
     start = time.perf_counter()
     jobs = discover(source, topic=topic)
+    if smoothing is not None:
+        jobs = [dataclasses.replace(j, smoothing=smoothing) for j in jobs]
     if workers is not None and workers < 1:
         raise BatchError(f"--workers must be >= 1, got {workers}")
     out = Path(out)

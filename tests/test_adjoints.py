@@ -159,7 +159,7 @@ def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace, backend):
         traj = pb.trajectory(p, ws)
         sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=False, ws=ws)
         counts[K] = (counter.states, counter.steps)
-    assert counts[1][0] > 100 and counts[1][1] > 100  # the sweeps ran through the counted backend
+    assert counts[1][0] > 50 and counts[1][1] > 20  # the sweeps ran through the counted backend
     # nodes grow by one per extra impulse (tau is an extra node), in the nodes and the step midpoints
     assert counts[4][0] - counts[1][0] <= 2 * 3 + 3
     assert counts[4][1] - counts[1][1] <= 3

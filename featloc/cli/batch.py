@@ -6,11 +6,12 @@ from __future__ import annotations
 import sys
 
 from featloc.batch import run_batch, summary_table
+from featloc.cli.common import add_smoothing_argument
 
 
 def cmd_batch(args) -> int:
     summary = run_batch(args.source, args.out, workers=args.workers, scheduler=args.scheduler,
-                        substeps=args.substeps, quiet=args.quiet, topic=args.topic)
+                        substeps=args.substeps, quiet=args.quiet, topic=args.topic, smoothing=args.smoothing)
     print(summary_table(summary.rows))
     n_conv = sum(1 for r in summary.rows if r["converged"])
     print(f"{len(summary.rows)} traces: {summary.ran} run, {summary.skipped} already done (skipped), "
@@ -29,6 +30,7 @@ def register_cli(subparsers) -> None:
     b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     b.add_argument("--scheduler", default=None, help="Dask distributed scheduler address, e.g. tcp://host:8786")
     b.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    add_smoothing_argument(b)
     b.add_argument("--topic", default=None,
                    help="JointState topic of every ROS bag trace without its own manifest topic (default: each "
                         "bag's only JointState topic)")

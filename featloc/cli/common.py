@@ -82,3 +82,23 @@ def exit_status(res, command: str) -> int:
 def unavailable(module: str, exc: Exception) -> int:
     print(f"featloc: {module} could not be imported: {exc}", file=sys.stderr)
     return 2
+
+
+def parse_smoothing(text: str) -> float | str:
+    """``--smoothing``: ``auto`` or a Gaussian filter SD >= 0 in samples."""
+    if text.strip().lower() == "auto":
+        return "auto"
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--smoothing: expected 'auto' or a number of samples, got {text!r}") from None
+    if not (value >= 0 and value < float("inf")):
+        raise argparse.ArgumentTypeError(f"--smoothing: expected 'auto' or a number >= 0 of samples, got {text!r}")
+    return value
+
+
+def add_smoothing_argument(parser) -> None:
+    """``--smoothing``: override the scenario's ``[measurement] smoothing_sigma``."""
+    parser.add_argument("--smoothing", type=parse_smoothing, default=None,
+                        help="Gaussian smoothing of the trace: 'auto' (from the noise estimated on the trace; the "
+                             "default of [measurement] smoothing_sigma) or its SD in samples, e.g. 5; 0 for none")

@@ -18,7 +18,6 @@ def cmd_demo(args) -> int:
     from featloc.detection import detect
     from featloc.io.files import write_trace
     from featloc.io.scenario_toml import load_scenario
-    from featloc.model.scenario import MeasurementSpec
     from featloc.resources import demo_scenario
     from featloc.simulation.simulate import simulate_trace
 
@@ -27,8 +26,6 @@ def cmd_demo(args) -> int:
     out = Path(args.out)
     print(f"featloc demo: {sc.name} ({scenario.name}), noise sigma = {args.noise:g} rad, seed {args.seed}")
     trace, truth = simulate_trace(sc, sc.simulation.tau, noise=args.noise, seed=args.seed)
-    if args.noise > 0:
-        sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     write_trace(out / "trace.csv", trace)
     atomic_write_text(out / "truth.json", to_json(truth.to_dict()))
     # the user gives no sequence and no initial guess: both come from the relaxation
@@ -36,6 +33,9 @@ def cmd_demo(args) -> int:
     res = det.localization
     print(f"detected sequence {' -> '.join(det.sequence)} (true: {' -> '.join(truth.sequence)}); "
           f"first guesses tau0 = {np.round(det.tau0, 3).tolist()} s ({det.elapsed_s - res.elapsed_s:.1f} s)")
+    sm = res.smoothing
+    print(f"smoothing {sm.get('setting')}: noise estimated {sm.get('noise_estimate', float('nan')):.2g} rad, "
+          f"Gaussian filter of {sm.get('sigma_G', 0.0):.2f} samples")
     print(f"localization {'converged' if res.converged else 'NOT converged'} after {res.iterations} iterations "
           f"({res.elapsed_s:.1f} s): |DJ| = {res.grad_norm:.2g}")
     same = tuple(det.sequence) == tuple(truth.sequence)

@@ -15,7 +15,7 @@ def cmd_detect(args) -> int:
     from featloc.io.files import read_trace
     from featloc.io.scenario_toml import load_scenario
 
-    sc = with_convex(load_scenario(args.scenario), args)
+    sc = with_convex(load_scenario(args.scenario), args).with_smoothing(args.smoothing)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     from featloc.detection import detect  # looked up per call: featloc.detection.detect is the entry point
 
@@ -37,12 +37,13 @@ def cmd_detect(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from featloc.cli.common import add_convex_argument, add_trace_arguments
+    from featloc.cli.common import add_convex_argument, add_smoothing_argument, add_trace_arguments
 
     d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
     d.add_argument("scenario")
     add_trace_arguments(d)
     add_convex_argument(d)
+    add_smoothing_argument(d)
     d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
     d.add_argument("--max-passes", type=int, default=1,
                    help="warm-start linearization passes of the relaxation (before its Gauss-Newton phase)")

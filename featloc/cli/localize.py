@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from featloc.cli.common import (
     add_convex_argument,
+    add_smoothing_argument,
     add_trace_arguments,
     exit_status,
     parse_delta,
@@ -20,7 +21,7 @@ def cmd_localize(args) -> int:
     from featloc.io.files import read_trace
     from featloc.io.scenario_toml import load_scenario
 
-    sc = with_convex(load_scenario(args.scenario), args)
+    sc = with_convex(load_scenario(args.scenario), args).with_smoothing(args.smoothing)
     trace = read_trace(args.trace, sc.robot, topic=args.topic)
     res = localize(sc, trace, args.tau0, args.delta0, substeps=args.substeps, tol=args.tol,
                    max_iter=args.max_iter, steepest_descent_iterations=args.sd_iterations, loss=args.loss)
@@ -43,6 +44,7 @@ def register_cli(sub) -> None:
     add_trace_arguments(loc)
     loc.add_argument("--tau0", type=lambda v: parse_floats(v, "--tau0"), required=True)
     loc.add_argument("--delta0", type=parse_delta, default=None)
+    add_smoothing_argument(loc)
     loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
     loc.add_argument("--tol", type=float, default=1e-5, help="stop when |DJ| < tol")
     loc.add_argument("--max-iter", type=int, default=60)

@@ -39,7 +39,7 @@ def cmd_report(args) -> int:
 
 
 def register_cli(subparsers) -> None:
-    from featloc.cli.common import add_trace_arguments, parse_delta, parse_floats
+    from featloc.cli.common import add_smoothing_argument, add_trace_arguments, parse_delta, parse_floats
 
     r = subparsers.add_parser(
         "report", help="detect (unless --tau0), localize, and write figures, a 3D page and index.html",
@@ -52,8 +52,7 @@ def register_cli(subparsers) -> None:
                    help="initial impulse times, e.g. 0.27,0.35 (default: from detection)")
     r.add_argument("--delta0", type=parse_delta, default=None)
     r.add_argument("--truth", default=None, help="truth JSON from 'featloc simulate --truth' (compared in the report)")
-    r.add_argument("--smoothing", type=float, default=None,
-                   help="override [measurement] smoothing_sigma (samples), e.g. 5 for noisy traces")
+    add_smoothing_argument(r)
     r.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
     r.add_argument("--tol", type=float, default=1e-5)
     r.add_argument("--max-iter", type=int, default=60)

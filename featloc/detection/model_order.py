@@ -107,7 +107,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     if candidates is None:
         candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
     t_grid = np.asarray(reference.samples.t, float)
-    sigma = float(scenario.measurement.smoothing_sigma)
+    sigma = float(reference.smoothing_sigma)
     _, n_eff, dt = bic_terms(reference, sigma)
     m = reference.n
     seqs = sorted((tuple(c) for c in candidates), key=len)

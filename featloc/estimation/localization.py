@@ -87,7 +87,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     if reference is None:
         reference = scenario_reference(scenario, trace)
     if estimate_x0 is None:
-        estimate_x0 = scenario.measurement.smoothing_sigma > 0
+        estimate_x0 = reference.smoothing_sigma > 0
     problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
                             estimate_x0=estimate_x0)
     K = problem.K
@@ -185,7 +185,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
         except LocalizationError:  # switches too close to start from (a failed kink fit's times)
             return None
 
-    sigma_g = scenario.measurement.smoothing_sigma
+    sigma_g = reference.smoothing_sigma
 
     def better(a, b) -> bool:
         # converged first, then BIC: a corner model has two more switches' parameters than the kink, and a
@@ -418,7 +418,8 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
                                 residual_correlation_time=float(tau_int), x0=np.array(problem.initial_state(p)),
                                 tau_std_hessian=tau_std, delta_std_hessian=delta_std,
                                 std_method="hessian", std_note=_HESSIAN_NOTE, covariance=cov, problem=problem,
-                                grad=None if res is None else np.array(res.grad))
+                                grad=None if res is None else np.array(res.grad),
+                                smoothing=dict(getattr(problem.reference, "smoothing", {}) or {}))
     if std_method == "sandwich":
         nc = result.sandwich()
         if nc is not None:

@@ -28,6 +28,35 @@ if TYPE_CHECKING:  # pragma: no cover
 # --------------------------------------------------------------------------------------------------------
 
 
+NOISE_FLOOR = 1e-4  # rad: a trace whose estimated noise is below this is taken as noise-free (not smoothed)
+# sigma_G = 5 samples at 0.005 rad (the paper's setting), and it grows as noise^(2/5): the rate of the
+# bias-variance optimal bandwidth of a kernel smoother for a signal with bounded second derivative
+AUTO_SMOOTHING_ANCHOR = (0.005, 5.0)
+AUTO_SMOOTHING_RANGE = (1.0, 15.0)  # samples
+
+
+def estimate_noise(q: np.ndarray) -> float:
+    """A robust SD (rad) of white noise on sampled joint angles ``q`` (N, n): third differences remove a
+    smooth motion (their signal part is dt^3 times the jerk) and turn white noise of SD s into a series of SD
+    sqrt(20) s; the median absolute deviation ignores the few large ones at corners.  The median over joints."""
+    q = np.asarray(q, float)
+    if q.ndim != 2 or q.shape[0] < 8:
+        return 0.0
+    d3 = np.diff(q, n=3, axis=0)
+    mad = np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)
+    return float(np.median(1.4826 * mad / math.sqrt(20.0)))
+
+
+def auto_smoothing(noise: float) -> float:
+    """The Gaussian filter's SD (samples) for white noise of SD ``noise`` (rad): 0 below :data:`NOISE_FLOOR`,
+    else ``5 (noise / 0.005)^(2/5)`` clipped to 1..15 samples."""
+    if not (noise >= NOISE_FLOOR):
+        return 0.0
+    s0, g0 = AUTO_SMOOTHING_ANCHOR
+    lo, hi = AUTO_SMOOTHING_RANGE
+    return float(np.clip(g0 * (noise / s0) ** 0.4, lo, hi))
+
+
 def _checked_sigma(smoothing_sigma) -> float:
     """The Gaussian filter's SD in samples: a finite number >= 0, else a ValueError saying so."""
     sigma = float(smoothing_sigma)
@@ -66,11 +95,12 @@ class Reference:
     measurement noise to the estimates.
     """
 
-    __slots__ = ("_samples", "_weights", "_x", "_xdot", "_t0", "_tf", "_tol", "_k", "_raw", "_sigma_g", "_qfm")
+    __slots__ = ("_samples", "_weights", "_x", "_xdot", "_t0", "_tf", "_tol", "_k", "_raw", "_sigma_g", "_qfm",
+                 "_smoothing")
 
     def __init__(self, samples: Trace, weights: Sequence[float] | None = None, *, spline_degree: int = 5,
                  raw: Trace | None = None, smoothing_sigma: float = 0.0,
-                 q_from_measured: np.ndarray | None = None):
+                 q_from_measured: np.ndarray | None = None, smoothing: dict | None = None):
         if not isinstance(samples, Trace):
             raise TypeError(f"Reference needs a Trace, got {type(samples).__name__}")
         if spline_degree not in (3, 5):
@@ -113,6 +143,8 @@ class Reference:
         self._raw = raw
         self._sigma_g = _checked_sigma(smoothing_sigma)
         self._qfm = qfm
+        self._smoothing = dict(smoothing) if smoothing is not None else {
+            "setting": self._sigma_g, "noise_estimate": float("nan"), "sigma_G": self._sigma_g}
         self._k = k
 
     def __setattr__(self, name, value):
@@ -121,6 +153,12 @@ class Reference:
         object.__setattr__(self, name, value)
 
     # -- properties ------------------------------------------------------------------------------------
+    @property
+    def smoothing(self) -> dict:
+        """How the samples were smoothed: ``setting`` (``"auto"`` or the number asked for), ``noise_estimate``
+        (rad, :func:`estimate_noise` of the measured trace) and ``sigma_G`` (the filter's SD used, samples)."""
+        return dict(self._smoothing)
+
     @property
     def t0(self) -> float:
         return self._t0
@@ -221,7 +259,7 @@ def _align_to_robot(trace: Trace, robot: Robot) -> Trace:
                      f"({', '.join(names)}){suggest(unknown[0], names)}")
 
 
-def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma: float = 0.0,
+def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma: float | str = 0.0,
                    measured_joints: Sequence[str] = (), spline_degree: int = 5,
                    velocity_weight: float = 1.0) -> Reference:
     """Build the continuous reference from a measured trace (paper Sec. III).
@@ -229,7 +267,9 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     1. With ``robot``: align the columns to ``robot.joint_names`` and convert the measured angles to model
        coordinates with ``robot.measured_to_model``.
     2. ``smoothing_sigma > 0``: Gaussian filter along time, ``sigma`` in samples
-       (``scipy.ndimage.gaussian_filter1d``, ``mode="nearest"``); the paper uses 5.
+       (``scipy.ndimage.gaussian_filter1d``, ``mode="nearest"``); the paper uses 5.  ``"auto"``: from the
+       noise estimated on the trace (:func:`estimate_noise`, :func:`auto_smoothing`); a noise-free trace is
+       not smoothed.  The reference records both (:attr:`Reference.smoothing`).
     3. Interpolating spline of degree ``spline_degree`` (5 or 3) through the result; see :class:`Reference`.
 
     ``measured_joints`` (names) selects the joints whose ``q`` and ``qdot`` enter the cost (weight 1 on ``q``,
@@ -240,7 +280,9 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     """
     if not isinstance(trace, Trace):
         raise TypeError(f"make_reference expects a Trace, got {type(trace).__name__}")
-    sigma = _checked_sigma(smoothing_sigma)
+    auto = isinstance(smoothing_sigma, str)
+    if auto and smoothing_sigma != "auto":
+        raise ValueError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got {smoothing_sigma!r}")
     qfm = None
     if robot is not None:
         trace = _align_to_robot(trace, robot)
@@ -248,6 +290,8 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
         qfm = np.asarray(robot.q_from_measured, dtype=float)
     else:
         q = np.array(trace.q)
+    noise = estimate_noise(trace.q)  # in measured coordinates: the encoders' noise
+    sigma = auto_smoothing(noise) if auto else _checked_sigma(smoothing_sigma)
     if sigma > 0:
         q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
     samples = Trace(trace.t, q, trace.joint_names, trace.source)
@@ -268,7 +312,8 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     if not math.isfinite(vw) or vw < 0:
         raise ValueError(f"velocity_weight must be a finite number >= 0, got {velocity_weight}")
     return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree, raw=trace,
-                     smoothing_sigma=sigma, q_from_measured=qfm)
+                     smoothing_sigma=sigma, q_from_measured=qfm,
+                     smoothing={"setting": "auto" if auto else sigma, "noise_estimate": noise, "sigma_G": sigma})
 
 
 def scenario_reference(scenario, trace: Trace) -> Reference:

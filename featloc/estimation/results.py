@@ -75,6 +75,8 @@ class LocalizationResult:
     covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
     problem: object | None = field(default=None, repr=False)  # the LocalizationProblem solved (for sandwich())
     grad: np.ndarray | None = field(default=None, repr=False)  # DJ at the result, ordered as x
+    # how the trace was smoothed: {"setting": "auto" or samples, "noise_estimate": rad, "sigma_G": samples}
+    smoothing: dict = field(default_factory=dict)
     _noise: object = field(default=None, init=False, repr=False)
 
     # scipy.optimize.OptimizeResult's names, for readers who know them
@@ -153,6 +155,7 @@ class LocalizationResult:
             "tau_std_sandwich": _listed(self.tau_std_sandwich),
             "delta_std_sandwich": _listed(self.delta_std_sandwich),
             "noise_sigma": _finite_or_none(self.noise_sigma),
+            "smoothing": {k: (_finite_or_none(v) if isinstance(v, float) else v) for k, v in self.smoothing.items()},
             "history": self.history, "elapsed_s": self.elapsed_s,
         }
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from featloc.estimation.problem import LocalizationProblem
+from featloc.estimation.reference import NOISE_FLOOR
 from featloc.estimation.results import LocalizationError
 from featloc.model.hybrid import check_times
 
@@ -171,11 +172,28 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             p = p + alpha * z
             traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=trial)  # the accepted trial's trajectory
     except FloatingPointError as exc:
-        reason = f"simulation diverged: {exc}"
+        reason = f"simulation diverged: {exc}" + (divergence_hint(problem) if it == 0 else "")
     if not converged:
         reason += _collapsed(p[:K], t0, tf, margin)
     return p, {"history": hist, "converged": converged, "reason": reason, "iterations": it,
                "trajectory": traj, "adjoint": res}
+
+
+def divergence_hint(problem: LocalizationProblem) -> str:
+    """Why the first simulation (from the initial guess) may have diverged, and which setting fixes it."""
+    sm = getattr(problem.reference, "smoothing", {}) or {}
+    noise, sigma_g = sm.get("noise_estimate", float("nan")), sm.get("sigma_G", 0.0)
+    x0 = problem.reference(problem.grid[0])
+    n = x0.size // 2
+    speed = float(np.max(np.abs(x0[n:])))
+    if noise >= NOISE_FLOOR and sigma_g < 1.0:
+        return (f" at the initial guess.  Likely cause: the trace is noisy (noise estimated {noise:.2g} rad) but "
+                f"smoothed by only {sigma_g:g} samples, so the reference's velocity is noise (|qdot_r(t0)| = "
+                f"{speed:.3g} rad/s).  Fix: [measurement] smoothing_sigma = \"auto\" (the default) or a number of "
+                "samples such as 5, or --smoothing auto")
+    return (f" at the initial guess (|qdot_r(t0)| = {speed:.3g} rad/s).  Check tau0 and delta0 (the velocity "
+            "impulses; omit delta0 to take the measured jumps), the [controller] gains, and [contact] "
+            "friction_smoothing (>= 0.05 m/s for a light finger at 1 kHz)")
 
 
 def _collapsed(tau: np.ndarray, t0: float, tf: float, margin: float) -> str:

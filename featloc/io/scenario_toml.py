@@ -278,7 +278,10 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
         sec = "measurement"
         ms = r.table(d, sec)
         r.keys(ms, sec)
-        measurement = MeasurementSpec(r.number(ms, sec, "smoothing_sigma", 0.0, " (samples)"),
+        smoothing = ms.get("smoothing_sigma", "auto")
+        if smoothing != "auto":
+            smoothing = r.number(ms, sec, "smoothing_sigma", "auto", ' (samples) or "auto"')
+        measurement = MeasurementSpec(smoothing,
                                       tuple(r.strings(ms, sec, "measured_joints", [])),
                                       r.number(ms, sec, "velocity_weight", 1.0))
         sec = "simulation"

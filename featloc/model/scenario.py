@@ -290,15 +290,16 @@ class ContactSpec:
 class MeasurementSpec:
     """How measured traces become the reference (see :func:`featloc.estimation.reference.make_reference`)."""
 
-    smoothing_sigma: float = 0.0  # Gaussian filter sigma in samples (0 = none)
+    # Gaussian filter sigma in samples (0 = none), or "auto": chosen from the noise estimated on each trace
+    smoothing_sigma: float | str = "auto"
     measured_joints: tuple[str, ...] = ()  # empty = all joints measured
     velocity_weight: float = 1.0  # Q on qdot relative to q (the paper's Q = I: 1)
 
     def __post_init__(self):
         s = self.smoothing_sigma
-        if not is_number(s) or not math.isfinite(s) or s < 0:
-            raise ScenarioError(f"[measurement] smoothing_sigma: expected a finite number >= 0 (samples), "
-                                f"got {s!r}")
+        if s != "auto" and (not is_number(s) or not math.isfinite(s) or s < 0):
+            raise ScenarioError(f"[measurement] smoothing_sigma: expected \"auto\" or a finite number >= 0 "
+                                f"(samples), got {s!r}")
         if isinstance(self.measured_joints, str):
             raise ScenarioError("[measurement] measured_joints: expected a list of joint names, not a string")
         names = tuple(self.measured_joints)
@@ -311,7 +312,7 @@ class MeasurementSpec:
         vw = self.velocity_weight
         if not is_number(vw) or not math.isfinite(vw) or vw < 0:
             raise ScenarioError(f"[measurement] velocity_weight: expected a finite number >= 0, got {vw!r}")
-        object.__setattr__(self, "smoothing_sigma", float(s))
+        object.__setattr__(self, "smoothing_sigma", s if s == "auto" else float(s))
         object.__setattr__(self, "measured_joints", names)
         object.__setattr__(self, "velocity_weight", float(vw))
 
@@ -489,6 +490,13 @@ class Scenario:
         if seq is not None and not isinstance(seq, str):
             seq = tuple(m.name if isinstance(m, Mode) else m for m in seq)
         return dataclasses.replace(self, sequence=seq)
+
+    def with_smoothing(self, smoothing_sigma: float | str | None) -> Scenario:
+        """A copy with ``[measurement] smoothing_sigma`` set (``"auto"`` or samples); ``None`` keeps it."""
+        if smoothing_sigma is None:
+            return self
+        return dataclasses.replace(self, measurement=dataclasses.replace(self.measurement,
+                                                                         smoothing_sigma=smoothing_sigma))
 
     def replace(self, **changes) -> Scenario:
         """``dataclasses.replace`` (the copy is validated again)."""

@@ -70,7 +70,7 @@ class Report:
 
 
 def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, substeps: int = 2,
-               smoothing_sigma: float | None = None, quiet: bool = False, animate: bool = True,
+               smoothing_sigma: float | str | None = None, quiet: bool = False, animate: bool = True,
                detect_options: dict | None = None, topic: str | None = None, **localize_options) -> Report:
     """Detect (unless ``tau0``), localize and write the report directory ``out``.
 
@@ -91,9 +91,8 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
     inputs: dict = {"substeps": int(substeps)}
     sc_path = Path(scenario).resolve() if isinstance(scenario, (str, Path)) else None
     sc = load_scenario(scenario) if sc_path is not None else scenario
-    if smoothing_sigma is not None:
-        sc = sc.replace(measurement=dataclasses.replace(sc.measurement, smoothing_sigma=float(smoothing_sigma)))
-    inputs["smoothing_sigma"] = float(sc.measurement.smoothing_sigma)
+    sc = sc.with_smoothing(smoothing_sigma)
+    inputs["smoothing_sigma"] = sc.measurement.smoothing_sigma  # "auto" re-estimates the same on the same trace
     tr_path = Path(trace).resolve() if isinstance(trace, (str, Path)) else None
     if topic is not None and tr_path is None:
         raise ValueError(f"topic {topic!r}: a topic selects the JointState topic of a ROS bag path; the trace "
