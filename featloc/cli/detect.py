@@ -20,13 +20,25 @@ def cmd_detect(args) -> int:
     from featloc.detection import detect  # looked up per call: featloc.detection.detect is the entry point
 
     res = detect(sc, trace, substeps=args.substeps, max_passes=args.max_passes)
-    rel = res.relaxation
-    print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "
-          f"{rel.message}")
+    rel, geo = res.relaxation, res.geometry
+    if rel is not None:
+        print(f"relaxation: {rel.passes} passes, {rel.evaluations} L-BFGS-B evaluations ({rel.elapsed_s:.1f} s): "
+              f"{rel.message}")
+    if geo is not None:
+        print(f"geometric stage: {len(geo.lines)} segments, {len(geo.tau)} corners ({geo.elapsed:.2f} s), path noise "
+              f"{geo.noise_sigma * 1e3:.3g} mm, smoothing {geo.smoothing_sigma:g} samples")
     print(f"hypothesis: sequence {' -> '.join(res.sequence)}{' (given)' if res.sequence_given else ''}, "
           f"tau0 = {[round(float(x), 4) for x in res.tau0]}")
     loc = res.localization
+    if loc is None:
+        print("no feature to localize")
+        if args.json:
+            write_result(res, args.json)
+            print(f"wrote {args.json}")
+        return 0
     print_summary(loc, "localization: ")
+    if res.choice:
+        print(f"features: {res.choice}")
     if args.json:
         write_result(res, args.json)
         print(f"wrote {args.json}")
@@ -39,7 +51,8 @@ def cmd_detect(args) -> int:
 def register_cli(subparsers) -> None:
     from featloc.cli.common import add_convex_argument, add_smoothing_argument, add_trace_arguments
 
-    d = subparsers.add_parser("detect", help="detect features by the relaxation (Sec. II-A), then localize them")
+    d = subparsers.add_parser("detect", help="detect features (the geometric stage, or the relaxation of Sec. II-A "
+                                             "where geometry is blind), then localize them")
     d.add_argument("scenario")
     add_trace_arguments(d)
     add_convex_argument(d)

@@ -22,10 +22,13 @@ fits the candidate hypotheses with the localization and compares them by BIC (se
 
 from __future__ import annotations
 
+import dataclasses
+import math
 import time
 
 import numpy as np
 
+from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     best_start,
     equivalent_modes,
@@ -41,6 +44,8 @@ from featloc.detection.hypotheses import (
 from featloc.detection.relaxation import RelaxationResult, relax
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
+from featloc.estimation.problem import initial_delta
+from featloc.estimation.results import LocalizationResult
 
 
 def detection_reference(scenario, trace):
@@ -61,7 +66,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
            match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
            min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
            localize_options: dict | None = None, refine: bool = True, relaxation: RelaxationResult | None = None,
-           **options) -> DetectionResult:
+           method: str = "auto", **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
 
     ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
@@ -71,8 +76,25 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     (:func:`refine_start`; ``result.start`` then ends in ", refined per feature").  ``relaxation``: a
     :class:`~featloc.detection.relaxation.RelaxationResult` of this trace to reuse instead of relaxing again
     (:class:`Detector` does this: relax once, predict with several thresholds).
+
+    ``method``: what proposes the sequence and tau0.  ``"geometric"``: the model-free fit of the measured tip
+    path (:func:`featloc.detection.geometric.fit_geometry`: corners where the contact lines meet, no initial
+    guess, well under a second); ``"relaxation"``: the paper's relaxed hybrid problem (Sec. II-A);
+    ``"auto"`` (default): geometric unless geometry cannot see the features (only some joints measured, or a
+    given sequence with a change between modes of one angle: a friction change), then the relaxation.  With
+    the geometric stage, a feature's position is the corner of the reconstructed surface, and its time the
+    localization's when that agrees with the geometric time within their standard errors (else the geometric
+    one; ``result.choice`` says which, per feature).
     """
     start = time.perf_counter()
+    if method not in ("auto", "geometric", "relaxation"):
+        raise DetectionError(f"method must be 'auto', 'geometric' or 'relaxation', got {method!r}")
+    given = tuple(sequence) if sequence is not None else scenario.sequence
+    if method == "auto":
+        method = "relaxation" if (relaxation is not None or geometry_blind(scenario, given)) else "geometric"
+    if method == "geometric":
+        return _geometric_detection(scenario, trace, given, reference, localize_result, substeps,
+                                    localize_options, start)
     # the scenario's [relaxation] table fills in what the call does not give
     cfg = dict(getattr(scenario, "relaxation", {}) or {})
     hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
@@ -92,7 +114,6 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
                                        impulse_signal=impulse_signal(rel))
-    given = tuple(sequence) if sequence is not None else scenario.sequence
     schedule = None
     if given is not None:
         seq = tuple(given)
@@ -159,6 +180,73 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     return result
 
 
+def geometry_blind(scenario, sequence) -> bool:
+    """Whether the geometric stage cannot see this scenario's features: only some joints measured (the tip
+    path is unknown), or a sequence that changes between modes of the same angle and another friction (a
+    friction change), or, with no sequence, a scenario with such modes."""
+    measured = scenario.measurement.measured_joints
+    if measured and set(measured) != set(scenario.robot.joint_names):
+        return True
+    if sequence is not None:
+        angles = [scenario.modes[name].angle for name in sequence]
+        frictions = [scenario.modes[name].friction for name in sequence]
+        return any(abs(a - b) < 1e-9 and fa != fb for a, b, fa, fb in
+                   zip(angles[:-1], angles[1:], frictions[:-1], frictions[1:], strict=False))
+    # no sequence: modes of one angle told apart by their friction could follow each other unseen
+    modes = list(scenario.modes.values())
+    return any(abs(a.angle - b.angle) < 1e-9 and a.friction != b.friction
+               for i, a in enumerate(modes) for b in modes[i + 1:])
+
+
+def _geometric_detection(scenario, trace, given, reference, localize_result: bool, substeps: int,
+                         localize_options, start: float) -> DetectionResult:
+    """:func:`detect` with the geometric stage proposing the sequence and tau0."""
+    try:
+        geo = fit_geometry(scenario, trace, sequence=given)
+    except GeometricError as exc:
+        raise DetectionError(str(exc)) from None
+    seq = tuple(geo.sequence)
+    tau0 = np.asarray(geo.tau, float)
+    if reference is None:
+        reference = detection_reference(scenario, trace)
+    n = reference.n
+    dt = float(np.median(np.diff(reference.samples.t)))
+    delta0 = initial_delta(reference, tau0, 5 * dt) if tau0.size else np.zeros((0, n))
+    empty = np.zeros(0)
+    result = DetectionResult(seq, tau0, delta0, empty, np.zeros((0, len(scenario.modes))), np.zeros((0, n)),
+                             tuple(scenario.modes), tau0.copy(), empty, None, sequence_given=given is not None,
+                             start="geometric", start_tau0=tau0, start_delta0=delta0, method="geometric",
+                             geometry=geo)
+    if localize_result:
+        try:
+            loc = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
+                           **dict(localize_options or {}))
+        except ValueError as exc:  # e.g. a corner too close to the trace's ends for the model
+            raise DetectionError(f"localization from the geometric stage's tau0 failed: {exc}") from None
+        result.localization, result.choice = with_geometry(loc, geo, dt)
+    result.elapsed_s = time.perf_counter() - start
+    return result
+
+
+def with_geometry(loc: LocalizationResult, geo, dt: float, k: float = 3.0) -> tuple[LocalizationResult, str]:
+    """The localization with each feature's position taken from the reconstructed surface (the corner where
+    the fitted contact lines meet, independent of the model's drift along the trace), and its time kept where
+    it agrees with the geometric time within ``k`` combined standard errors (plus one sample), else replaced
+    by the geometric time.  Returns ``(result, choice)``, ``choice`` naming the source of each time."""
+    if len(loc.features) != len(geo.tau):
+        return loc, "localization (its features do not pair with the geometric corners)"
+    features, choice = [], []
+    for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
+        sl = f.time_std if np.isfinite(f.time_std) else np.inf
+        agree = loc.converged and abs(f.time - tg) <= k * math.hypot(sg, min(sl, 1e3)) + dt
+        time, time_std = (f.time, f.time_std) if agree else (float(tg), float(sg))
+        choice.append("localization" if agree else "geometric")
+        features.append(dataclasses.replace(f, time=time, time_std=time_std, position=np.asarray(pg, float),
+                                            position_std=np.asarray(psg, float)))
+    loc.features = features
+    return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface"
+
+
 def _refined_start(scenario, reference, seq, starts: dict, pool) -> tuple[np.ndarray, np.ndarray, str]:
     """The cheapest of ``starts`` (:func:`best_start`), refined per feature among ``pool``'s times
     (:func:`refine_start`) unless ``pool`` is None: ``(tau0, delta0, label)``."""
@@ -198,4 +286,4 @@ class Detector:
         if self.relaxation_ is None:
             raise DetectionError("Detector.predict before fit(trace)")
         return detect(self.scenario, self.trace, reference=self.reference_, relaxation=self.relaxation_,
-                      localize_result=localize_result, **hypothesis_options)
+                      localize_result=localize_result, method="relaxation", **hypothesis_options)

@@ -103,7 +103,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     if detection is None:
         # its own start is not used here (each candidate is scored from start_hypotheses), so no refine search
         detection = detect(scenario.with_sequence(None), trace, reference=reference, localize_result=False,
-                           **{"refine": False, **detect_options})
+                           method="relaxation", **{"refine": False, **detect_options})
     if candidates is None:
         candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
     t_grid = np.asarray(reference.samples.t, float)

@@ -17,18 +17,19 @@ class DetectionError(ValueError):
 
 @dataclass
 class DetectionResult:
-    """Outcome of :func:`detect`: the hypothesis, the relaxed signals and the final localization."""
+    """Outcome of :func:`detect`: the hypothesis (from the geometric stage or the relaxation), the relaxed
+    signals when the relaxation ran, and the final localization."""
 
     sequence: tuple[str, ...]
     tau0: np.ndarray
     delta0: np.ndarray  # (K, n)
-    t: np.ndarray  # (K_grid,) start of each control interval
+    t: np.ndarray  # (K_grid,) start of each control interval (empty without a relaxation)
     u: np.ndarray  # (K_grid, N) mode weights, columns in the order of ``modes``
     v: np.ndarray  # (K_grid, n) velocity inputs
     modes: tuple[str, ...]
     switch_times: np.ndarray
     spikes: np.ndarray  # times of the spikes of |v| above the threshold
-    relaxation: RelaxationResult = field(repr=False)
+    relaxation: RelaxationResult | None = field(repr=False)
     localization: LocalizationResult | None = field(repr=False, default=None)
     sequence_given: bool = False
     elapsed_s: float = 0.0
@@ -36,6 +37,9 @@ class DetectionResult:
     start_tau0: np.ndarray | None = None
     start_delta0: np.ndarray | None = None
     schedule_times: np.ndarray | None = None  # switch times of the given sequence's nearest schedule (fit_schedule)
+    method: str = "relaxation"  # "geometric" or "relaxation": what proposed the sequence and tau0
+    geometry: object | None = field(repr=False, default=None)  # the featloc.detection.geometric.GeometricResult
+    choice: str = ""  # how the final features were chosen from the geometry and the localization
 
     @property
     def converged(self) -> bool:
@@ -47,7 +51,10 @@ class DetectionResult:
                "spikes": self.spikes.tolist(), "detection_elapsed_s": self.elapsed_s, "start": self.start,
                "start_tau0": None if self.start_tau0 is None else self.start_tau0.tolist(),
                "schedule_times": None if self.schedule_times is None else self.schedule_times.tolist(),
-               "relaxation": {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")}}
+               "method": self.method, "choice": self.choice,
+               "relaxation": None if self.relaxation is None else
+               {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")},
+               "geometry": None if self.geometry is None else self.geometry.to_dict()}
         if self.localization is not None:
             loc = self.localization.to_dict()
             loc.pop("sequence")

@@ -35,16 +35,21 @@ AUTO_SMOOTHING_ANCHOR = (0.005, 5.0)
 AUTO_SMOOTHING_RANGE = (1.0, 15.0)  # samples
 
 
-def estimate_noise(q: np.ndarray) -> float:
-    """A robust SD (rad) of white noise on sampled joint angles ``q`` (N, n): third differences remove a
-    smooth motion (their signal part is dt^3 times the jerk) and turn white noise of SD s into a series of SD
-    sqrt(20) s; the median absolute deviation ignores the few large ones at corners.  The median over joints."""
+def joint_noise(q: np.ndarray) -> np.ndarray:
+    """A robust SD (rad) of white noise per column of sampled joint angles ``q`` (N, n): third differences
+    remove a smooth motion (their signal part is dt^3 times the jerk) and turn white noise of SD s into a
+    series of SD sqrt(20) s; the median absolute deviation ignores the few large ones at corners."""
     q = np.asarray(q, float)
     if q.ndim != 2 or q.shape[0] < 8:
-        return 0.0
+        return np.zeros(q.shape[1] if q.ndim == 2 else 1)
     d3 = np.diff(q, n=3, axis=0)
     mad = np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)
-    return float(np.median(1.4826 * mad / math.sqrt(20.0)))
+    return 1.4826 * mad / math.sqrt(20.0)
+
+
+def estimate_noise(q: np.ndarray) -> float:
+    """The measurement noise of a trace (rad): the median over joints of :func:`joint_noise`."""
+    return float(np.median(joint_noise(q)))
 
 
 def auto_smoothing(noise: float) -> float:

@@ -1,0 +1,918 @@
+"""Model-free geometric stage: the tip-centre path of the measured joints, fitted as a polyline.
+
+No dynamics, no initial guess.  The steps (issue 15):
+
+1. **Path.**  The measured joints are mapped to model coordinates (``Robot.measured_to_model``), smoothed
+   along time by a Gaussian filter of ``smoothing_sigma`` samples (default chosen from a robust estimate of
+   the joint noise, the MAD of second differences), and forward kinematics (``Robot.tip_positions``) gives
+   the path of the tip-sphere *centre* in the world x–z plane.
+2. **Segmented fit.**  The path is cut into contiguous segments, each a straight line, by dynamic programming
+   over all cuts (exact and global).  A segment's cost is the sum of squared perpendicular distances of its
+   samples to its line, O(1) from prefix sums of moments, so the DP is O(n² · classes) in vectorized numpy.
+   Angles are either the scenario's mode angles (``angles="scenario"``: each segment's direction is one of
+   them, adjacent segments differ, free offset) or free (``angles="free"``: total least squares, with
+   standard errors of angle and offset).  With no sequence, the number of segments is chosen by a BIC-type
+   penalty; with a sequence, exactly that sequence is fitted (labels fixed in order).
+3. **Corners.**  A corner is the intersection of adjacent *contact* lines (the centre lines moved by the tip
+   radius ``r`` against their normals, i.e. onto the surface); its time ``tau`` is when the centre path
+   crosses the corner's bisector (the line through the corner along ``n1 + n2``).  These are the definitions
+   of ``featloc.mujoco_validation`` and of ``featloc.simulation.Truth``.  Without smoothing (a noise-free
+   trace) ``tau`` is the path's own crossing, interpolated between samples.  With smoothing it is the zero
+   of a continuous piecewise-quadratic fit (knot at the crossing) to the *raw* path's signed distance from
+   the bisector over ``6 sigma + guard`` samples each side: the smoothed path's crossing is biased by the
+   speed change at the corner (measured +0.8 ms at σ_G = 5 on the Omni ledge, -0.1 ms with the fit).
+   Standard errors: the line fits' covariance propagated to the corner (finite differences), and for ``tau``
+   the corner's error along the path over the speed, combined with the local fit's own error.
+
+Physics of the transitions.  On a face the sphere centre slides on a line ``r`` above the surface.  At a
+concave corner the centre path has a kink; at a convex corner a real sphere rolls around the edge and its
+centre follows an arc of radius ``r`` (half-length ``r θ/2`` each side of the bisector, up to
+``r (1/cos(θ/2) - 1)`` inside the two lines, θ the turn angle), and the Gaussian smoothing rounds any kink
+over a few ``sigma``.  Neither is a straight line, so a segment's *line fit* leaves out a guard of
+``ceil(1.5 sigma) + arc + 1`` samples at each inner end, ``arc`` being the samples of the arc that deviate
+from their line by more than the smoothed noise; the corners then come from the lines alone and are not
+biased by the transition (a rolling 8 mm sphere: < 0.02 mm).  The *DP* leaves out only the arc part: the
+excluded samples are charged only their expected noise cost, so a long guard would hide misfit (it hid a
+bump's 14 mm top at σ = 0.02 rad); the smoothing's rounding costs every segmentation with a corner there
+alike.  No guard is ever more than half a segment, and the first/last ``2 sigma`` samples (a smoothed end
+carries the padded end sample's noise) are left out everywhere.
+
+Noise and penalty.  Line fits are on the smoothed path; the penalty uses the *raw* (unsmoothed) path's noise:
+``noise_sigma`` is the median over short windows of the residual RMS of a local straight-line fit to the raw
+path (robust to the few windows holding a corner, and independent of the fit being penalized), floored at
+:data:`NOISE_FLOOR`.  A misfit passes the smoothing unchanged while white noise is reduced to ``Σw²`` of its
+variance (``Σw² = 1/(2√π sigma)``), so the cost is ``Σ r² / noise_sigma²`` (r the smoothed residuals) and the
+BIC penalty per segment is ``p · log(n Σw²)`` (``n Σw²`` effectively independent samples; ``p`` = 2
+parameters for a scenario angle: the cut and the offset; 3 for a free angle).  With free angles, adjacent
+lines must turn by ``min_angle`` and by 3 standard errors, else the fit is redone with one segment fewer.
+
+What geometry cannot see.  A friction change (two modes of the same angle) has no corner: this stage cannot
+detect or localize it and returns nothing for it (such transitions are listed in
+:attr:`GeometricResult.unseen` when a sequence is given).  Partial kinematics (only some joints measured)
+give no path at all: that is the dynamics' ground (``featloc.relaxation`` / ``featloc.localization``).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import gaussian_filter1d
+
+from featloc.estimation.reference import joint_noise
+from featloc.io.trace import Trace
+from featloc.model.robot import Robot
+from featloc.model.scenario import Mode, Scenario
+
+__all__ = [
+    "GeometricError",
+    "GeometricResult",
+    "NOISE_FLOOR",
+    "SegmentLine",
+    "auto_smoothing_sigma",
+    "fit_geometry",
+]
+
+NOISE_FLOOR = 1e-5
+"""Smallest tip-path noise (m) used for the penalty: a noise-free trace is not fitted to rounding errors."""
+
+_ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
+_LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
+
+
+class GeometricError(ValueError):
+    """Bad input to the geometric stage (trace, sequence or options); the message says what was expected."""
+
+
+# --------------------------------------------------------------------------------------------------------
+# Result
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SegmentLine:
+    """One fitted segment: the *contact* (surface) line ``n · p = offset`` with ``n = (-sin a, cos a)``.
+
+    ``angle`` (rad, from +x towards +z, as :class:`featloc.model.scenario.Mode`) and ``offset`` (m) with their
+    standard errors (``angle_std`` is 0 for a scenario angle); the tip-centre line is ``n · p = offset + r``.
+    ``t_start``/``t_end`` (s) and ``i_start``/``i_end`` (sample indices, end exclusive) delimit the segment;
+    ``n_fit`` samples (the segment without its guards) entered the fit, with residual RMS ``rms`` (m).
+    ``centroid`` (x, z) is the mean of the fitted centre-path samples projected onto the contact line.
+    """
+
+    label: str
+    angle: float
+    angle_std: float
+    offset: float
+    offset_std: float
+    t_start: float
+    t_end: float
+    i_start: int
+    i_end: int
+    n_fit: int
+    rms: float
+    centroid: tuple[float, float]
+
+    @property
+    def normal(self) -> np.ndarray:
+        """Unit normal (x, z), pointing away from the surface."""
+        return np.array([-math.sin(self.angle), math.cos(self.angle)])
+
+    @property
+    def tangent(self) -> np.ndarray:
+        """Unit tangent (x, z)."""
+        return np.array([math.cos(self.angle), math.sin(self.angle)])
+
+    @property
+    def angle_deg(self) -> float:
+        return math.degrees(self.angle)
+
+
+@dataclass(frozen=True, eq=False)
+class GeometricResult:
+    """Result of :func:`fit_geometry`.
+
+    Attributes:
+        sequence: label of each fitted segment: mode names (``angles="scenario"`` or a given sequence), else
+            ``"free0"``, ``"free1"``, ...  Consecutive modes of the same angle are one segment.
+        tau: (k,) corner times (s): when the centre path crosses each corner's bisector; ``nan`` if the
+            smoothed path does not cross it between the middles of the two segments (a corner far off the
+            path: nearly parallel free lines).
+        tau_std: (k,) standard errors of ``tau`` (s); ``nan`` with ``tau``.
+        positions: (k, 2) corners (x, z) on the surface: intersections of adjacent contact lines (m).
+        position_std: (k, 2) standard errors of ``positions`` (m).
+        position_cov: (k, 2, 2) covariances of ``positions`` (m²).
+        lines: the segments (:class:`SegmentLine`), k + 1 of them.
+        change_indices: (k,) first sample of each new segment (DP cut).
+        bic: penalized cost of the segmentation (normalized cost + penalty × segments), also for a given
+            sequence, so that fits of one trace with different sequences can be compared (lower is better;
+            the guards, and so the costs, depend on the largest turn, so compare sequences with equal turns).
+        cost: normalized cost ``Σ r² / noise_sigma²`` of the selected segmentation.
+        penalty: penalty per segment used (normalized cost units).
+        noise_sigma: estimated tip-path noise per raw sample (m), as used for the penalty.
+        joint_noise: (n,) estimated joint noise (rad), (:func:`featloc.estimation.reference.joint_noise`).
+        smoothing_sigma: Gaussian filter SD (samples) used.
+        guard: samples left out of each segment's line fit at each inner end (the DP leaves out only the
+            rolling-arc part of it, see the module docstring).
+        min_segment: minimum segment length (samples).
+        angles: ``"scenario"`` or ``"free"``.
+        tip_radius: r (m) used for the contact lines.
+        path: (N, 3) smoothed centre path, columns t, x, z.
+        transitions: for a given sequence, the index (0-based, in that sequence) of the transition each
+            corner is; ``None`` otherwise.
+        unseen: transitions of the given sequence that geometry cannot see (same angle: friction changes).
+        elapsed: wall time of the fit (s).
+    """
+
+    sequence: tuple[str, ...]
+    tau: np.ndarray
+    tau_std: np.ndarray
+    positions: np.ndarray
+    position_std: np.ndarray
+    position_cov: np.ndarray
+    lines: tuple[SegmentLine, ...]
+    change_indices: np.ndarray
+    bic: float
+    cost: float
+    penalty: float
+    noise_sigma: float
+    joint_noise: np.ndarray
+    smoothing_sigma: float
+    guard: int
+    min_segment: int
+    angles: str
+    tip_radius: float
+    path: np.ndarray
+    transitions: tuple[int, ...] | None
+    unseen: tuple[int, ...]
+    elapsed: float
+
+    @property
+    def n_corners(self) -> int:
+        return int(self.tau.shape[0])
+
+    def surface_polyline(self) -> np.ndarray:
+        """The reconstructed surface (k + 2, 2): contact point under the first path sample, the corners, the
+        contact point under the last sample (each end projected onto its contact line), for plotting."""
+        first, last = self.lines[0], self.lines[-1]
+        r = self.tip_radius
+        ends = []
+        for ln, p in ((first, self.path[0, 1:]), (last, self.path[-1, 1:])):
+            q = p - r * ln.normal
+            ends.append(q - (ln.normal @ q - ln.offset) * ln.normal)
+        return np.vstack([ends[0], self.positions.reshape(-1, 2), ends[1]])
+
+    def to_dict(self) -> dict:
+        """JSON-ready summary."""
+        return {
+            "sequence": list(self.sequence), "tau": self.tau.tolist(), "tau_std": self.tau_std.tolist(),
+            "positions": self.positions.tolist(), "position_std": self.position_std.tolist(),
+            "lines": [{"label": ln.label, "angle_deg": ln.angle_deg, "angle_std_deg": math.degrees(ln.angle_std),
+                       "offset": ln.offset, "offset_std": ln.offset_std, "t_start": ln.t_start,
+                       "t_end": ln.t_end, "rms": ln.rms} for ln in self.lines],
+            "change_indices": self.change_indices.tolist(), "bic": self.bic, "noise_sigma": self.noise_sigma,
+            "joint_noise": self.joint_noise.tolist(), "smoothing_sigma": self.smoothing_sigma,
+            "guard": self.guard, "min_segment": self.min_segment, "angles": self.angles,
+            "transitions": None if self.transitions is None else list(self.transitions),
+            "unseen": list(self.unseen), "elapsed": self.elapsed,
+        }
+
+
+# --------------------------------------------------------------------------------------------------------
+# Noise and smoothing
+# --------------------------------------------------------------------------------------------------------
+
+
+def auto_smoothing_sigma(noise: float) -> float:
+    """Default Gaussian smoothing (samples) for a joint noise of ``noise`` rad: none below 1e-5 rad (a
+    noise-free or finely quantized trace), 5 samples (the paper's) at 0.005 rad, growing as the square root of
+    the noise, between 2 and 12 samples."""
+    if not math.isfinite(noise) or noise <= 1e-5:
+        return 0.0
+    return float(np.clip(5.0 * math.sqrt(noise / 0.005), 2.0, 12.0))
+
+
+def _filter_weight_sq(sigma: float) -> float:
+    """Σ w² of the (normalized) Gaussian filter of SD ``sigma`` samples: the variance ratio of smoothed
+    to raw white noise; 1 without smoothing."""
+    if sigma <= 0:
+        return 1.0
+    r = int(4.0 * sigma + 0.5)  # scipy's truncate = 4
+    x = np.arange(-r, r + 1)
+    w = np.exp(-0.5 * (x / sigma) ** 2)
+    w /= w.sum()
+    return float(np.sum(w * w))
+
+
+def _local_noise(p: np.ndarray, window: int = _LOCAL_WINDOW) -> float:
+    """Median over disjoint windows of the residual SD of a local total-least-squares line (m), corrected
+    for the 2 fitted parameters: the raw path's perpendicular noise (plus any short-scale misfit)."""
+    n = p.shape[0] // window
+    if n < 1:
+        return 0.0
+    w = p[: n * window].reshape(n, window, 2)
+    c = w - w.mean(axis=1, keepdims=True)
+    a = np.einsum("kij,kij->k", c[..., :1], c[..., :1])
+    b = np.einsum("kij,kij->k", c[..., :1], c[..., 1:])
+    d = np.einsum("kij,kij->k", c[..., 1:], c[..., 1:])
+    lam = 0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b)
+    var = np.maximum(lam, 0.0) / (window - 2)
+    return float(math.sqrt(np.median(var)))
+
+
+# --------------------------------------------------------------------------------------------------------
+# Segment costs from prefix sums
+# --------------------------------------------------------------------------------------------------------
+
+
+class _Moments:
+    """Prefix sums of a (centred) path: any window's moments in O(1).  Free angle: 1, x, z, x², xz, z²; a
+    fixed angle: the distance along its normal and its square (cached per angle)."""
+
+    def __init__(self, p: np.ndarray):
+        self.p = p
+        x, z = p[:, 0], p[:, 1]
+        cols = np.stack([x, z, x * x, x * z, z * z])
+        self.S = np.concatenate([np.zeros((5, 1)), np.cumsum(cols, axis=1)], axis=1)
+        self._fixed: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def cost_fixed(self, win: _Windows, angle: float) -> np.ndarray:
+        """Σ (n·p - mean)² over each window of ``win`` for the normal n of ``angle``."""
+        if angle not in self._fixed:
+            d = self.p @ np.array([-math.sin(angle), math.cos(angle)])
+            self._fixed[angle] = (np.concatenate([[0.0], np.cumsum(d)]), np.concatenate([[0.0], np.cumsum(d * d)]))
+        s1, s2 = self._fixed[angle]
+        sd = win.diff(s1)
+        return np.maximum(win.diff(s2) - sd * sd / win.m, 0.0)
+
+    def cost_free(self, win: _Windows) -> np.ndarray:
+        """Smallest eigenvalue of each window's scatter matrix (total least squares)."""
+        sx, sz, sxx, sxz, szz = (win.diff(S) for S in self.S)
+        m = win.m
+        a = sxx - sx * sx / m
+        b = sxz - sx * sz / m
+        d = szz - sz * sz / m
+        return np.maximum(0.5 * (a + d) - np.sqrt(0.25 * (a - d) ** 2 + b * b), 0.0)
+
+
+class _Windows:
+    """Fit windows [lo, hi) of the segments [a_i, b_j) of a DP block (a: rows, b: columns).  Away from the
+    diagonal the guards are not shortened, so lo depends on a only and hi on b only and a window sum of a
+    prefix array is an outer difference; the rows ``>= r0`` (short segments) are gathered one by one."""
+
+    def __init__(self, a: np.ndarray, b: np.ndarray, n: int, guard: int, end_guard: int, min_seg: int,
+                 excluded_cost: float):
+        self.lo_u = np.clip(a + np.where(a > 0, guard, end_guard), 0, n)  # clipped: only near rows overflow
+        self.hi_u = np.clip(b - np.where(b < n, guard, end_guard), 0, n)
+        near = 4 * (guard + end_guard + _MIN_FIT) + 4  # longer segments are never shortened
+        self.r0 = int(np.searchsorted(a, b[0] - near))
+        lo_s, hi_s = _fit_bounds(a[self.r0:, None], b[None, :], n, guard, end_guard)
+        m = np.empty((a.size, b.size), dtype=int)
+        m[:] = self.hi_u[None, :] - self.lo_u[:, None]
+        m[self.r0:] = hi_s - lo_s
+        length = b[None, :] - a[:, None]
+        self.ok = (length >= min_seg) & (m >= _MIN_FIT)
+        self.lo_s = np.where(self.ok[self.r0:], lo_s, 0)
+        self.hi_s = np.where(self.ok[self.r0:], hi_s, _MIN_FIT)
+        self.m = np.where(self.ok, m, _MIN_FIT)
+        self.extra = (length - self.m) * excluded_cost
+
+    def diff(self, P: np.ndarray) -> np.ndarray:
+        """``P[hi] - P[lo]`` for every window (inf-free: invalid windows give a dummy sum)."""
+        out = P[self.hi_u][None, :] - P[self.lo_u][:, None]
+        out[self.r0:] = P[self.hi_s] - P[self.lo_s]
+        return out
+
+
+# --------------------------------------------------------------------------------------------------------
+# Dynamic programming
+# --------------------------------------------------------------------------------------------------------
+
+
+_MIN_FIT = 5  # samples a segment keeps for its fit when its guards are shortened
+
+
+def _fit_bounds(a, b, n: int, guard: int, end_guard: int = 0):
+    """Samples [lo, hi) of segment [a, b) that enter its fit: a guard at each inner end (not at the trace's
+    ends, where ``end_guard`` samples are left out: a smoothed end carries the padded end sample's noise),
+    shortened on a short segment so that at least half of it (and ``_MIN_FIT`` samples) remain: the excluded
+    samples are charged only the expected noise, so a segment must not hide its misfit in them."""
+    a = np.asarray(a)
+    b = np.asarray(b)
+    keep = np.maximum(_MIN_FIT, (b - a + 1) // 2)  # never exclude more than half of a segment
+    g = np.minimum(guard, np.maximum(b - a - keep - 2 * end_guard, 0) // 2)
+    lo = a + np.where(a > 0, g, end_guard)
+    hi = b - np.where(b < n, g, end_guard)
+    return lo, hi
+
+
+@dataclass
+class _Problem:
+    mom: _Moments
+    n: int
+    guard: int
+    end_guard: int
+    min_seg: int
+    excluded_cost: float  # normalized cost charged per excluded sample
+    scale: float  # 1 / noise_sigma²
+
+    def windows(self, a: np.ndarray, b: np.ndarray) -> _Windows:
+        """Fit windows of the segments [a_i, b_j) (1-D arrays, a increasing)."""
+        return _Windows(a, b, self.n, self.guard, self.end_guard, self.min_seg, self.excluded_cost)
+
+    def costs(self, win: _Windows, angle: float | None) -> np.ndarray:
+        """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short."""
+        c = self.mom.cost_free(win) if angle is None else self.mom.cost_fixed(win, angle)
+        return np.where(win.ok, c * self.scale + win.extra, np.inf)
+
+
+def _chunks(pr: _Problem, start: int):
+    """Column blocks [b0, b1) of segment ends, at most ``min_seg`` wide: every start ``a <= b - min_seg`` of a
+    block's segments lies before the block, so the DP values it needs are final."""
+    b0 = start
+    while b0 <= pr.n:
+        b1 = min(b0 + pr.min_seg, pr.n + 1)
+        yield b0, b1
+        b0 = b1
+
+
+def _dp_classes(pr: _Problem, angles: Sequence[float | None], penalty: float, adjacent_differ: bool = True):
+    """Free number of segments, each of one class (an angle, or ``None`` for a free angle), adjacent classes
+    different unless not ``adjacent_differ`` (one free class).  Returns (cuts, class per segment, unpenalized
+    cost)."""
+    n, M = pr.n, len(angles)
+    F = np.full((n + 1, M), np.inf)
+    arg_a = np.zeros((n + 1, M), dtype=int)
+    arg_m = np.full((n + 1, M), -1, dtype=int)
+    # G[a, m]: best cost of a prefix ending at a whose last class differs from m (0 at a = 0: empty prefix)
+    G = np.full((n + 1, M), np.inf)
+    Garg = np.full((n + 1, M), -1, dtype=int)
+    G[0] = 0.0
+    for b0, b1 in _chunks(pr, pr.min_seg):
+        a = np.arange(0, b1 - pr.min_seg)
+        b = np.arange(b0, b1)
+        win = pr.windows(a, b)
+        for m in range(M):
+            c = pr.costs(win, angles[m]) + G[a, m][:, None]
+            j = np.argmin(c, axis=0)
+            F[b0:b1, m] = c[j, np.arange(b.size)] + penalty
+            arg_a[b0:b1, m] = a[j]
+            arg_m[b0:b1, m] = Garg[a[j], m]
+        if M == 1:
+            if not adjacent_differ:
+                G[b0:b1, 0], Garg[b0:b1, 0] = F[b0:b1, 0], 0
+        else:
+            Fb = F[b0:b1]
+            order = np.argsort(Fb, axis=1)
+            rows = np.arange(b1 - b0)
+            best, second = order[:, 0], order[:, 1]
+            G[b0:b1] = Fb[rows, best][:, None]
+            Garg[b0:b1] = best[:, None]
+            G[b0 + rows, best] = Fb[rows, second]
+            Garg[b0 + rows, best] = second
+    m = int(np.argmin(F[n]))
+    total = float(F[n, m])
+    if not math.isfinite(total):
+        raise GeometricError("no segmentation satisfies the minimum segment length; shorten min_segment")
+    cuts, labels = [], []
+    b_ = n
+    while b_ > 0:
+        labels.append(m)
+        a_ = int(arg_a[b_, m])
+        m_prev = int(arg_m[b_, m])
+        if a_ > 0:
+            cuts.append(a_)
+        b_, m = a_, m_prev
+    return cuts[::-1], labels[::-1], total - len(labels) * penalty
+
+
+def _dp_sequence(pr: _Problem, angles: Sequence[float | None]):
+    """Exactly ``len(angles)`` segments in that order.  Returns (cuts, cost)."""
+    n, K = pr.n, len(angles)
+    F = np.full((K + 1, n + 1), np.inf)  # F[k, b]: best cost of k segments covering [0, b)
+    F[0, 0] = 0.0
+    arg = np.zeros((K + 1, n + 1), dtype=int)
+    for b0, b1 in _chunks(pr, pr.min_seg):
+        a = np.arange(0, b1 - pr.min_seg)
+        b = np.arange(b0, b1)
+        win = pr.windows(a, b)
+        cache: dict[float | None, np.ndarray] = {}
+        for k in range(1, K + 1):
+            if b1 <= pr.min_seg * k:
+                break
+            ang = angles[k - 1]
+            if ang not in cache:
+                cache[ang] = pr.costs(win, ang)
+            c = cache[ang] + F[k - 1, a][:, None]
+            j = np.argmin(c, axis=0)
+            F[k, b0:b1] = c[j, np.arange(b.size)]
+            arg[k, b0:b1] = a[j]
+    total = float(F[K, n])
+    if not math.isfinite(total):
+        raise GeometricError(f"the trace ({n} samples) is too short for {K} segments of at least "
+                             f"{pr.min_seg} samples; shorten min_segment")
+    cuts = []
+    b_ = n
+    for k in range(K, 1, -1):
+        b_ = int(arg[k, b_])
+        cuts.append(b_)
+    return cuts[::-1], total
+
+
+# --------------------------------------------------------------------------------------------------------
+# Line fits, corners, times
+# --------------------------------------------------------------------------------------------------------
+
+
+def _fit_line(p: np.ndarray, angle: float | None):
+    """(angle, centre offset at the centroid line, centroid, residual var, Σ s²) of samples ``p`` (m, 2)."""
+    cen = p.mean(axis=0)
+    c = p - cen
+    if angle is None:
+        S = c.T @ c
+        w, v = np.linalg.eigh(S)
+        t = v[:, 1]
+        if t[0] < 0 or (t[0] == 0 and t[1] < 0):  # direction of travel along +x by convention
+            t = -t
+        angle = math.atan2(t[1], t[0])
+    nrm = np.array([-math.sin(angle), math.cos(angle)])
+    tan = np.array([math.cos(angle), math.sin(angle)])
+    d = c @ nrm
+    s = c @ tan
+    return angle, float(nrm @ cen), cen, d, float(s @ s)
+
+
+def _line_variances(d: np.ndarray, ss: float, free: bool, noise: float, w2: float) -> tuple[float, float]:
+    """(variance of the normal shift at the centroid, variance of the angle) of a line fitted to ``m``
+    smoothed samples with residuals ``d`` and tangential spread ``ss = Σ s²``.  The smoothed residual variance
+    is at least the smoothed noise ``noise² w2``; a mean of m smoothed samples has the variance of ``m w2``
+    independent ones (``1/w2`` samples per independent one), the angle that of the raw, unsmoothed noise."""
+    m = d.size
+    # the fit absorbs ~1/w2 samples' worth of residual per parameter (the smoothed noise is correlated)
+    dof = max(m - (2 if free else 1) / w2, 0.25 * m, 1.0)
+    var_s = max(float(d @ d) / dof, noise**2 * w2)
+    var_shift = var_s / max(m * w2, 1.0)
+    var_ang = var_s / w2 / max(ss, 1e-30) if free else 0.0
+    return var_shift, var_ang
+
+
+def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float, w2: float,
+               min_angle: float) -> bool:
+    """Whether two adjacent free lines of the segments cut at ``cuts`` turn by less than ``min_angle`` or
+    than 3 standard errors of the turn: no corner that can be localized."""
+    bounds = [0, *cuts, n]
+    fits = []
+    for a, b in zip(bounds[:-1], bounds[1:], strict=True):
+        lo, hi = (int(x) for x in _fit_bounds(a, b, n, guard, end_guard))
+        ang, _, _, d, ss = _fit_line(path[lo:hi], None)
+        fits.append((ang, _line_variances(d, ss, True, noise, w2)[1]))
+    for (a1, v1), (a2, v2) in zip(fits[:-1], fits[1:], strict=True):
+        if abs(a2 - a1) < max(min_angle, 3.0 * math.sqrt(v1 + v2)):
+            return True
+    return False
+
+
+def _intersect(l1, l2) -> np.ndarray:
+    """Intersection of lines given as (angle, offset): ``n(angle) · p = offset``."""
+    a1, c1 = l1
+    a2, c2 = l2
+    N = np.array([[-math.sin(a1), math.cos(a1)], [-math.sin(a2), math.cos(a2)]])
+    if abs(math.sin(a2 - a1)) < 1e-9:  # parallel: no corner
+        return np.full(2, np.nan)
+    return np.linalg.solve(N, np.array([c1, c2]))
+
+
+def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray]:
+    """Corner of two contact lines and its 2x2 covariance.  Each ``seg`` is (angle, offset, centroid,
+    var_angle, var_shift): the line through ``centroid`` (on the contact line) with normal shift ``var_shift``
+    and rotation ``var_angle`` about it, independent."""
+
+    def line(angle, dshift, cen, dangle):
+        a = angle + dangle
+        n = np.array([-math.sin(a), math.cos(a)])
+        return a, float(n @ cen) + dshift
+
+    def corner(x):
+        return _intersect(line(seg1[0], x[1], seg1[2], x[0]), line(seg2[0], x[3], seg2[2], x[2]))
+
+    P = corner(np.zeros(4))
+    J = np.zeros((2, 4))
+    for i, h in enumerate((1e-6, 1e-9, 1e-6, 1e-9)):
+        e = np.zeros(4)
+        e[i] = h
+        J[:, i] = (corner(e) - corner(-e)) / (2 * h)
+    C = np.diag([seg1[3], seg1[4], seg2[3], seg2[4]])
+    return P, J @ C @ J.T
+
+
+def _crossing(t: np.ndarray, p: np.ndarray, P: np.ndarray, u: np.ndarray, i0: int, lo: int, hi: int):
+    """Time at which ``(p(t) - P) · u`` changes sign from - to +, nearest to sample ``i0`` within [lo, hi);
+    linear interpolation.  Returns (time, index) or (nan, -1)."""
+    d = (p[lo:hi] - P) @ u
+    idx = np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0))
+    if idx.size == 0:
+        return float("nan"), -1
+    j = int(idx[np.argmin(np.abs(idx + lo - i0))])
+    d0, d1 = d[j], d[j + 1]
+    f = 0.0 if d1 == d0 else -d0 / (d1 - d0)
+    i = j + lo
+    return float(t[i] + f * (t[i + 1] - t[i])), i
+
+
+def _hinge_time(t: np.ndarray, d: np.ndarray, t_guess: float, dt: float):
+    """Zero crossing of a continuous piecewise-quadratic fit to ``d(t)`` (the raw path's signed distance from
+    the bisector): ``d = a_k (t - tau) + b_k (t - tau)²`` on each side k of ``tau``, by least squares, ``tau``
+    scanned on a grid of dt/4 within 3 samples of ``t_guess`` and refined by a parabola through the best three.
+    Unlike the crossing of a smoothed path it is not biased by the speed change at the corner.  Returns
+    (tau, variance of tau from the fit (s²), speed |d'| at tau) or None when the fit is degenerate."""
+    if t.size < 8:
+        return None
+
+    def solve(tau):
+        x = t - tau
+        before = x < 0
+        X = np.column_stack([np.where(before, x, 0.0), np.where(before, x * x, 0.0),
+                             np.where(before, 0.0, x), np.where(before, 0.0, x * x)])
+        try:
+            coef = np.linalg.solve(X.T @ X, X.T @ d)
+        except np.linalg.LinAlgError:
+            return np.inf, np.zeros(4), X
+        res = d - X @ coef
+        return float(res @ res), coef, X
+
+    grid = t_guess + dt * np.arange(-12, 13) / 4.0
+    rss = np.array([solve(g)[0] for g in grid])
+    if not np.all(np.isfinite(rss)):
+        return None
+    j = int(np.clip(np.argmin(rss), 1, grid.size - 2))
+    y0, y1, y2 = rss[j - 1], rss[j], rss[j + 1]
+    den = y0 - 2.0 * y1 + y2
+    h = grid[1] - grid[0]
+    tau = grid[j] + (0.5 * h * (y0 - y2) / den if den > 0 else 0.0)
+    rs, coef, X = solve(tau)
+    x = t - tau
+    slope = np.where(x < 0, coef[0] + 2 * coef[1] * x, coef[2] + 2 * coef[3] * x)
+    J = np.column_stack([-slope, X])
+    dof = max(t.size - 5, 1)
+    try:
+        cov = (rs / dof) * np.linalg.inv(J.T @ J)
+    except np.linalg.LinAlgError:
+        return None
+    speed = 0.5 * (abs(coef[0]) + abs(coef[2]))
+    if not (np.isfinite(cov[0, 0]) and speed > 0):
+        return None
+    return float(tau), float(max(cov[0, 0], 0.0)), float(speed)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Input checks
+# --------------------------------------------------------------------------------------------------------
+
+
+def _aligned_q(trace: Trace, robot: Robot) -> np.ndarray:
+    if not isinstance(trace, Trace):
+        raise GeometricError(f"fit_geometry expects a featloc Trace, got {type(trace).__name__}")
+    names = tuple(robot.joint_names)
+    where = trace.source or "trace"
+    if trace.n_joints != len(names):
+        raise GeometricError(f"{where}: {trace.n_joints} joint column(s) ({', '.join(trace.joint_names)}), but "
+                             f"robot {robot.name!r} has {len(names)} free joints ({', '.join(names)}); the "
+                             "geometric stage needs all joints measured (partial kinematics give no tip path)")
+    if trace.joint_names == names:
+        return np.array(trace.q)
+    if set(trace.joint_names) == set(names):
+        return np.array(trace.reordered(names).q)
+    if trace.joint_names == tuple(f"q{i}" for i in range(1, len(names) + 1)):
+        return np.array(trace.q)
+    raise GeometricError(f"{where}: joint columns {', '.join(trace.joint_names)} are not the free joints of "
+                         f"robot {robot.name!r} ({', '.join(names)})")
+
+
+def _classes(modes: Sequence[Mode]) -> tuple[list[float], list[list[str]]]:
+    """Distinct contact-mode angles (geometric classes) and the mode names of each, in file order."""
+    angles: list[float] = []
+    names: list[list[str]] = []
+    for m in modes:
+        if not m.contact:
+            continue
+        for i, a in enumerate(angles):
+            if abs(a - m.angle) < _ANGLE_TOL:
+                names[i].append(m.name)
+                break
+        else:
+            angles.append(m.angle)
+            names.append([m.name])
+    return angles, names
+
+
+def _resolve_sequence(scenario: Scenario, sequence) -> tuple[str, ...] | None:
+    if sequence is None:
+        return None
+    if isinstance(sequence, str):
+        if sequence == "scenario":
+            if scenario.sequence is None:
+                raise GeometricError(f"sequence='scenario' but scenario {scenario.name!r} has no [features] "
+                                     "sequence; pass the mode names or None (automatic)")
+            return tuple(scenario.sequence)
+        raise GeometricError(f"sequence must be a list of mode names, 'scenario' or None, got the string "
+                             f"{sequence!r}")
+    seq = tuple(sequence)
+    if not seq:
+        raise GeometricError("sequence is empty; pass at least one mode name, or None (automatic)")
+    for i, s in enumerate(seq):
+        if not isinstance(s, str) or s not in scenario.modes:
+            raise GeometricError(f"sequence entry {i + 1} {s!r} is not a mode of scenario {scenario.name!r}; "
+                                 f"modes: {', '.join(scenario.modes)}")
+        if i and s == seq[i - 1]:
+            raise GeometricError(f"sequence entries {i} and {i + 1} are both {s!r}; consecutive segments must be "
+                                 "different modes")
+    return seq
+
+
+# --------------------------------------------------------------------------------------------------------
+# Main entry
+# --------------------------------------------------------------------------------------------------------
+
+
+def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | str | None = None,
+                 angles: str = "scenario", smoothing_sigma: str | float = "auto",
+                 penalty: str | float = "bic", min_segment: float | None = None,
+                 guard: int | None = None, min_angle: float = 2.0) -> GeometricResult:
+    """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
+
+    Args:
+        scenario: gives the robot (kinematics, tip radius, measured->model map) and the modes (angles).
+        trace: measured joint angles, all joints of the robot (columns by name, or ``q1..qn`` in order).
+        sequence: ``None``: number and labels of segments found by the penalized fit; ``"scenario"``: the
+            scenario's ``[features] sequence``; or a list of mode names to fit exactly in that order.
+            Consecutive modes of the same angle (a friction change) are one segment (see ``unseen``).
+        angles: ``"scenario"``: segment directions are mode angles, offsets free; ``"free"``: directions
+            estimated too (total least squares, with standard errors).
+        smoothing_sigma: Gaussian filter SD in samples, or ``"auto"`` (:func:`auto_smoothing_sigma` of the
+            largest :func:`joint_noise`).
+        penalty: ``"bic"`` (``p · log(n Σw²)`` per segment, ``p`` = 2 or 3 parameters) or a number (normalized
+            cost units per segment).  With a given sequence it only enters ``bic``.
+        min_segment: minimum segment duration (s); default 15 ms.  A segment shorter than ``2 guard + 5``
+            samples has its guards shortened to keep 5 samples in its fit.
+        guard: samples left out of a segment's line fit (and, when given, of the DP's cost) at each inner
+            end; default ``ceil(1.5 sigma) + arc + 1`` from the smoothing, the tip radius, the largest turn
+            between modes and the path speed (module docstring).
+        min_angle: degrees; with free angles and no sequence, adjacent segments must turn by at least this
+            much and by 3 standard errors of the turn (else the fit is redone with one segment fewer): a
+            smaller turn is no corner that can be localized.
+
+    Returns:
+        :class:`GeometricResult`.  Speed: 60-150 ms for a 0.5 s trace at 1 kHz, O(n²) in the samples
+        (docs/geometric.md).
+
+    Raises:
+        GeometricError: wrong joint count or names, too short a trace, unknown sequence names, bad options.
+    """
+    t_start = time.perf_counter()
+    if not isinstance(scenario, Scenario):
+        raise GeometricError(f"fit_geometry expects a featloc Scenario, got {type(scenario).__name__}")
+    try:
+        min_ang = math.radians(float(min_angle))
+    except (TypeError, ValueError):
+        min_ang = float("nan")
+    if not math.isfinite(min_ang) or min_ang < 0:
+        raise GeometricError(f"min_angle must be a number of degrees >= 0, got {min_angle!r}")
+    if angles not in ("scenario", "free"):
+        raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
+    robot = scenario.robot
+    q_meas = _aligned_q(trace, robot)
+    t = np.array(trace.t)
+    N = t.shape[0]
+    if N < 20:
+        raise GeometricError(f"{trace.source or 'trace'}: {N} samples; the geometric fit needs at least 20")
+    dt = float(np.median(np.diff(t)))
+    seq = _resolve_sequence(scenario, sequence)
+
+    # 1. path
+    q = robot.measured_to_model(q_meas)
+    jn = joint_noise(q_meas)
+    if isinstance(smoothing_sigma, str):
+        if smoothing_sigma != "auto":
+            raise GeometricError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got "
+                                 f"{smoothing_sigma!r}")
+        sigma = auto_smoothing_sigma(float(jn.max()))
+    else:
+        sigma = float(smoothing_sigma)
+        if not math.isfinite(sigma) or sigma < 0:
+            raise GeometricError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got {smoothing_sigma!r}")
+    raw = robot.tip_positions(q)[:, [0, 2]]
+    qs = gaussian_filter1d(q, sigma, axis=0, mode="nearest") if sigma > 0 else q
+    path = robot.tip_positions(qs)[:, [0, 2]] if sigma > 0 else raw
+    w2 = _filter_weight_sq(sigma)
+    noise = max(_local_noise(raw), NOISE_FLOOR)
+    r = float(robot.tip_radius)
+
+    # 2. classes, guard, problem
+    all_angles, class_names = _classes(list(scenario.modes.values()))
+    if not all_angles:
+        raise GeometricError(f"scenario {scenario.name!r} has no contact mode: no surface line to fit")
+    if seq is not None:
+        merged: list[tuple[str, float, list[int]]] = []  # (label, angle, transitions merged into it)
+        transitions: list[int] = []
+        unseen: list[int] = []
+        for i, name in enumerate(seq):
+            a = scenario.modes[name].angle
+            if merged and abs(merged[-1][1] - a) < _ANGLE_TOL:
+                unseen.append(i - 1)
+                continue
+            if merged:
+                transitions.append(i - 1)
+            merged.append((name, a, []))
+        seg_labels = [m[0] for m in merged]
+        seg_angles: list[float | None] = [m[1] for m in merged] if angles == "scenario" else [None] * len(merged)
+    speed = np.linalg.norm(np.diff(path, axis=0), axis=1) / np.diff(t)
+    v = float(np.median(speed))
+    if seq is not None and len(merged) > 1:  # largest turn of the given sequence
+        dtheta = max(abs(m1[1] - m0[1]) for m0, m1 in zip(merged[:-1], merged[1:], strict=True))
+    elif len(all_angles) > 1:  # any two modes could be adjacent
+        dtheta = max(abs(a - b) for a in all_angles for b in all_angles)
+    else:
+        dtheta = math.radians(30.0)
+    if guard is None:
+        # the part of a rolling arc (half-length r θ/2 each side of the bisector) that deviates from its line
+        # by more than the smoothed noise (s²/2r at arc length s from the tangent point)
+        eps = max(noise * math.sqrt(w2), 1e-5)
+        arc_len = max(0.0, r * dtheta / 2.0 - math.sqrt(2.0 * r * eps))
+        arc = 0 if v <= 0 else int(math.ceil(arc_len / (v * dt)))
+        g = int(math.ceil(1.5 * sigma)) + arc + 1
+    else:
+        g = int(guard)
+        if g < 0:
+            raise GeometricError(f"guard must be >= 0 samples, got {guard!r}")
+    if min_segment is None:
+        min_seg = max(int(round(0.015 / dt)), _MIN_FIT + 2)
+    else:
+        ms = float(min_segment)
+        if not math.isfinite(ms) or ms <= 0:
+            raise GeometricError(f"min_segment must be a duration > 0 (s), got {min_segment!r}")
+        min_seg = max(int(round(ms / dt)), _MIN_FIT)
+    if N < min_seg:
+        raise GeometricError(f"{trace.source or 'trace'}: {N} samples is shorter than one segment "
+                             f"({min_seg} samples); shorten min_segment")
+    centre = path.mean(axis=0)
+    # The DP leaves out only the rolling-arc part (a guard hides its samples' misfit, so it must be short);
+    # the smoothing's rounding of a corner costs every cut there alike.  The final line fits use the full guard.
+    g_dp = min(arc + 1 if guard is None else g, g)
+    end_g = int(math.ceil(2.0 * sigma))
+    pr = _Problem(_Moments(path - centre), N, g_dp, end_g, min_seg, w2, 1.0 / noise**2)
+    n_eff = max(N * w2, 2.0)
+    p_par = 2 if angles == "scenario" else 3
+    if isinstance(penalty, str):
+        if penalty != "bic":
+            raise GeometricError(f"penalty must be 'bic' or a number >= 0, got {penalty!r}")
+        pen = p_par * math.log(n_eff)
+    else:
+        pen = float(penalty)
+        if not math.isfinite(pen) or pen < 0:
+            raise GeometricError(f"penalty must be 'bic' or a number >= 0, got {penalty!r}")
+
+    if seq is not None:
+        cuts, cost = _dp_sequence(pr, seg_angles)
+        bic = cost + pen * len(seg_labels)
+        labels = seg_labels
+        fit_angles = seg_angles
+        trans: tuple[int, ...] | None = tuple(transitions)
+    else:
+        if angles == "scenario":
+            cuts, cls, cost = _dp_classes(pr, all_angles, pen)
+            fit_angles = [all_angles[c] for c in cls]
+            labels = _label_classes(scenario, cls, all_angles, class_names)
+        else:
+            cuts, cls, cost = _dp_classes(pr, [None], pen, adjacent_differ=False)
+            # adjacent free lines closer than min_angle are not a corner: one segment fewer, until none is
+            while len(cuts) and _weak_turn(path, cuts, N, g, end_g, noise, w2, min_ang):
+                cuts, cost = _dp_sequence(pr, [None] * len(cuts))
+            fit_angles = [None] * (len(cuts) + 1)
+            labels = [f"free{i}" for i in range(len(cuts) + 1)]
+        bic = cost + pen * len(labels)
+        trans, unseen = None, []
+
+    # 3. lines
+    bounds = [0, *cuts, N]
+    lines: list[SegmentLine] = []
+    seg_unc = []
+    for k in range(len(labels)):
+        a, b = bounds[k], bounds[k + 1]
+        lo, hi = (int(x) for x in _fit_bounds(a, b, N, g, end_g))
+        ang, c_off, cen, d, ss = _fit_line(path[lo:hi], fit_angles[k])
+        m = hi - lo
+        var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
+        nrm = np.array([-math.sin(ang), math.cos(ang)])
+        cen_contact = cen - r * nrm
+        offset = c_off - r
+        # offset about the origin: c = n·cen, so var(c) = var_shift + (t·cen)² var_angle
+        tan = np.array([math.cos(ang), math.sin(ang)])
+        off_std = math.sqrt(var_shift + (tan @ cen_contact) ** 2 * var_ang)
+        lines.append(SegmentLine(label=labels[k], angle=float(ang), angle_std=math.sqrt(var_ang),
+                                 offset=float(offset), offset_std=off_std, t_start=float(t[a]),
+                                 t_end=float(t[b - 1]), i_start=int(a), i_end=int(b), n_fit=int(m),
+                                 rms=math.sqrt(float(d @ d) / max(m, 1)),
+                                 centroid=(float(cen_contact[0]), float(cen_contact[1]))))
+        seg_unc.append((ang, offset, cen_contact, var_ang, var_shift))
+
+    # corners and times
+    K = len(lines) - 1
+    hinge_window = int(round(6 * sigma)) + g  # samples each side, capped by the segments' middles
+    tau = np.full(K, np.nan)
+    tau_std = np.full(K, np.nan)
+    pos = np.zeros((K, 2))
+    cov = np.zeros((K, 2, 2))
+    for k in range(K):
+        P, C = _corner_cov(seg_unc[k], seg_unc[k + 1])
+        pos[k], cov[k] = P, C
+        u = lines[k].tangent + lines[k + 1].tangent
+        u /= np.linalg.norm(u)
+        # the centre path crosses the bisector of the contact corner: same line for the centre corner
+        lo = (bounds[k] + bounds[k + 1]) // 2
+        hi = min((bounds[k + 1] + bounds[k + 2]) // 2 + 1, N)
+        if u @ (path[hi - 1] - path[lo]) < 0:  # u along the direction of travel (a path towards -x)
+            u = -u
+        tk, i = _crossing(t, path, P, u, bounds[k + 1], lo, hi)
+        if i < 0:  # the smoothed path does not cross the bisector between the segments' middles
+            continue
+        j0, j1 = max(i - 1, 0), min(i + 2, N - 1)
+        sp = abs(float(u @ (path[j1] - path[j0]) / (t[j1] - t[j0])))
+        var_t = noise**2 * w2 / sp**2 if sp > 0 else float("inf")
+        w_lo, w_hi = max(lo, i - hinge_window), min(hi, i + hinge_window + 1, N)
+        # without smoothing (a noise-free trace) the path's own crossing is exact; else a local fit of the raw
+        # path, since the smoothed crossing is biased by the speed change at the corner
+        hinge = _hinge_time(t[w_lo:w_hi], (raw[w_lo:w_hi] - P) @ u, tk, dt) if sigma > 0 else None
+        if hinge is not None and abs(hinge[0] - tk) < 3 * dt:
+            tk, var_t, sp = hinge
+        tau[k] = tk
+        tau_std[k] = math.sqrt(var_t + float(u @ C @ u) / sp**2) if sp > 0 else float("inf")
+    std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)).reshape(K, 2)
+    out_path = np.column_stack([t, path])
+    return GeometricResult(
+        sequence=tuple(labels), tau=tau, tau_std=tau_std, positions=pos, position_std=std, position_cov=cov,
+        lines=tuple(lines), change_indices=np.asarray(cuts, dtype=int), bic=float(bic), cost=float(cost),
+        penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
+        min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,
+        unseen=tuple(unseen), elapsed=time.perf_counter() - t_start)
+
+
+def _label_classes(scenario: Scenario, cls: Sequence[int], angles: Sequence[float],
+                   names: Sequence[Sequence[str]]) -> list[str]:
+    """Mode names for a sequence of geometric classes.  If the scenario's own sequence has the same angle
+    pattern, its names; else, per class, the default mode if it has that angle, else the first such mode."""
+    if scenario.sequence is not None:
+        sc_cls = []
+        for name in scenario.sequence:
+            a = scenario.modes[name].angle
+            c = next((i for i, x in enumerate(angles) if abs(x - a) < _ANGLE_TOL), -1)
+            if not sc_cls or sc_cls[-1][0] != c:
+                sc_cls.append((c, name))
+        if [c for c, _ in sc_cls] == list(cls):
+            return [name for _, name in sc_cls]
+    out = []
+    for c in cls:
+        out.append(scenario.default if scenario.default in names[c] else names[c][0])
+    return out

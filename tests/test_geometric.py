@@ -1,0 +1,358 @@
+"""The geometric stage (featloc.detection.geometric): polyline fit of the measured tip-centre path, corners, times."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import featloc
+from featloc.detection.geometric import GeometricError, GeometricResult, fit_geometry
+from featloc.estimation.reference import joint_noise
+from featloc.io.trace import Trace
+from featloc.model.scenario import Mode
+from featloc.simulation import ik_tip_path
+from featloc.simulation.noise import add_noise
+
+ROOT = Path(__file__).resolve().parent.parent
+SURFACES = ROOT / "examples" / "scenarios" / "surfaces"
+
+
+def _scenario(kind: str, robot: str):
+    return featloc.load_scenario(SURFACES / f"{kind}_{robot}.toml")
+
+
+# --------------------------------------------------------------------------------------------------------
+# Synthetic centre paths: straight faces, a kink at a concave corner, an arc of radius r at a convex one
+# --------------------------------------------------------------------------------------------------------
+
+
+def _normal(a: float) -> np.ndarray:
+    return np.array([-math.sin(a), math.cos(a)])
+
+
+def _tangent(a: float) -> np.ndarray:
+    return np.array([math.cos(a), math.sin(a)])
+
+
+def synthetic_path(start_contact, angles_deg, lengths, r: float, *, speed: float = 0.16, dt: float = 0.001,
+                   t_offset: float = 0.0004, roll: bool = True):
+    """Sphere-centre path over a surface polyline that starts at ``start_contact`` (x, z) with faces of the
+    given angles and lengths (m, along each face), at constant ``speed``.  Returns (t, centre (N, 2), tau (K,),
+    corners (K, 2)): tau is when the centre crosses each corner's bisector.  ``roll``: the centre rolls on an
+    arc of radius r around a convex edge (a real sphere); else it has a kink there (featloc's model)."""
+    ang = np.radians(angles_deg)
+    corners = [np.asarray(start_contact, float)]
+    for a, length in zip(ang, lengths, strict=True):
+        corners.append(corners[-1] + length * _tangent(a))
+    edges = corners[1:-1]
+    # pieces: ("line", p0, p1) and ("arc", centre, a0, a1); marks: arc length of each bisector crossing
+    pieces, s_marks = [], []
+    p = corners[0] + r * _normal(ang[0])
+    s = 0.0
+    for k, e in enumerate(edges):
+        n1, n2 = _normal(ang[k]), _normal(ang[k + 1])
+        convex = ang[k + 1] < ang[k]
+        if convex and roll:
+            t1, t2 = e + r * n1, e + r * n2
+            pieces.append(("line", p, t1))
+            s += np.linalg.norm(t1 - p)
+            turn = ang[k] - ang[k + 1]
+            pieces.append(("arc", e, math.atan2(n1[1], n1[0]), -turn))
+            s_marks.append(s + r * turn / 2)
+            s += r * turn
+            p = t2
+        else:  # kink at the intersection of the two centre lines
+            c = np.linalg.solve(np.vstack([n1, n2]), np.array([n1 @ e + r, n2 @ e + r]))
+            pieces.append(("line", p, c))
+            s += np.linalg.norm(c - p)
+            s_marks.append(s)
+            p = c
+    end = corners[-1] + r * _normal(ang[-1])
+    pieces.append(("line", p, end))
+    s_total = s + np.linalg.norm(end - p)
+    t = t_offset + dt * np.arange(int((s_total / speed - t_offset) / dt) + 1)
+    out = np.empty((t.size, 2))
+    s_samples = speed * t
+    s0 = 0.0
+    filled = np.zeros(t.size, bool)
+    for pc in pieces:
+        if pc[0] == "line":
+            length = np.linalg.norm(pc[2] - pc[1])
+            sel = (s_samples >= s0) & (s_samples <= s0 + length) & ~filled
+            f = (s_samples[sel] - s0) / length
+            out[sel] = pc[1] + f[:, None] * (pc[2] - pc[1])
+        else:
+            _, e, a0, da = pc
+            length = r * abs(da)
+            sel = (s_samples >= s0) & (s_samples <= s0 + length) & ~filled
+            a = a0 + da * (s_samples[sel] - s0) / length
+            out[sel] = e + r * np.column_stack([np.cos(a), np.sin(a)])
+        filled |= sel
+        s0 += length
+    assert filled.all()
+    return t, out, np.array(s_marks) / speed, np.array(edges)
+
+
+def trace_of_path(scenario, t, centre, noise: float = 0.0, seed: int = 0) -> Trace:
+    robot = scenario.robot
+    q = ik_tip_path(robot, centre, scenario.simulation_q0, tol=1e-12)
+    np.testing.assert_allclose(robot.tip_positions(q)[:, [0, 2]], centre, atol=1e-10)
+    trace = Trace(t, robot.model_to_measured(q), robot.joint_names, source="synthetic")
+    return add_noise(trace, noise, seed) if noise > 0 else trace
+
+
+@pytest.fixture(scope="module")
+def finger_ledge():
+    return _scenario("ledge", "finger3r")
+
+
+@pytest.fixture(scope="module")
+def ledge_path(finger_ledge):
+    """Noiseless synthetic ledge (flat, 30° flank, flat) under the finger3r's 8 mm sphere, with a kink at
+    both corners (featloc's model, so that the recovery is exact)."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    return synthetic_path(start, [0.0, 30.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Exact recovery and noise
+# --------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sequence", ["scenario", None])
+def test_noiseless_polyline_exact(finger_ledge, ledge_path, sequence):
+    t, centre, tau, corners = ledge_path
+    res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre), sequence=sequence)
+    assert isinstance(res, GeometricResult)
+    assert res.sequence == ("flat", "slope", "flat")
+    assert res.smoothing_sigma == 0.0
+    np.testing.assert_allclose(res.positions, corners, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(res.tau, tau, rtol=0, atol=1e-6)
+    # the lines are the contact lines: the centre path is r above them
+    for ln in res.lines:
+        assert ln.angle_std == 0.0
+        d = centre[ln.i_start + 20: ln.i_end - 20] @ ln.normal - ln.offset
+        np.testing.assert_allclose(d, finger_ledge.robot.tip_radius, atol=1e-7)
+    d = json.loads(json.dumps(res.to_dict()))
+    assert d["sequence"] == ["flat", "slope", "flat"] and len(d["lines"]) == 3
+    poly = res.surface_polyline()
+    assert poly.shape == (4, 2)
+    np.testing.assert_allclose(poly[1:-1], corners, atol=1e-6)
+    np.testing.assert_allclose(poly[0], centre[0] - np.array([0.0, finger_ledge.robot.tip_radius]), atol=1e-6)
+
+
+def test_noiseless_free_angles_exact(finger_ledge, ledge_path):
+    t, centre, tau, corners = ledge_path
+    res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre), angles="free")
+    assert res.sequence == ("free0", "free1", "free2")
+    np.testing.assert_allclose([ln.angle_deg for ln in res.lines], [0.0, 30.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(res.positions, corners, rtol=0, atol=1e-6)
+    np.testing.assert_allclose(res.tau, tau, rtol=0, atol=1e-6)
+
+
+def test_noise_robustness_and_standard_errors(finger_ledge, ledge_path):
+    """0.005 rad of joint noise (~0.2 mm at the tip): corners within 0.5 mm and 3 ms over 8 seeds, and the
+    errors consistent with the reported standard errors."""
+    t, centre, tau, corners = ledge_path
+    clean = trace_of_path(finger_ledge, t, centre)
+    z_pos, z_tau = [], []
+    for seed in range(8):
+        res = fit_geometry(finger_ledge, add_noise(clean, 0.005, seed), sequence="scenario")
+        assert 3.0 < res.smoothing_sigma < 8.0
+        assert 0.003 < res.joint_noise.max() < 0.007  # the robust estimate finds the noise
+        err = res.positions - corners
+        assert np.all(np.linalg.norm(err, axis=1) < 0.5e-3)
+        assert np.all(np.abs(res.tau - tau) < 3e-3)
+        z_pos.extend((err / res.position_std).ravel())
+        z_tau.extend((res.tau - tau) / res.tau_std)
+    assert 0.4 < np.sqrt(np.mean(np.square(z_pos))) < 2.0
+    assert 0.4 < np.sqrt(np.mean(np.square(z_tau))) < 2.0
+
+
+def test_convex_roll_is_not_biased(finger_ledge):
+    """A real sphere rolls around the ledge's top edge (centre on an arc of radius r = 8 mm).  The guard keeps
+    the corner on the edge; fitting the arc samples too (guard 0) moves it by more."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.014, 0.012, 0.016], r, roll=True)
+    trace = trace_of_path(finger_ledge, t, centre)
+    res = fit_geometry(finger_ledge, trace, sequence="scenario")
+    err = np.linalg.norm(res.positions - corners, axis=1)
+    assert err[1] < 0.02e-3 and err[0] < 1e-6  # convex top edge; the concave foot is exact
+    assert np.all(np.abs(res.tau - tau) < 0.2e-3)
+    biased = fit_geometry(finger_ledge, trace, sequence="scenario", guard=0)
+    assert np.linalg.norm(biased.positions[1] - corners[1]) > 5 * max(err[1], 1e-6)
+
+
+# --------------------------------------------------------------------------------------------------------
+# featloc's simulated surfaces
+# --------------------------------------------------------------------------------------------------------
+
+CASES = [(k, r) for k in ("ledge", "bump", "hole") for r in ("finger3r", "omni")]
+
+
+@pytest.fixture(scope="module")
+def simulated():
+    out = {}
+    for kind, robot in CASES:
+        sc = _scenario(kind, robot)
+        trace, truth = featloc.simulate_trace(sc, sc.simulation.tau)
+        out[kind, robot] = (sc, trace, truth)
+    return out
+
+
+@pytest.mark.parametrize("kind, robot", CASES)
+def test_shipped_surfaces_noise_free(simulated, kind, robot):
+    sc, trace, truth = simulated[kind, robot]
+    for kw in ({"sequence": "scenario"}, {}):
+        res = fit_geometry(sc, trace, **kw)
+        assert res.sequence == truth.sequence
+        np.testing.assert_allclose(res.tau, truth.tau, rtol=0, atol=0.3e-3)
+        np.testing.assert_allclose(res.positions, truth.positions, rtol=0, atol=0.01e-3)
+        assert res.elapsed < 1.0
+
+
+@pytest.mark.parametrize("kind, robot", CASES)
+def test_shipped_surfaces_noisy(simulated, kind, robot):
+    """σ = 0.005 rad, no sequence given: the right modes, corners within 0.8 mm and 6 ms (measured: medians
+    0.13 mm / 1.4 ms, maxima 0.6 mm / 4.7 ms over 3 seeds)."""
+    sc, trace, truth = simulated[kind, robot]
+    for seed in (1, 2):
+        res = fit_geometry(sc, add_noise(trace, 0.005, seed))
+        assert res.sequence == truth.sequence
+        assert np.all(np.linalg.norm(res.positions - truth.positions, axis=1) < 0.8e-3)
+        assert np.all(np.abs(res.tau - truth.tau) < 6e-3)
+
+
+def test_automatic_segments_free_angles(simulated):
+    sc, trace, truth = simulated["bump", "omni"]
+    res = fit_geometry(sc, add_noise(trace, 0.005, 3), angles="free")
+    assert res.sequence == ("free0", "free1", "free2", "free3", "free4")
+    np.testing.assert_allclose([ln.angle_deg for ln in res.lines], [0, 30, 0, -30, 0], atol=3.0)
+    assert np.all(np.linalg.norm(res.positions - truth.positions, axis=1) < 1.5e-3)
+    assert math.isfinite(res.bic)
+    # a wrong sequence (a hole on the bump) fits worse
+    right = fit_geometry(sc, add_noise(trace, 0.005, 3), sequence="scenario")
+    wrong = fit_geometry(sc, add_noise(trace, 0.005, 3), sequence=["flat", "down", "top", "up", "flat"])
+    assert right.bic < wrong.bic - 10
+
+
+def test_free_angle_recovers_a_slope_not_in_the_scenario(finger_ledge, ledge_path):
+    """The surface has a 30° flank, the scenario says 25°: free angles find 30°, the scenario's angle cannot."""
+    modes = dict(finger_ledge.modes)
+    modes["slope"] = Mode("slope", 25.0, modes["slope"].friction)
+    wrong = dataclasses.replace(finger_ledge, modes=modes)
+    t, centre, tau, corners = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre, noise=0.002, seed=4)
+    free = fit_geometry(wrong, trace, sequence="scenario", angles="free")
+    slope = free.lines[1]
+    assert slope.label == "slope"
+    assert abs(slope.angle_deg - 30.0) < max(4 * math.degrees(slope.angle_std), 0.5)
+    assert 0 < slope.angle_std < math.radians(1.0)
+    assert np.all(np.linalg.norm(free.positions - corners, axis=1) < 0.4e-3)
+    fixed = fit_geometry(wrong, trace, sequence="scenario")
+    assert fixed.lines[1].angle_deg == pytest.approx(25.0)
+    assert np.max(np.linalg.norm(fixed.positions - corners, axis=1)) > 0.6e-3
+
+
+# --------------------------------------------------------------------------------------------------------
+# What geometry cannot see
+# --------------------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("robot", ["finger3r", "omni"])
+def test_friction_change_gives_no_corner(robot):
+    sc = _scenario("friction", robot)
+    trace, _ = featloc.simulate_trace(sc, sc.simulation.tau)
+    noisy = add_noise(trace, 0.005, 1)
+    for tr in (trace, noisy):
+        for kw in ({}, {"angles": "free"}):
+            res = fit_geometry(sc, tr, **kw)
+            assert res.n_corners == 0 and res.tau.shape == (0,) and res.positions.shape == (0, 2)
+            assert len(res.lines) == 1
+        res = fit_geometry(sc, tr, sequence="scenario")
+        assert res.sequence == ("smooth",) and res.unseen == (0,) and res.transitions == ()
+        assert res.surface_polyline().shape == (2, 2)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Noise estimate, bad inputs
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_joint_noise_estimate():
+    rng = np.random.default_rng(0)
+    t = np.linspace(0, 1, 2000)
+    q = np.column_stack([np.sin(3 * t), 0.5 * t**2]) + rng.normal(0, [0.01, 0.002], (t.size, 2))
+    q[500] += 0.3  # an outlier does not move a median
+    np.testing.assert_allclose(joint_noise(q), [0.01, 0.002], rtol=0.1)
+
+
+def test_bad_inputs(finger_ledge, ledge_path):
+    t, centre, _, _ = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre)
+    with pytest.raises(GeometricError, match="3 free joints"):
+        fit_geometry(finger_ledge, Trace(t, trace.q[:, :2], ("joint1", "joint2")))
+    with pytest.raises(GeometricError, match="not the free joints"):
+        fit_geometry(finger_ledge, Trace(t, trace.q, ("a", "b", "c")))
+    with pytest.raises(GeometricError, match="at least 20"):
+        fit_geometry(finger_ledge, Trace(t[:10], trace.q[:10], trace.joint_names))
+    with pytest.raises(GeometricError, match="too short for 3 segments"):
+        fit_geometry(finger_ledge, Trace(t[:40], trace.q[:40], trace.joint_names), sequence="scenario")
+    with pytest.raises(GeometricError, match="'ramp' is not a mode"):
+        fit_geometry(finger_ledge, trace, sequence=["flat", "ramp", "flat"])
+    with pytest.raises(GeometricError, match="both 'flat'"):
+        fit_geometry(finger_ledge, trace, sequence=["flat", "flat"])
+    with pytest.raises(GeometricError, match="list of mode names"):
+        fit_geometry(finger_ledge, trace, sequence="flat")
+    for kw, msg in (({"angles": "fixed"}, "angles"), ({"smoothing_sigma": -1.0}, "smoothing_sigma"),
+                    ({"smoothing_sigma": "big"}, "smoothing_sigma"), ({"penalty": "aic"}, "penalty"),
+                    ({"min_segment": 0.0}, "min_segment"), ({"guard": -2}, "guard")):
+        with pytest.raises(GeometricError, match=msg):
+            fit_geometry(finger_ledge, trace, **kw)
+    with pytest.raises(GeometricError, match="Trace"):
+        fit_geometry(finger_ledge, trace.q)
+
+
+def test_generic_and_reordered_columns(finger_ledge, ledge_path):
+    t, centre, _, corners = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre)
+    generic = Trace(t, trace.q, ("q1", "q2", "q3"))
+    shuffled = Trace(t, trace.q[:, [2, 0, 1]], tuple(trace.joint_names[i] for i in (2, 0, 1)))
+    for tr in (generic, shuffled):
+        np.testing.assert_allclose(fit_geometry(finger_ledge, tr).positions, corners, atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------------------
+# An independent engine
+# --------------------------------------------------------------------------------------------------------
+
+
+def test_mujoco_ledge():
+    """featloc.simulation.mujoco's finger ledge (a real 8 mm sphere rolling over the top edge, soft contact):
+    measured 0.2 ms and 2 µm; the corners are those of MuJoCo's surface."""
+    pytest.importorskip("mujoco")
+    from featloc.simulation import mujoco as mv
+
+    sc = _scenario("ledge", "finger3r")
+    run = mv.simulate_mujoco(sc)
+    res = fit_geometry(sc, run.trace)
+    assert res.sequence == run.truth.sequence
+    np.testing.assert_allclose(res.tau, run.truth.tau, rtol=0, atol=0.5e-3)
+    np.testing.assert_allclose(res.positions, run.truth.positions, rtol=0, atol=0.02e-3)
+
+
+def test_path_towards_minus_x(finger_ledge, ledge_path):
+    """The same ledge traced from right to left: same lines and corners, times mirrored."""
+    t, centre, tau, corners = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre[::-1])
+    for kw in ({}, {"angles": "free"}):
+        res = fit_geometry(finger_ledge, trace, **kw)
+        np.testing.assert_allclose(res.positions, corners[::-1], rtol=0, atol=1e-6)
+        np.testing.assert_allclose(res.tau, (t[0] + t[-1] - tau)[::-1], rtol=0, atol=1e-6)
