@@ -121,15 +121,20 @@ def add_study_arguments(ap) -> None:
                     help="|DJ| tolerance (default 1e-5; positions only make J and DJ smaller: use 1e-6 there)")
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=30)
-    ap.add_argument("--sigmas", default="0,0.02,0.04,0.06,0.08,0.1")
-    ap.add_argument("--workers", type=int, default=2)
-    ap.add_argument("--out", default="noise_study")
+def study_parser(description: str, trials: int, sigmas: str, workers: int, out: str) -> argparse.ArgumentParser:
+    """The command line of a Monte Carlo study over noise levels (this one and ``stress_study.py``)."""
+    ap = argparse.ArgumentParser(description=description)
+    ap.add_argument("--trials", type=int, default=trials)
+    ap.add_argument("--sigmas", default=sigmas)
+    ap.add_argument("--workers", type=int, default=workers)
+    ap.add_argument("--out", default=out)
     add_study_arguments(ap)
     ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args()
+    return ap
+
+
+def main() -> None:
+    args = study_parser(__doc__.splitlines()[0], 30, "0,0.02,0.04,0.06,0.08,0.1", 2, "noise_study").parse_args()
     sigmas = [float(s) for s in args.sigmas.split(",")]
     out = Path(args.out)
     rows = run_trials(sigmas, args.trials, out, study_options(args), args.workers, "noise study", args.quiet,

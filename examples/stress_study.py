@@ -14,7 +14,6 @@ Resumable: each trial is saved as ``<out>/trials/<sigma>_<seed>.json`` and skipp
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import sys
@@ -26,7 +25,7 @@ import numpy as np
 from featloc.io.atomic import atomic_write_text
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from noise_study import add_study_arguments, run_trials, study_options  # noqa: E402  (the same trials and files, so the two studies agree)
+from noise_study import run_trials, study_options, study_parser  # noqa: E402  (the same trials and files, so the two studies agree)
 
 HORIZON = (0.0, 0.38)
 
@@ -52,14 +51,7 @@ def checks(row: dict) -> list[str]:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--trials", type=int, default=100)
-    ap.add_argument("--sigmas", default="0.1,0.15,0.2")
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--out", default="stress_study")
-    add_study_arguments(ap)
-    ap.add_argument("--quiet", action="store_true")
-    args = ap.parse_args()
+    args = study_parser(__doc__.splitlines()[0], 100, "0.1,0.15,0.2", 1, "stress_study").parse_args()
     out = Path(args.out)
     sigmas = [float(s) for s in args.sigmas.split(",")]
     rows = run_trials(sigmas, args.trials, out, study_options(args), args.workers, "stress study", args.quiet)

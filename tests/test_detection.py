@@ -10,7 +10,9 @@ import numpy as np
 import pytest
 from conftest import LEDGE
 
+import featloc
 from featloc.cli.main import main
+from featloc.detection import DetectionError
 from featloc.detection.detector import detect
 from featloc.detection.hypotheses import mode_segments
 from featloc.detection.model_order import select_model_order
@@ -31,13 +33,13 @@ def open_ledge(ledge):
 @pytest.fixture(scope="module")
 def clean(open_ledge, ledge_trace):
     trace, truth = ledge_trace
-    return detect(open_ledge, trace), trace, truth
+    return detect(open_ledge, trace, method="relaxation"), trace, truth
 
 
 @pytest.fixture(scope="module")
 def flat_only(open_ledge):
     trace, _ = simulate_trace(open_ledge, [], sequence=("flat",))
-    return detect(open_ledge, trace), trace
+    return detect(open_ledge, trace, method="relaxation"), trace
 
 
 def test_noise_free_ledge(clean):
@@ -53,12 +55,47 @@ def test_noise_free_ledge(clean):
     assert res.relaxation.converged, res.relaxation.message  # (timing is benchmarks/detect.py's)
 
 
+def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstruction(open_ledge, ledge_trace):
+    """No sequence, no method: the geometric stage proposes the sequence and tau0 (no relaxation runs), the
+    localization refines the times, the positions are the reconstructed surface's corners."""
+    trace, truth = ledge_trace
+    for sigma in (0.0, 0.005):
+        noisy = add_noise(trace, sigma, seed=2) if sigma else trace
+        res = detect(open_ledge, noisy)
+        assert res.method == "geometric" and res.relaxation is None and res.geometry is not None
+        assert res.sequence == TRUE_SEQ and not res.sequence_given
+        loc = res.localization
+        assert loc.converged, loc.reason
+        times = np.array([f.time for f in loc.features])
+        positions = np.array([f.position for f in loc.features])
+        np.testing.assert_allclose(positions, res.geometry.positions)
+        tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (5e-3, 5e-4)
+        assert np.all(np.abs(times - truth.tau) < tol_t), (sigma, times - truth.tau)
+        assert np.all(np.linalg.norm(positions - truth.positions, axis=1) < tol_p), (sigma, positions)
+        assert res.choice.endswith("positions: reconstructed surface")
+        assert res.to_dict()["method"] == "geometric" and res.to_dict()["geometry"]["sequence"] == list(TRUE_SEQ)
+
+
+def test_geometry_blind_cases_use_the_relaxation(ledge):
+    """Partial kinematics and friction changes are what the geometric stage cannot see."""
+    from featloc.detection.detector import geometry_blind
+
+    assert not geometry_blind(ledge, ledge.sequence)
+    assert geometry_blind(ledge.replace(measurement=MeasurementSpec(measured_joints=("joint1",))), ledge.sequence)
+    fr = featloc.load_scenario(LEDGE.parent / "surfaces" / "friction_finger3r.toml")
+    assert geometry_blind(fr, fr.sequence) and geometry_blind(fr, None)
+    bump = featloc.load_scenario(LEDGE.parent / "surfaces" / "bump_omni.toml")
+    assert not geometry_blind(bump, None)  # flat and top: one angle, one friction, one geometric class
+    with pytest.raises(DetectionError, match="method must be"):
+        detect(ledge, simulate_trace(ledge, ledge.simulation.tau)[0], method="magic")
+
+
 def test_noisy_ledge(open_ledge, ledge_trace):
-    """sigma = 0.005 rad, Gaussian smoothing of 5 samples (paper Sec. III)."""
+    """sigma = 0.005 rad, Gaussian smoothing of 5 samples (paper Sec. III), by the relaxation."""
     trace, truth = ledge_trace
     noisy = add_noise(trace, 0.005, seed=1)
     sc = open_ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
-    res = detect(sc, noisy)
+    res = detect(sc, noisy, method="relaxation")
     assert res.sequence == TRUE_SEQ
     assert np.all(np.abs(res.tau0 - truth.tau) < 0.01), res.tau0
     assert res.localization.converged, res.localization.reason
@@ -74,7 +111,7 @@ def test_flat_only_trace_has_no_feature(flat_only):
 def test_given_sequence_is_kept(ledge, clean):
     """With the scenario's sequence, detection keeps it and only estimates the impulse times."""
     _, trace, truth = clean
-    res = detect(ledge, trace, localize_result=False)
+    res = detect(ledge, trace, localize_result=False, method="relaxation")
     assert res.sequence_given and res.sequence == TRUE_SEQ
     assert np.all(np.abs(res.tau0 - truth.tau) < 0.01)
     assert res.localization is None

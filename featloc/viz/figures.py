@@ -345,13 +345,31 @@ def plot_localization(result, path, truth=None, trace=None, robot=None):
 
 
 def plot_detection(result, path):
-    """Figs. 4-5: the relaxed mode weights and impulse inputs, with tau0 and the localized tau."""
+    """Figs. 4-5: the relaxed mode weights and impulse inputs, with tau0 and the localized tau; for the
+    geometric stage, the measured tip path with the reconstructed surface and its corners."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     from featloc.io.atomic import atomic_write_bytes
+
+    if result.relaxation is None and result.geometry is not None:
+        geo = result.geometry
+        fig, ax = plt.subplots(figsize=(7, 4))
+        ax.plot(1e3 * geo.path[:, 1], 1e3 * geo.path[:, 2], lw=1, color="0.5", label="tip centre (measured, FK)")
+        surf = geo.surface_polyline()
+        ax.plot(1e3 * surf[:, 0], 1e3 * surf[:, 1], "k-", lw=1.5, label="reconstructed surface")
+        if len(geo.positions):
+            ax.errorbar(1e3 * geo.positions[:, 0], 1e3 * geo.positions[:, 1], xerr=1e3 * geo.position_std[:, 0],
+                        yerr=1e3 * geo.position_std[:, 1], fmt="o", color="r", ms=4, label="corners")
+        ax.set_xlabel("x [mm]")
+        ax.set_ylabel("z [mm]")
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.set_title(f"geometric stage: {' -> '.join(result.sequence)}")
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        return _finish(fig, path)
 
     fig, (a1, a2) = plt.subplots(2, 1, sharex=True, figsize=(7, 5))
     for j, name in enumerate(result.modes):

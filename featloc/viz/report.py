@@ -30,6 +30,8 @@ FIGURES = {
     "tip_path": "Tip path from the measured joints, the initial guess and the fitted model, with the estimated "
                 "features (±1 standard error), the reconstructed surface and the truth (paper Fig. 11).",
     "controls": "Relaxed controls of detection: mode weights u and impulse controls v (paper Figs. 4-5).",
+    "geometry": "Geometric stage: the measured tip path, the reconstructed surface (fitted contact lines) and its "
+                "corners with their standard errors.",
     "convergence": "Convergence: log10 of the gradient norm per iteration, steepest descent then Newton "
                    "(paper Fig. 8).",
 }
@@ -165,7 +167,9 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
             features_std=data.feature_std, tip_init=data.tip_init,
             truth_positions=None if truth_dict is None else np.asarray(truth_dict.get("positions"), float),
             surface=data.surface(), truth_surface=data.truth_surface(), initial_points=init_pts)
-        if det is not None and getattr(det, "u", None) is not None:
+        if det is not None and getattr(det, "geometry", None) is not None:
+            files["geometry"] = viz.plot_detection(det, fig_dir / "geometry.png")
+        if det is not None and np.size(getattr(det, "u", [])) > 0:
             files["controls"] = viz.plot_relaxed_controls(det.t, det.u, det.v, fig_dir / "controls.png",
                                                           mode_names=getattr(det, "modes", None),
                                                           tau0=det.tau0)

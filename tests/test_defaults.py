@@ -1,0 +1,84 @@
+"""Defaults that must work on noisy real traces: the automatic smoothing, its record in the result, the
+``--smoothing`` flag, and the hint when the first simulation diverges."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from conftest import LEDGE
+
+import featloc
+from featloc.cli.main import main
+from featloc.estimation.reference import NOISE_FLOOR, auto_smoothing, estimate_noise, joint_noise, make_reference
+from featloc.io.files import write_trace
+from featloc.model.scenario import MeasurementSpec, ScenarioError
+from featloc.simulation.noise import add_noise
+
+
+def test_noise_estimate_finds_white_noise_under_a_motion(ledge_trace):
+    trace, _ = ledge_trace
+    assert estimate_noise(trace.q) < NOISE_FLOOR / 10  # featloc's own noise-free trace
+    for sigma in (0.001, 0.01, 0.05):
+        est = joint_noise(add_noise(trace, sigma, seed=4).q)
+        np.testing.assert_allclose(est, sigma, rtol=0.15)
+    # corners (velocity jumps) do not move the robust estimate: a step in one column is an outlier
+    q = np.random.default_rng(0).normal(0, 0.01, (500, 2))
+    q[250:, 0] += np.linspace(0, 5, 250)  # a kink in the motion
+    np.testing.assert_allclose(joint_noise(q), 0.01, rtol=0.15)
+
+
+def test_auto_smoothing_rule():
+    assert auto_smoothing(0.0) == 0.0 and auto_smoothing(NOISE_FLOOR / 2) == 0.0
+    assert auto_smoothing(0.005) == pytest.approx(5.0)  # the paper's sigma_G at its noise level
+    assert auto_smoothing(1.0) == 15.0 and 1.0 <= auto_smoothing(NOISE_FLOOR) < 1.1
+    s = [auto_smoothing(x) for x in (0.001, 0.01, 0.05, 0.1)]
+    assert s == sorted(s)
+
+
+def test_auto_is_the_default_and_is_recorded(ledge, ledge_trace):
+    assert MeasurementSpec().smoothing_sigma == "auto" and ledge.measurement.smoothing_sigma == "auto"
+    trace, truth = ledge_trace
+    clean = make_reference(trace, ledge.robot, smoothing_sigma="auto")
+    assert clean.smoothing_sigma == 0.0 and clean.smoothing["setting"] == "auto"  # noise-free: unsmoothed
+    noisy = make_reference(add_noise(trace, 0.02, seed=1), ledge.robot, smoothing_sigma="auto")
+    assert noisy.smoothing_sigma == pytest.approx(auto_smoothing(noisy.smoothing["noise_estimate"]))
+    assert 5 < noisy.smoothing_sigma < 12
+    with pytest.raises(ValueError, match="'auto' or a number"):
+        make_reference(trace, ledge.robot, smoothing_sigma="some")
+    with pytest.raises(ScenarioError, match="smoothing_sigma"):
+        MeasurementSpec(smoothing_sigma="lots")
+
+
+def test_noisy_trace_converges_with_the_shipped_scenario_unchanged(ledge, ledge_trace):
+    """The issue's case: sigma = 0.05 rad, `featloc localize` with the scenario as shipped."""
+    trace, truth = featloc.simulate_trace(ledge, ledge.simulation.tau, noise=0.05, seed=3)
+    res = featloc.localize(ledge, trace, [0.270, 0.350])
+    assert res.converged, res.reason
+    assert res.smoothing["setting"] == "auto" and res.smoothing["sigma_G"] > 5
+    assert res.smoothing["noise_estimate"] == pytest.approx(0.05, rel=0.15)
+    assert np.all(np.abs(res.tau - truth.tau) < 0.02), res.tau - truth.tau
+    assert res.to_dict()["smoothing"]["sigma_G"] == res.smoothing["sigma_G"]
+
+
+def test_divergence_names_the_cause_and_the_fix(ledge):
+    trace, _ = featloc.simulate_trace(ledge, ledge.simulation.tau, noise=0.05, seed=3)
+    res = featloc.localize(ledge.with_smoothing(0), trace, [0.270, 0.350])
+    assert not res.converged
+    assert "simulation diverged" in res.reason and "noise estimated" in res.reason
+    assert 'smoothing_sigma = "auto"' in res.reason and "--smoothing" in res.reason
+
+
+def test_cli_smoothing_flag(tmp_path, ledge, capsys):
+    trace, _ = featloc.simulate_trace(ledge, ledge.simulation.tau, noise=0.02, seed=2)
+    write_trace(tmp_path / "t.csv", trace)
+    out = tmp_path / "r.json"
+    code = main(["localize", str(LEDGE), str(tmp_path / "t.csv"), "--tau0", "0.25,0.33", "--smoothing", "4",
+                 "--max-iter", "2", "--json", str(out)])
+    assert code in (0, 1)
+    doc = json.loads(out.read_text())
+    assert doc["smoothing"]["setting"] == 4.0 and doc["smoothing"]["sigma_G"] == 4.0
+    with pytest.raises(SystemExit):
+        main(["localize", str(LEDGE), str(tmp_path / "t.csv"), "--tau0", "0.25,0.33", "--smoothing", "lots"])
+    assert "--smoothing: expected 'auto' or a number" in capsys.readouterr().err
