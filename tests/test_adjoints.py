@@ -146,25 +146,23 @@ class _CountingBackend:
 
 @pytest.mark.parametrize("backend", ["python", "auto"])
 def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace, backend):
-    """Section II-C: one backward sweep whatever K; the states linearized and the steps swept back over are the
-    same for K=1 and K=4 but for the extra nodes at the impulse times, on either backend (the counts are of the
-    backend's calls, which both backends receive)."""
+    """Section II-C: one backward sweep whatever K.  The states linearized and the steps swept back over are
+    exactly the nodes from tau_1 to tf (the first segment only at its last node: nothing before tau_1 depends
+    on a parameter), for K = 1 and K = 4, on either backend: the counts are of the backend's calls, which both
+    backends receive.  Beyond the grid, K adds only its own nodes (one per impulse)."""
     from featloc.backend.select import backend_of
 
-    counts = {}
     for K in (1, 4):
         pb, p = _problem(ledge, ledge_trace, K, substeps=1)
         ws = pb.system.workspace(backend)
         counter = ws.dynamics.backend = _CountingBackend(backend_of(ws.dynamics))
         traj = pb.trajectory(p, ws)
         sensitivities(pb.system, traj, pb.reference, pb.weights, hessian=False, ws=ws)
-        counts[K] = (counter.states, counter.steps)
-    assert counts[1][0] > 50 and counts[1][1] > 20  # the sweeps ran through the counted backend
-    # nodes grow by one per extra impulse (tau is an extra node), in the nodes and the step midpoints
-    assert counts[4][0] - counts[1][0] <= 2 * 3 + 3
-    assert counts[4][1] - counts[1][1] <= 3
-    # ... whereas the first segment (before tau_1, moved by no parameter) is not swept: fewer steps than nodes
-    assert counts[4][1] < len(pb.grid) - 1
+        swept = traj.segments[1:]
+        assert counter.states == 1 + sum(2 * len(s.t) - 1 for s in swept), K  # nodes and midpoints, once each
+        assert counter.steps == sum(len(s.t) - 1 for s in swept), K  # one backward pass over them
+        grid_after = int(np.sum(pb.grid > traj.tau[0]))
+        assert counter.steps - grid_after <= K  # the impulse times' own nodes, nothing that grows faster
 
 
 def test_huber_gradient_and_hessian_match_finite_differences(ledge, ledge_trace):

@@ -56,7 +56,8 @@ def test_detector_relaxes_once_and_predicts_with_several_thresholds(ledge, ledge
     assert a.sequence == c.sequence == ("flat", "slope", "flat")
     np.testing.assert_allclose(a.tau0, truth.tau, atol=0.01)
     # the same hypothesis as detect() relaxing on its own
-    np.testing.assert_array_equal(detect(ledge.with_sequence(None), trace, localize_result=False).tau0, a.tau0)
+    np.testing.assert_array_equal(
+        detect(ledge.with_sequence(None), trace, localize_result=False, method="relaxation").tau0, a.tau0)
     with pytest.raises(Exception, match="before fit"):
         Detector(ledge).predict()
 

@@ -249,7 +249,7 @@ def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
     from featloc.detection.hypotheses import scored_start, start_hypotheses
 
     trace, truth = ledge_trace
-    res = detect(ledge, trace, localize_result=False)
+    res = detect(ledge, trace, localize_result=False, method="relaxation")
     assert res.schedule_times is not None and np.all(np.abs(res.schedule_times - truth.tau) < 0.01)
     ref = detection_reference(ledge, trace)
     starts = start_hypotheses(res, ref, 2)
