@@ -69,7 +69,7 @@ def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstructi
         times = np.array([f.time for f in loc.features])
         positions = np.array([f.position for f in loc.features])
         np.testing.assert_allclose(positions, res.geometry.positions)
-        tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (5e-3, 5e-4)
+        tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (4e-3, 5e-4)
         assert np.all(np.abs(times - truth.tau) < tol_t), (sigma, times - truth.tau)
         assert np.all(np.linalg.norm(positions - truth.positions, axis=1) < tol_p), (sigma, positions)
         assert res.choice.endswith("positions: reconstructed surface")

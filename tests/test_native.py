@@ -4,6 +4,12 @@ FEATLOC_NATIVE=0 to run the suite on the Python path alone."""
 
 from __future__ import annotations
 
+import fnmatch
+import re
+import shutil
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 from conftest import fd_jacobian
@@ -196,9 +202,130 @@ def test_settings_and_build_errors(tmp_path, monkeypatch):
     with pytest.raises(_native.NativeUnavailableError, match="no-such-compiler"):
         _native.build(verbose=False)
     assert not list(tmp_path.glob("*.so"))
+    monkeypatch.delenv("CXX")
     # a cache folder that cannot be created: a clear error too
     blocker = tmp_path / "file"
     blocker.write_text("")
     monkeypatch.setenv("FEATLOC_CACHE_DIR", str(blocker / "cache"))
     with pytest.raises(_native.NativeUnavailableError, match="FEATLOC_CACHE_DIR"):
         _native.build(verbose=False)
+
+
+def _fake_environment(tmp_path: Path, monkeypatch) -> None:
+    """Point _native at a second 'environment': the same Pinocchio, Eigen, compiler and sources, reached through
+    other paths (another venv's prefix, an installed package's folder, another name of the compiler)."""
+    prefix, eigen = _native._pinocchio_prefix(), _native._eigen_include(_native._pinocchio_prefix())
+    other = tmp_path / "venvB" / "lib" / "python3.11" / "site-packages"
+    (other / "cmeel.prefix").mkdir(parents=True)
+    for name in ("include", "lib"):
+        (other / "cmeel.prefix" / name).symlink_to(prefix / name)
+    (other / "eigen3").symlink_to(eigen)
+    shutil.copytree(_native.SOURCE, other / "featloc" / "backend" / "cpp")
+    (tmp_path / "bin").mkdir()
+    (tmp_path / "bin" / "c++").symlink_to(Path(_native._compiler()).resolve())
+    monkeypatch.setattr(_native, "_pinocchio_prefix", lambda: other / "cmeel.prefix")
+    monkeypatch.setattr(_native, "_eigen_include", lambda prefix: other / "eigen3")
+    monkeypatch.setattr(_native, "SOURCE", other / "featloc" / "backend" / "cpp")
+    monkeypatch.setattr(sys, "prefix", str(tmp_path / "venvB"))
+    monkeypatch.setenv("CXX", str(tmp_path / "bin" / "c++"))
+
+
+def test_cache_key_does_not_depend_on_the_environment_path(tmp_path, monkeypatch):
+    """Every venv with the same sources, Pinocchio and compiler shares one build: the key (the cached library's
+    name) leaves out the venv's and the package's paths; it changes with the sources and Pinocchio's version."""
+    import pinocchio
+
+    key = _native.cache_key()
+    assert _native.library_path().name == f"featloc_native_{key}.so"
+    _fake_environment(tmp_path, monkeypatch)
+    assert str(_native._pinocchio_prefix()).startswith(str(tmp_path))
+    assert _native.cache_key() == key
+    # the library names libpinocchio without a path: no venv's lib folder is baked in
+    link = " ".join(_native.link_command(Path("obj"), Path("out.so")))
+    assert "rpath" not in link and str(tmp_path) in link
+    # but it is a key: another source, or another Pinocchio, is another build
+    unit = _native.SOURCE / "sweeps.cpp"
+    original = tmp_path / "sweeps.cpp.orig"
+    shutil.copy(unit, original)
+    unit.write_text(unit.read_text() + "\n// changed\n")
+    assert _native.cache_key() != key
+    shutil.copy(original, unit)
+    assert _native.cache_key() == key
+    monkeypatch.setattr(pinocchio, "__version__", "0.0.1")
+    assert _native.cache_key() != key
+
+
+_FAKE_CXX = """#!/bin/sh
+case "$1" in --version) echo "fake c++ 1.0"; exit 0;; -dumpmachine) echo fake-linux; exit 0;; esac
+out=""; prev=""; unit=link
+for a in "$@"; do [ "$prev" = "-o" ] && out="$a"; [ "$prev" = "-c" ] && unit=$(basename "$a"); prev="$a"; done
+echo "start $unit $(date +%s.%N)" >> "$FAKE_LOG"
+if [ "$unit" != link ]; then sleep 0.8; fi
+if [ "$unit" = "$FAKE_FAIL" ]; then echo "$unit:1:1: error: boom" >&2; exit 1; fi
+: > "$out"
+echo "end $unit $(date +%s.%N)" >> "$FAKE_LOG"
+"""
+
+
+def test_build_compiles_in_parallel_with_progress(tmp_path, monkeypatch, capsys):
+    """The translation units compile at once, then link; each start and end is a line on stderr, with a
+    heartbeat while they run; a failing unit is named, ends the build and leaves nothing in the cache."""
+    cxx = tmp_path / "fake-c++"
+    cxx.write_text(_FAKE_CXX)
+    cxx.chmod(0o755)
+    log = tmp_path / "log"
+    monkeypatch.setenv("CXX", str(cxx))
+    monkeypatch.setenv("FAKE_LOG", str(log))
+    monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path / "cache"))
+    monkeypatch.setattr(_native, "HEARTBEAT_S", 0.3)
+    path = _native.build(verbose=True)
+    assert path.is_file() and path.parent == tmp_path / "cache"
+    events = [line.split() for line in log.read_text().splitlines()]
+    units = [name for name, _ in _native.UNITS]
+    starts = {u: float(t) for kind, u, t in events if kind == "start"}
+    ends = {u: float(t) for kind, u, t in events if kind == "end"}
+    assert set(starts) == set(units) | {"link"}
+    assert max(starts[u] for u in units) < min(ends[u] for u in units)  # all running at once
+    assert starts["link"] >= max(ends[u] for u in units)
+    err = capsys.readouterr().err
+    assert "compiling the native kernels once" in err
+    for i, u in enumerate(units, 1):
+        assert f"[{i}/{len(units)}] compiling {u}" in err
+        assert re.search(rf"\] {re.escape(u)} compiled in \d+ s", err)
+    assert "still compiling" in err and "native kernels built in" in err
+    # cached now: no second build
+    assert _native.build(verbose=True) == path and capsys.readouterr().err == ""
+    # a unit that does not compile
+    monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path / "cache2"))
+    monkeypatch.setenv("FAKE_FAIL", "dynamics.cpp")
+    with pytest.raises(_native.NativeUnavailableError, match=r"compiling dynamics.cpp failed \(exit 1\):\n.*boom"):
+        _native.build(verbose=False)
+    assert [p.name for p in (tmp_path / "cache2").iterdir()] == [".build.lock"]
+    # another process holds the build lock: say so, then build once it is released
+    import fcntl
+    import threading
+
+    (tmp_path / "cache3").mkdir()
+    held = open(tmp_path / "cache3" / ".build.lock", "w")
+    fcntl.flock(held, fcntl.LOCK_EX)
+    threading.Timer(0.5, held.close).start()
+    monkeypatch.setenv("FEATLOC_CACHE_DIR", str(tmp_path / "cache3"))
+    monkeypatch.delenv("FAKE_FAIL")
+    assert _native.build(verbose=True).is_file()
+    assert "waiting for another process" in capsys.readouterr().err
+
+
+def test_sources_ship_as_package_data():
+    """A non-editable install has the C++ files only if pyproject's package data names them."""
+    try:
+        import tomllib
+    except ImportError:  # Python 3.10
+        import tomli as tomllib
+    root = Path(__file__).resolve().parent.parent
+    globs = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"][
+        "featloc.backend"]
+    package = Path(_native.__file__).parent
+    files = sorted(p.relative_to(package).as_posix() for p in _native._sources())
+    assert len(files) == len(_native.UNITS) + len(_native.HEADERS)
+    for f in files:
+        assert any(fnmatch.fnmatch(f, g) for g in globs), f"{f} is not package data"

@@ -1,22 +1,27 @@
 """Native kernels: the RK4 loops, linearizations and adjoint sweeps in C++ on Pinocchio's C++ API.
 
 The hot path of a localization is a few thousand small Pinocchio calls per sweep; from Python each costs more in
-glue than in dynamics.  ``_native.cpp`` ports :mod:`featloc.model.dynamics` (mode vector fields and their first and
+glue than in dynamics.  ``cpp/`` ports :mod:`featloc.model.dynamics` (mode vector fields and their first and
 second derivatives), the inner loop of :func:`featloc.model.hybrid.simulate` and the backward sweep and state
 transitions of :func:`featloc.estimation.adjoints.sensitivities` line by line; the Python code remains the reference and
 the fallback, and ``tests/test_native.py`` checks that both agree to rounding.
 
-The library is compiled once per source/Pinocchio version with the system's C++ compiler, against the headers
-and libraries that the ``pin`` wheel ships and Eigen's headers from ``cmeel-eigen``, and cached in
-``$FEATLOC_CACHE_DIR`` (default ``~/.cache/featloc``).  ``FEATLOC_NATIVE`` selects: ``auto`` (default: use it
-when it builds, else warn once and use Python), ``0``/``off`` (Python only), ``1``/``require`` (raise when it
-cannot be built).  ``FEATLOC_THREADS`` sets the linearization's threads (default: up to 2 of the CPUs, 1 in a
-process-pool worker).
+The library is compiled at first use with the system's C++ compiler (its translation units in parallel, a line
+on stderr as each starts and ends and at least every ``HEARTBEAT_S`` s), against the headers and libraries that
+the ``pin`` wheel ships and Eigen's headers from ``cmeel-eigen``, and cached in ``$FEATLOC_CACHE_DIR`` (default
+``~/.cache/featloc``) under :func:`cache_key`: the sources, flags, compiler version and Pinocchio's version and ABI
+configuration, not the environment's path, so every venv with the same Pinocchio reuses one build (it is linked
+without an rpath; :func:`load` first loads the current environment's libpinocchio).
+
+``FEATLOC_NATIVE`` selects: ``auto`` (default: use it when it builds, else warn once and use Python), ``0``/``off``
+(Python only), ``1``/``require`` (raise when it cannot be built).  ``FEATLOC_THREADS`` sets the linearization's
+threads (default: up to 2 of the CPUs, 1 in a process-pool worker).
 """
 
 from __future__ import annotations
 
 import ctypes
+import functools
 import hashlib
 import os
 import shutil
@@ -34,10 +39,16 @@ import numpy as np
 from featloc.backend.python import PYTHON
 from featloc.model.dynamics import desired_arrays
 
-SOURCE = Path(__file__).with_name("cpp") / "kernels.cpp"
+SOURCE = Path(__file__).with_name("cpp")  # the C++ sources (package data: backend/cpp/*.cpp, *.hpp)
+# The translation units, longest first, each with its optimization: robot.cpp is mostly Boost.Serialization's model
+# reader (run once per robot), so -O1 there costs nothing at run time and saves compile time; the kernels are -O2.
+UNITS = (("robot.cpp", "-O1"), ("dynamics.cpp", "-O2"), ("sweeps.cpp", "-O2"))
+HEADERS = ("common.hpp", "robot.hpp")
 _DEFINES = ("BOOST_MPL_LIMIT_LIST_SIZE=30", "BOOST_MPL_LIMIT_VECTOR_SIZE=30", "BOOST_MPL_CFG_NO_PREPROCESSED_HEADERS",
             "BOOST_FUSION_INVOKE_MAX_ARITY=12", "PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION", "NDEBUG")
-BUILD_TIMEOUT_S = 1800  # seen: 2-3.5 min on 2 cores; far beyond that the compiler is stuck, not slow
+_FLAGS = ("-std=c++17", "-fPIC", "-fvisibility=hidden", "-fvisibility-inlines-hidden", "-w")
+BUILD_TIMEOUT_S = 1800  # seen: about 1 min on 2 cores; far beyond that the compiler is stuck, not slow
+HEARTBEAT_S = 10.0  # a progress line at least this often while the compilers run
 _lock = threading.Lock()
 _state: dict = {}
 
@@ -108,16 +119,105 @@ def _compiler() -> str:
     return cxx
 
 
-def build_command(output: Path) -> list[str]:
-    """The compiler command that builds the kernels into ``output``."""
+def _sources() -> list[Path]:
+    """The C++ files, checked to be there (a wheel built without them as package data has none)."""
+    files = [SOURCE / name for name, _ in UNITS] + [SOURCE / name for name in HEADERS]
+    missing = [f.name for f in files if not f.is_file()]
+    if missing:
+        raise NativeUnavailableError(f"the kernels' C++ sources are not installed in {SOURCE} (missing: "
+                                     f"{', '.join(missing)}); reinstall featloc from a wheel that ships them")
+    return files
+
+
+def _libraries(lib: Path) -> list[str]:
+    """The shared libraries the kernels link against, by file name in Pinocchio's ``lib``."""
+    names = ["libpinocchio_default.so"]
+    if (lib / "libboost_serialization.so").exists():
+        names.append("libboost_serialization.so")
+    return names
+
+
+def _toolchain() -> dict:
     prefix = _pinocchio_prefix()
-    lib = prefix / "lib"
-    libs = ["-lpinocchio_default"]
-    if any(lib.glob("libboost_serialization.so*")):
-        libs.append("-lboost_serialization")
-    return ([_compiler(), "-O2", "-std=c++17", "-shared", "-fPIC", "-w"] + [f"-D{d}" for d in _DEFINES]
-            + [f"-I{prefix / 'include'}", f"-I{_eigen_include(prefix)}", str(SOURCE), "-o", str(output),
-               f"-L{lib}"] + libs + [f"-Wl,-rpath,{lib}"])
+    return {"cxx": _compiler(), "prefix": prefix, "lib": prefix / "lib", "eigen": _eigen_include(prefix)}
+
+
+def compile_commands(objdir: Path, tc: dict | None = None) -> list[tuple[str, list[str]]]:
+    """``(unit, command)`` for each translation unit, compiling ``SOURCE/unit`` into ``objdir``."""
+    tc = tc or _toolchain()
+    common = list(_FLAGS) + [f"-D{d}" for d in _DEFINES] + [f"-I{tc['prefix'] / 'include'}", f"-I{tc['eigen']}"]
+    return [(name, [tc["cxx"], opt, *common, "-c", str(SOURCE / name), "-o", str(objdir / (name + ".o"))])
+            for name, opt in UNITS]
+
+
+def link_command(objdir: Path, output: Path, tc: dict | None = None) -> list[str]:
+    """The command that links the objects into ``output``.  No rpath: the library is shared by every environment
+    with the same Pinocchio, and :func:`load` loads the current one's libpinocchio first."""
+    tc = tc or _toolchain()
+    libs = [f"-l{name[3:-3]}" for name in _libraries(tc["lib"])]
+    return [tc["cxx"], "-shared", "-fPIC", *[str(objdir / (name + ".o")) for name, _ in UNITS], "-o", str(output),
+            f"-L{tc['lib']}", *libs]
+
+
+@functools.lru_cache(maxsize=8)
+def _compiler_identity(cxx: str) -> str:
+    """``cxx --version``'s first line and its target: the compiler part of the cache key."""
+    out = []
+    for flag in ("--version", "-dumpmachine"):
+        try:
+            proc = subprocess.run([cxx, flag], capture_output=True, text=True, timeout=60)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            raise NativeUnavailableError(f"could not run the C++ compiler {cxx!r}: {exc}") from exc
+        if proc.returncode != 0:
+            raise NativeUnavailableError(f"the C++ compiler {cxx!r} failed on {flag} (exit {proc.returncode})")
+        out.append((proc.stdout.strip().splitlines() or [""])[0])
+    return " | ".join(out)
+
+
+def _read(path: Path) -> bytes:
+    try:
+        return path.read_bytes()
+    except OSError:
+        return b""
+
+
+def _abi_config(prefix: Path, eigen: Path) -> list[bytes]:
+    """What fixes the binary interface besides the version: Pinocchio's generated config header and the compile
+    definitions its CMake package exports, Eigen's and Boost's version headers."""
+    import pinocchio
+
+    parts = [f"pinocchio {pinocchio.__version__}".encode(), _read(prefix / "include" / "pinocchio" / "config.hpp")]
+    for f in sorted((prefix / "lib" / "cmake" / "pinocchio").glob("*argets.cmake")):
+        parts += [line.strip().encode() for line in _read(f).decode(errors="replace").splitlines()
+                  if "INTERFACE_COMPILE_DEFINITIONS" in line]
+    macros = _read(eigen / "Eigen" / "src" / "Core" / "util" / "Macros.h").decode(errors="replace")
+    parts += [line.encode() for line in macros.splitlines()
+              if line.startswith("#define EIGEN_") and "_VERSION " in line]
+    boost = _read(prefix / "include" / "boost" / "version.hpp").decode(errors="replace")
+    parts += [line.encode() for line in boost.splitlines() if line.startswith("#define BOOST_LIB_VERSION")]
+    return parts
+
+
+def cache_key() -> str:
+    """The hash naming the cached library: the sources, the commands (with the environment's paths taken out), the
+    compiler's version, and Pinocchio's version and ABI configuration.  Not the environment's path, so that every
+    venv with the same Pinocchio and compiler shares one build."""
+    tc = _toolchain()
+    key = hashlib.sha256()
+    for f in _sources():
+        key.update(f.name.encode() + b"\0" + f.read_bytes() + b"\0")
+    obj, out = Path("/OBJ"), Path("/OUT.so")
+    # most specific first: Eigen's folder is usually inside Pinocchio's prefix
+    subs = [(str(SOURCE), "<src>"), (str(tc["eigen"]), "<eigen>"), (str(tc["prefix"]), "<pinocchio>")]
+    for cmd in [c for _, c in compile_commands(obj, tc)] + [link_command(obj, out, tc)]:
+        text = " ".join(["<cxx>", *cmd[1:]])
+        for path, name in subs:
+            text = text.replace(path, name)
+        key.update(text.encode() + b"\0")
+    key.update(_compiler_identity(tc["cxx"]).encode() + b"\0")
+    for part in _abi_config(tc["prefix"], tc["eigen"]):
+        key.update(part + b"\0")
+    return key.hexdigest()[:16]
 
 
 def cache_dir() -> Path:
@@ -129,21 +229,89 @@ def cache_dir() -> Path:
 
 
 def library_path() -> Path:
-    """The cached library's path for this source, Pinocchio and compiler (its name is their hash)."""
-    import pinocchio
+    """The cached library's path for this source, Pinocchio and compiler (its name is :func:`cache_key`)."""
+    return cache_dir() / f"featloc_native_{cache_key()}.so"
 
-    key = hashlib.sha256()
-    key.update(SOURCE.read_bytes())
-    key.update(" ".join(build_command(Path("out.so"))).replace(str(SOURCE), "SOURCE").encode())  # not its folder
-    key.update(str(pinocchio.__version__).encode())
-    return cache_dir() / f"featloc_native_{key.hexdigest()[:16]}.so"
+
+def _cpus() -> int:
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def _say(verbose: bool, text: str) -> None:
+    if verbose:
+        print(f"featloc: {text}", file=sys.stderr, flush=True)
+
+
+def _tail(path: Path) -> str:
+    return "\n".join(_read(path).decode(errors="replace").strip().splitlines()[-15:])
+
+
+def _reap(proc: subprocess.Popen) -> tuple[int | None, float | None]:
+    """``(exit status or None while running, CPU seconds it used or None where unknown)``."""
+    if not hasattr(os, "wait4"):
+        return proc.poll(), None
+    try:
+        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
+    except ChildProcessError:  # already reaped
+        return proc.poll(), None
+    if pid == 0:
+        return None, None
+    proc.returncode = os.waitstatus_to_exitcode(status)
+    return proc.returncode, usage.ru_utime + usage.ru_stime
+
+
+def _compile_all(jobs: list[tuple[str, list[str]]], workdir: Path, verbose: bool, start: float) -> None:
+    """Run the compile commands at once (they are few: one per core or so) and wait for all, printing a line when
+    each starts and ends and a heartbeat every ``HEARTBEAT_S`` s; raises on the first failure, ending the others."""
+    running: dict[str, tuple[subprocess.Popen, float, Path]] = {}
+    total = len(jobs)
+    last_line = time.perf_counter()
+    try:
+        for i, (name, cmd) in enumerate(jobs, 1):
+            log = workdir / (name + ".log")
+            try:
+                with open(log, "w") as fh:
+                    proc = subprocess.Popen(cmd, stdout=fh, stderr=subprocess.STDOUT)
+            except OSError as exc:
+                raise NativeUnavailableError(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
+            running[name] = (proc, time.perf_counter(), log)
+            _say(verbose, f"[{i}/{total}] compiling {name}")
+        done = 0
+        while running:
+            time.sleep(0.1)
+            now = time.perf_counter()
+            for name, (proc, t0, log) in list(running.items()):
+                rc, cpu = _reap(proc)
+                if rc is None:
+                    continue
+                del running[name]
+                if rc != 0:
+                    raise NativeUnavailableError(f"compiling {name} failed (exit {rc}):\n{_tail(log)}")
+                done += 1
+                cpu_s = "" if cpu is None else f" ({cpu:.0f} s CPU)"
+                _say(verbose, f"[{done}/{total}] {name} compiled in {now - t0:.0f} s{cpu_s}")
+                last_line = now
+            if now - start > BUILD_TIMEOUT_S:
+                raise NativeUnavailableError(f"compiling the native kernels took over {BUILD_TIMEOUT_S} s; gave up")
+            if running and now - last_line >= HEARTBEAT_S:
+                _say(verbose, f"still compiling {', '.join(running)} ({now - start:.0f} s so far)")
+                last_line = now
+    finally:
+        for proc, _, _ in running.values():
+            proc.kill()
+            proc.wait()
 
 
 def build(verbose: bool = True) -> Path:
     """Compile the kernels if the cache has none for this configuration; returns the library's path.
 
-    Concurrent processes (batch workers) wait on a lock file instead of compiling twice; the library is
-    compiled to a temporary name and renamed into place, so a half-written file is never loaded."""
+    The translation units compile in parallel, then link.  Concurrent processes (batch workers) wait on a lock file
+    instead of compiling twice; the library is linked to a temporary name and renamed into place, so a half-written
+    file is never loaded."""
+    _sources()
     path = library_path()
     if path.is_file():
         return path
@@ -157,37 +325,47 @@ def build(verbose: bool = True) -> Path:
         try:
             import fcntl  # POSIX; elsewhere concurrent first builds just compile twice (the rename is atomic)
 
-            fcntl.flock(lock, fcntl.LOCK_EX)
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                _say(verbose, f"waiting for another process that is compiling the native kernels into {path.parent}")
+                fcntl.flock(lock, fcntl.LOCK_EX)
         except ImportError:
             pass
         if path.is_file():
             return path
-        fd, tmp = tempfile.mkstemp(suffix=".so", dir=path.parent)
-        os.close(fd)
-        cmd = build_command(Path(tmp))
-        if verbose:
-            print(f"featloc: compiling the native kernels once (a few minutes) into {path}", file=sys.stderr,
-                  flush=True)
+        tc = _toolchain()
+        workdir = Path(tempfile.mkdtemp(prefix=".build-", dir=path.parent))
+        tmp = workdir / "featloc_native.so"
+        _say(verbose, f"compiling the native kernels once ({len(UNITS)} files in parallel on {_cpus()} CPUs; about "
+             f"1 min on 2 idle cores) into {path}")
         start = time.perf_counter()
         try:
+            _compile_all(compile_commands(workdir, tc), workdir, verbose, start)
+            cmd = link_command(workdir, tmp, tc)
             try:
                 proc = subprocess.run(cmd, capture_output=True, text=True, timeout=BUILD_TIMEOUT_S)
-            except OSError as exc:
-                raise NativeUnavailableError(f"could not run the C++ compiler {cmd[0]!r}: {exc}") from exc
-            except subprocess.TimeoutExpired as exc:
-                raise NativeUnavailableError(f"compiling {SOURCE.name} took over {BUILD_TIMEOUT_S} s; "
-                                             "gave up") from exc
+            except (OSError, subprocess.TimeoutExpired) as exc:
+                raise NativeUnavailableError(f"linking the native kernels failed: {exc}") from exc
             if proc.returncode != 0:
                 tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
-                raise NativeUnavailableError(f"compiling {SOURCE.name} failed (exit {proc.returncode}):\n{tail}")
+                raise NativeUnavailableError(f"linking the native kernels failed (exit {proc.returncode}):\n{tail}")
             os.replace(tmp, path)
         finally:
-            if os.path.exists(tmp):
-                os.unlink(tmp)
-        if verbose:
-            print(f"featloc: native kernels built in {time.perf_counter() - start:.0f} s", file=sys.stderr,
-                  flush=True)
+            shutil.rmtree(workdir, ignore_errors=True)
+        _say(verbose, f"native kernels built in {time.perf_counter() - start:.0f} s")
     return path
+
+
+def _preload() -> None:
+    """Load the current environment's libpinocchio (and Boost.Serialization) globally: the cached library names
+    them without a path, so the loader takes the copies already in the process, whichever venv built it."""
+    lib = _pinocchio_prefix() / "lib"
+    for name in _libraries(lib):
+        try:
+            ctypes.CDLL(str(lib / name), mode=ctypes.RTLD_GLOBAL)
+        except OSError as exc:
+            raise NativeUnavailableError(f"loading {lib / name} failed: {exc}") from exc
 
 
 _D = ctypes.POINTER(ctypes.c_double)
@@ -215,7 +393,9 @@ def load():
         if "error" in _state:
             raise _state["error"]
         try:
-            lib = ctypes.CDLL(str(build()))
+            path = build()
+            _preload()
+            lib = ctypes.CDLL(str(path))
             for name, (res, args) in _SIGNATURES.items():
                 fn = getattr(lib, name)
                 fn.restype, fn.argtypes = res, args

@@ -83,8 +83,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     ``"auto"`` (default): geometric unless geometry cannot see the features (only some joints measured, or a
     given sequence with a change between modes of one angle: a friction change), then the relaxation.  With
     the geometric stage, a feature's position is the corner of the reconstructed surface, and its time the
-    localization's when that agrees with the geometric time within their standard errors (else the geometric
-    one; ``result.choice`` says which, per feature).
+    localization's unless that fit failed (:func:`with_geometry`; ``result.choice`` says which, per feature).
     """
     start = time.perf_counter()
     if method not in ("auto", "geometric", "relaxation"):
@@ -228,17 +227,23 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     return result
 
 
-def with_geometry(loc: LocalizationResult, geo, dt: float, k: float = 3.0) -> tuple[LocalizationResult, str]:
+def with_geometry(loc: LocalizationResult, geo, dt: float, k: float = 5.0, margin: int = 5
+                  ) -> tuple[LocalizationResult, str]:
     """The localization with each feature's position taken from the reconstructed surface (the corner where
-    the fitted contact lines meet, independent of the model's drift along the trace), and its time kept where
-    it agrees with the geometric time within ``k`` combined standard errors (plus one sample), else replaced
-    by the geometric time.  Returns ``(result, choice)``, ``choice`` naming the source of each time."""
+    the fitted contact lines meet, independent of the model's drift along the trace), and its time kept unless
+    the fit failed: not converged, or more than ``k`` combined standard errors plus ``margin`` samples from
+    the geometric time; then the geometric time.  Returns ``(result, choice)``, naming the source of each time.
+
+    Why the localization's time by default: at a convex corner the tip rolls over the edge, and the geometric
+    time (where the path crosses the bisector) is the least certain part of the geometric fit (on the
+    Section III ledge at 0.005 rad: -5.5, -10.4 and -11.9 ms on three seeds where the localization gave -1.8,
+    -1.6 and -1.6 ms), while the corner's position is its most certain part."""
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
     for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
         sl = f.time_std if np.isfinite(f.time_std) else np.inf
-        agree = loc.converged and abs(f.time - tg) <= k * math.hypot(sg, min(sl, 1e3)) + dt
+        agree = loc.converged and abs(f.time - tg) <= k * math.hypot(sg, min(sl, 1e3)) + margin * dt
         time, time_std = (f.time, f.time_std) if agree else (float(tg), float(sg))
         choice.append("localization" if agree else "geometric")
         features.append(dataclasses.replace(f, time=time, time_std=time_std, position=np.asarray(pg, float),

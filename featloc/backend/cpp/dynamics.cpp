@@ -1,91 +1,29 @@
-// featloc native kernels: the RK4 loops of the hybrid trajectory, the linearizations (D1f, D2f, D1^2f) and the
-// adjoint sweeps, in C++ on Pinocchio's C++ API.  A line-by-line port of featloc/model/dynamics.py (ModeDynamics,
-// FlightDynamics), featloc/model/hybrid.py (_integrate) and featloc/estimation/adjoints.py (the backward sweep and Phi); the
-// Python code stays the reference, and tests/test_native.py compares the two to rounding.
-//
-// Called through ctypes (featloc/backend/native.py) on C-contiguous float64 arrays; every matrix is row-major.
-// Mode parameters: [contact, tangent(3), normal(3), mu, eps, beta, gravity_compensation, kp(n), gain(n)].
+// featloc native kernels: the mode vector field f (dynamics.py: ModeDynamics._solve, FlightDynamics._solve), one
+// segment's RK4 (hybrid.py: _integrate's inner loop), the linearizations D1f, D2f and D1^2f (dynamics.py:
+// _accel_jacobians, second_derivative) and the threaded sweep over a segment's states (adjoints.py:
+// _segment_linearizations).  Every Pinocchio algorithm is called with the argument types that libpinocchio is
+// instantiated for (PINOCCHIO_ENABLE_TEMPLATE_INSTANTIATION), so none of them is compiled here.
+#include "robot.hpp"
 
-#if __has_include(<pinocchio/multibody/model.hpp>)  // Pinocchio 3
-#include <pinocchio/multibody/model.hpp>
-#include <pinocchio/multibody/data.hpp>
-#include <pinocchio/serialization/model.hpp>
-#else  // Pinocchio 4: umbrella headers
-#include <pinocchio/multibody.hpp>
-#include <pinocchio/serialization.hpp>
-#endif
-#include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/aba-derivatives.hpp>
+#include <pinocchio/algorithm/aba.hpp>
 #include <pinocchio/algorithm/crba.hpp>
 #include <pinocchio/algorithm/frames.hpp>
 #include <pinocchio/algorithm/jacobian.hpp>
-#include <pinocchio/algorithm/kinematics.hpp>
 #include <pinocchio/algorithm/kinematics-derivatives.hpp>
-#include <pinocchio/algorithm/rnea.hpp>
+#include <pinocchio/algorithm/kinematics.hpp>
 #include <pinocchio/algorithm/rnea-derivatives.hpp>
+#include <pinocchio/algorithm/rnea.hpp>
 
+#include <algorithm>
 #include <cmath>
 #include <exception>
-#include <stdexcept>
-#include <string>
 #include <thread>
 #include <vector>
 
+namespace featloc_native {
+
 namespace {
-
-using Eigen::Index;
-using Vec = Eigen::VectorXd;
-using Vec3 = Eigen::Vector3d;
-using Mat = Eigen::MatrixXd;
-using RMat = Eigen::Matrix<double, Eigen::Dynamic, Eigen::Dynamic, Eigen::RowMajor>;
-using MapV = Eigen::Map<Vec>;
-using CMapV = Eigen::Map<const Vec>;
-using MapR = Eigen::Map<RMat>;
-using CMapR = Eigen::Map<const RMat>;
-constexpr auto LWA = pinocchio::LOCAL_WORLD_ALIGNED;
-
-thread_local std::string g_error;
-
-struct Robot {
-  pinocchio::Model model, model_ng;  // model_ng: gravity-free copy for M^-1 J^T w by ABA at zero velocity
-  pinocchio::FrameIndex fid = 0;
-  int n = 0;
-  int hessian = 2;  // how d(J e_j)/dq is formed: see choose_hessian_form
-};
-
-// Per-thread buffers (the 'data' of the model/data split).
-struct Work {
-  pinocchio::Data data, data_ng;
-  Vec zero, tau, a0, b, a;
-  pinocchio::Data::Matrix6x J6;
-  Eigen::Matrix<double, 3, Eigen::Dynamic> J, v_dq, a_dq, a_dv, a_da, dJv;
-  Mat Minv, dR_dq, dR_dv, dJTw, R, MinvR, sol, G;
-  Vec dc, ej;
-  std::vector<Eigen::Matrix<double, 3, Eigen::Dynamic>> dJ;  // d(J e_j)/dq, j = 0..n-1
-  Eigen::LLT<Mat> llt;
-  pinocchio::Data::Tensor3x H;
-  Eigen::Matrix<double, 3, Eigen::Dynamic> Jp;
-  double denom = 1.0;
-  explicit Work(const Robot& r)
-      : data(r.model), data_ng(r.model_ng), zero(Vec::Zero(r.n)), tau(r.n), a0(r.n), b(r.n), a(r.n),
-        J6(6, r.n), J(3, r.n), v_dq(3, r.n), a_dq(3, r.n), a_dv(3, r.n), a_da(3, r.n),
-        dJv(3, r.n), Minv(r.n, r.n), dR_dq(r.n, r.n), dR_dv(r.n, r.n), dJTw(r.n, r.n),
-        R(r.n, 2 * r.n + 1), MinvR(r.n, 2 * r.n + 1), sol(r.n, 2 * r.n + 1), G(r.n, r.n), dc(2 * r.n + 1),
-        ej(Vec::Zero(r.n)), dJ(r.n, Eigen::Matrix<double, 3, Eigen::Dynamic>(3, r.n)), llt(r.n), H(6, r.n, r.n),
-        Jp(3, r.n) {}
-};
-
-struct Mode {
-  bool contact, gravity;
-  Vec3 t, nrm;
-  double mu, eps, beta;
-  Vec kp, gain;
-  Mode(const double* p, int n)
-      : contact(p[0] != 0.0), gravity(p[10] != 0.0), t(p[1], p[2], p[3]), nrm(p[4], p[5], p[6]), mu(p[7]),
-        eps(p[8]), beta(p[9]), kp(CMapV(p + 11, n)), gain(CMapV(p + 11 + n, n)) {}
-};
-
-void symmetrize_upper(Mat& M) { M.triangularView<Eigen::StrictlyLower>() = M.transpose(); }
 
 // tau_c(q, v, t) without the gravity compensation: a compensated mode pairs the gravity-free model's h(q, v) with
 // it, since tau_c - h = kp (q_d - q) - (kd + D) v - h_ng when tau_c carries + g(q) (one pass fewer).
@@ -113,7 +51,7 @@ void tip_kinematics(const Robot& r, Work& w, const Vec& q, const Vec& v, Vec3& v
 
 // M(q)^-1 through the Cholesky factor of CRBA's M (n is small: the solves cost less than a second ABA).
 void mass_factor(const Robot& r, Work& w, const Vec& q) {
-  w.Minv = pinocchio::crba(r.model, w.data, q);
+  w.Minv = pinocchio::crba(r.model, w.data, CRef(q));
   symmetrize_upper(w.Minv);
   w.llt.compute(w.Minv);
 }
@@ -135,7 +73,7 @@ void accel(const Robot& r, const Mode& md, Work& w, const Vec& q, const Vec& v, 
   controller_torque(r, md, w, q, v, qd);
   if (!md.contact) {
     if (md.gravity) w.tau += pinocchio::computeGeneralizedGravity(r.model, w.data, q);
-    w.a = pinocchio::aba(r.model, w.data, q, v, w.tau);
+    w.a = pinocchio::aba(r.model, w.data, CRef(q), CRef(v), CRef(w.tau));
     return;
   }
   Vec3 vel, gamma;
@@ -197,10 +135,11 @@ void configuration_terms(const Robot& r, Work& w, const Vec& q) {
   w.Minv = w.llt.solve(Mat::Identity(r.n, r.n));
 }
 
+}  // namespace
+
 // Which way of forming d(J e_j)/dq this robot uses: the one-pass Hessian form in the index order that matches
 // the pass-per-joint reference at a few configurations (0 or 1), else the reference itself (2).
-int choose_hessian_form(Robot& r) {
-  Work w(r);
+int choose_hessian_form(Robot& r, Work& w) {
   std::vector<Eigen::Matrix<double, 3, Eigen::Dynamic>> ref;
   for (int form = 0; form < 2; ++form) {
     bool ok = true;
@@ -221,6 +160,8 @@ int choose_hessian_form(Robot& r) {
   return 2;
 }
 
+namespace {
+
 // (a, da/dq, da/dv, da/dt) by implicit differentiation of the KKT system (dynamics.py: _accel_jacobians);
 // `reuse`: configuration_terms were computed at this q.
 void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, const Vec& v, const double* qd,
@@ -235,7 +176,7 @@ void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, cons
       w.tau += pinocchio::computeGeneralizedGravity(r.model, w.data, q);
       pinocchio::computeGeneralizedGravityDerivatives(r.model, w.data, q, w.G);
     }
-    w.a = pinocchio::aba(r.model, w.data, q, v, w.tau);
+    w.a = pinocchio::aba(r.model, w.data, CRef(q), CRef(v), CRef(w.tau));
     pinocchio::computeABADerivatives(r.model, w.data, q, v, w.tau);
     w.Minv = w.data.Minv;
     symmetrize_upper(w.Minv);
@@ -377,78 +318,15 @@ void parallel_for(int count, int threads, F&& body) {
     if (e) std::rethrow_exception(e);
 }
 
-struct Handle {
-  Robot robot;
-  std::vector<Work> works;  // one per thread
-};
-
-Work& work(Handle* h, int t) {
-  while (static_cast<int>(h->works.size()) <= t) h->works.emplace_back(h->robot);
-  return h->works[t];
-}
-
-// What every per-mode entry point starts from: the robot, its sizes, the mode's parameters, thread 0's buffers.
-struct Call {
-  Handle* h;
-  const Robot& r;
-  const int n, nx;
-  const Mode md;
-  Work& w;
-  Call(void* hp, const double* mode)
-      : h(static_cast<Handle*>(hp)), r(h->robot), n(r.n), nx(2 * r.n), md(mode, r.n), w(work(h, 0)) {}
-};
-
-template <class F>
-int guarded(F&& body) {
-  try {
-    return body();
-  } catch (const std::exception& e) {
-    g_error = e.what();
-  } catch (...) {
-    g_error = "unknown C++ exception";
-  }
-  return -1;
-}
-
 }  // namespace
 
-extern "C" {
+}  // namespace featloc_native
 
-const char* fl_last_error() { return g_error.c_str(); }
-
-void* fl_robot_new(const char* serialized, long tip_frame_id) {
-  Handle* h = nullptr;
-  const int rc = guarded([&] {
-    h = new Handle();
-    h->robot.model.loadFromString(std::string(serialized));
-    h->robot.model_ng = h->robot.model;
-    h->robot.model_ng.gravity.setZero();
-    h->robot.fid = static_cast<pinocchio::FrameIndex>(tip_frame_id);
-    h->robot.n = h->robot.model.nv;
-    if (h->robot.model.nq != h->robot.model.nv) throw std::runtime_error("native kernels need nq == nv");
-    if (tip_frame_id < 0 || tip_frame_id >= static_cast<long>(h->robot.model.nframes))
-      throw std::runtime_error("tip frame id out of range");
-    h->robot.hessian = choose_hessian_form(h->robot);
-    work(h, 0);
-    return 0;
-  });
-  if (rc != 0) {
-    delete h;
-    return nullptr;
-  }
-  return h;
-}
-
-void fl_robot_free(void* h) { delete static_cast<Handle*>(h); }
-
-long fl_robot_nv(void* h) { return static_cast<Handle*>(h)->robot.n; }
-
-// 0/1: d(J e_j)/dq from the kinematic Hessian (in one index order or the other), 2: one pass per joint.
-long fl_robot_hessian_form(void* h) { return static_cast<Handle*>(h)->robot.hessian; }
+using namespace featloc_native;
 
 // One mode's acceleration and its Jacobians at a single state (tests; the Python path's counterpart).
-int fl_point(void* hp, const double* mode, const double* x, const double* qd, const double* qd_dot, double* f,
-             double* A, double* ft, double* T, int central, double fd_step) {
+FL_API int fl_point(void* hp, const double* mode, const double* x, const double* qd, const double* qd_dot,
+                    double* f, double* A, double* ft, double* T, int central, double fd_step) {
   return guarded([&] {
     Call c(hp, mode);
     accel(c.r, c.md, c.w, CMapV(x, c.n), CMapV(x + c.n, c.n), qd);
@@ -467,9 +345,9 @@ int fl_point(void* hp, const double* mode, const double* x, const double* qd, co
 // xr_nodes (m, nx) and xr_mid (m-1, nx) may be null (no cost), Q (nx) the cost's weights.  Fills X and F
 // (m, nx) and adds the segment's cost to *J; Jsteps (m - 1, may be null) receives each step's share, the terms
 // *J sums in order.  Returns 0, 1 when the state became non-finite, -1 on error.
-int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const double* qd_nodes,
-                const double* qd_mid, const double* x0, const double* xr_nodes, const double* xr_mid,
-                const double* Q, double* X, double* F, double* J, double* Jsteps) {
+FL_API int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const double* qd_nodes,
+                       const double* qd_mid, const double* x0, const double* xr_nodes, const double* xr_mid,
+                       const double* Q, double* X, double* F, double* J, double* Jsteps) {
   return guarded([&] {
     Call c(hp, mode);
     const Robot& r = c.r;
@@ -519,8 +397,9 @@ int fl_simulate(void* hp, const double* mode, long m, const double* nodes, const
 
 // D1f and D2f at `count` states X (count, nx) with their desired q and qdot; optionally D1^2a (count, n, nx, nx).
 // Runs on `threads` threads, each with its own Pinocchio Data (adjoints.py: _segment_linearizations).
-int fl_linearize(void* hp, const double* mode, long count, const double* X, const double* qd, const double* qd_dot,
-                 double* A, double* ft, double* T, int central, double fd_step, int threads) {
+FL_API int fl_linearize(void* hp, const double* mode, long count, const double* X, const double* qd,
+                        const double* qd_dot, double* A, double* ft, double* T, int central, double fd_step,
+                        int threads) {
   return guarded([&] {
     Call c(hp, mode);
     Handle* h = c.h;
@@ -544,82 +423,3 @@ int fl_linearize(void* hp, const double* mode, long count, const double* X, cons
     return 0;
   });
 }
-
-// Backward RK4 sweep of psi (eq. 6) and, when T_nodes is not null, Omega (eq. 16) through one segment, for the
-// quadratic cost with weights Q.  psi (nx) and Om (nx, nx) are updated in place from the segment's end to its
-// start (adjoints.py: sensitivities' backward loop).
-int fl_backward(long m, int nx, const double* h, const double* A_nodes, const double* A_mid, const double* T_nodes,
-                const double* T_mid, const double* e_nodes, const double* e_mid, const double* Q, double* psi,
-                double* Om) {
-  return guarded([&] {
-    const int n = nx / 2;
-    const bool hess = T_nodes != nullptr;
-    const CMapV Qv(Q, nx);
-    MapV p(psi, nx);
-    MapR O(Om, nx, nx);
-    Vec pv = p, k1(nx), k2(nx), k3(nx), k4(nx), ps(nx);
-    Mat Ov = O, K1(nx, nx), K2(nx, nx), K3(nx, nx), K4(nx, nx), Os(nx, nx), L(nx, nx);
-    const size_t sa = static_cast<size_t>(nx) * nx, st = static_cast<size_t>(n) * nx * nx;
-    auto g_psi = [&](const Vec& pp, const double* A, const double* e, Vec& out) {
-      out = -Qv.cwiseProduct(CMapV(e, nx)) - CMapR(A, nx, nx).transpose() * pp;
-    };
-    auto g_Om = [&](const Vec& pp, const Mat& OO, const double* A, const double* T, Mat& out) {
-      const CMapR Am(A, nx, nx);
-      L.setZero();
-      for (int j = 0; j < n; ++j) L += pp[n + j] * CMapR(T + j * sa, nx, nx);
-      out = -L - Am.transpose() * OO - OO * Am;
-      out.diagonal() -= Qv;
-    };
-    for (long k = m - 2; k >= 0; --k) {
-      const double hk = h[k];
-      const double *An = A_nodes + (k + 1) * sa, *Am = A_mid + k * sa, *A0 = A_nodes + k * sa;
-      const double *en = e_nodes + (k + 1) * nx, *em = e_mid + k * nx, *e0 = e_nodes + k * nx;
-      g_psi(pv, An, en, k1);
-      if (hess) g_Om(pv, Ov, An, T_nodes + (k + 1) * st, K1);
-      ps = pv - 0.5 * hk * k1;
-      g_psi(ps, Am, em, k2);
-      if (hess) {
-        Os = Ov - 0.5 * hk * K1;
-        g_Om(ps, Os, Am, T_mid + k * st, K2);
-      }
-      ps = pv - 0.5 * hk * k2;
-      g_psi(ps, Am, em, k3);
-      if (hess) {
-        Os = Ov - 0.5 * hk * K2;
-        g_Om(ps, Os, Am, T_mid + k * st, K3);
-      }
-      ps = pv - hk * k3;
-      g_psi(ps, A0, e0, k4);
-      if (hess) {
-        Os = Ov - hk * K3;
-        g_Om(ps, Os, A0, T_nodes + k * st, K4);
-        Ov -= hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4);
-      }
-      pv -= hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4);
-    }
-    p = pv;
-    if (hess) O = Ov;
-    return 0;
-  });
-}
-
-// State transition over one segment by forward RK4 on the linearization (adjoints.py: segment_transition).
-int fl_transition(long m, int nx, const double* h, const double* A_nodes, const double* A_mid, double* Phi) {
-  return guarded([&] {
-    const size_t sa = static_cast<size_t>(nx) * nx;
-    Mat P = Mat::Identity(nx, nx), K1(nx, nx), K2(nx, nx), K3(nx, nx), K4(nx, nx);
-    for (long j = 0; j + 1 < m; ++j) {
-      const double hj = h[j];
-      const CMapR A0(A_nodes + j * sa, nx, nx), Am(A_mid + j * sa, nx, nx), A1(A_nodes + (j + 1) * sa, nx, nx);
-      K1.noalias() = A0 * P;
-      K2.noalias() = Am * (P + 0.5 * hj * K1);
-      K3.noalias() = Am * (P + 0.5 * hj * K2);
-      K4.noalias() = A1 * (P + hj * K3);
-      P += hj / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4);
-    }
-    MapR(Phi, nx, nx) = P;
-    return 0;
-  });
-}
-
-}  // extern "C"
