@@ -48,6 +48,7 @@ def _steps(K, m):
 
 @pytest.mark.parametrize("K,noisy,partial,substeps", [(1, False, False, 8), (2, False, False, 8), (2, True, False, 4),
                                                       (2, False, True, 4), (4, True, False, 4)])
+@pytest.mark.slow
 def test_gradient_matches_finite_differences(ledge, ledge_trace, K, noisy, partial, substeps):
     pb, p = _problem(ledge, ledge_trace, K, noisy, partial, substeps)
     _, res = pb.derivatives(p, hessian=False)
@@ -58,6 +59,7 @@ def test_gradient_matches_finite_differences(ledge, ledge_trace, K, noisy, parti
 
 @pytest.mark.parametrize("K,noisy,partial,substeps", [(1, False, False, 2), (2, True, False, 2), (2, False, True, 2),
                                                       (4, False, False, 8)])
+@pytest.mark.slow
 def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, noisy, partial, substeps):
     """Every Hessian entry against central differences of the adjoint gradient.
 
@@ -84,6 +86,7 @@ def test_hessian_matches_finite_differences_of_gradient(ledge, ledge_trace, K, n
     assert np.max(np.abs(fast - res.hess)) < 1e-4 * scale
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("K", [0, 2])
 def test_initial_state_derivatives(ledge, ledge_trace, K):
     """With x0 among the parameters: D_x0 J = psi(t0) and the x0 blocks of the Hessian (Omega(t0),
@@ -165,6 +168,7 @@ def test_integrations_do_not_grow_with_impulses(ledge, ledge_trace, backend):
         assert counter.steps - grid_after <= K  # the impulse times' own nodes, nothing that grows faster
 
 
+@pytest.mark.slow
 def test_huber_gradient_and_hessian_match_finite_differences(ledge, ledge_trace):
     """The robust pseudo-Huber cost (featloc.loss): D1 l and D1^2 l enter psi and Omega; thresholds well inside
     the residuals' spread so that most of the trace is in the non-quadratic regime.  Its sharper integrand

@@ -26,6 +26,7 @@ def fit(ledge, ledge_trace):
     return featloc.localize(ledge, trace, tau0=truth.tau + np.array([0.01, -0.01])), truth
 
 
+@pytest.mark.slow
 def test_result_answers_to_scipy_names(fit):
     res, _ = fit
     assert res.success is res.converged and res.nit == res.iterations and res.message == res.reason
@@ -36,6 +37,7 @@ def test_result_answers_to_scipy_names(fit):
     assert res.hess is res.hessian and res.hess.shape == (res.x.size, res.x.size)
 
 
+@pytest.mark.slow
 def test_detector_relaxes_once_and_predicts_with_several_thresholds(ledge, ledge_trace, monkeypatch):
     trace, truth = ledge_trace
     calls = []
@@ -84,6 +86,7 @@ def test_bundled_data_is_found():
         bundled_path("meshes", "x")
 
 
+@pytest.mark.slow
 def test_backend_by_argument(ledge, ledge_trace):
     trace, truth = ledge_trace
     assert resolve("python", ledge.robot) is PYTHON

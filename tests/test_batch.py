@@ -150,11 +150,13 @@ def test_failures_are_reported_not_written(folder, tmp_path):
     assert "broken" in (out / "summary.csv").read_text()
 
 
+@pytest.mark.slow
 def test_process_pool(folder, tmp_path):
     s = run_batch(folder, tmp_path / "out", workers=2, quiet=True, task=fake_task)
     assert [r["status"] for r in s.rows] == ["ok", "ok"]
 
 
+@pytest.mark.slow
 def test_process_pool_single_threaded_blas(folder, tmp_path, monkeypatch):
     """Pool workers start with one OpenBLAS/OpenMP/MKL thread (unless the user set the variable); the parent's
     environment is left as it was."""

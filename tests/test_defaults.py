@@ -51,6 +51,7 @@ def test_auto_is_the_default_and_is_recorded(ledge, ledge_trace):
         MeasurementSpec(smoothing_sigma="lots")
 
 
+@pytest.mark.slow
 def test_noisy_trace_converges_with_the_shipped_scenario_unchanged(ledge, ledge_trace):
     """The issue's case: sigma = 0.05 rad, `featloc localize` with the scenario as shipped."""
     trace, truth = featloc.simulate_trace(ledge, ledge.simulation.tau, noise=0.05, seed=3)

@@ -42,6 +42,7 @@ def flat_only(open_ledge):
     return detect(open_ledge, trace, method="relaxation"), trace
 
 
+@pytest.mark.slow
 def test_noise_free_ledge(clean):
     res, _, truth = clean
     assert res.sequence == TRUE_SEQ and not res.sequence_given
@@ -55,6 +56,7 @@ def test_noise_free_ledge(clean):
     assert res.relaxation.converged, res.relaxation.message  # (timing is benchmarks/detect.py's)
 
 
+@pytest.mark.slow
 def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstruction(open_ledge, ledge_trace):
     """No sequence, no method: the geometric stage proposes the sequence and tau0 (no relaxation runs), the
     localization refines the times, the positions are the reconstructed surface's corners."""
@@ -90,6 +92,7 @@ def test_geometry_blind_cases_use_the_relaxation(ledge):
         detect(ledge, simulate_trace(ledge, ledge.simulation.tau)[0], method="magic")
 
 
+@pytest.mark.slow
 def test_noisy_ledge(open_ledge, ledge_trace):
     """sigma = 0.005 rad, Gaussian smoothing of 5 samples (paper Sec. III), by the relaxation."""
     trace, truth = ledge_trace
@@ -102,12 +105,14 @@ def test_noisy_ledge(open_ledge, ledge_trace):
     assert np.all(np.abs(res.localization.tau - truth.tau) < 0.01), res.localization.tau
 
 
+@pytest.mark.slow
 def test_flat_only_trace_has_no_feature(flat_only):
     res, _ = flat_only
     assert res.sequence == ("flat",)
     assert res.tau0.size == 0 and res.localization.converged and res.localization.features == []
 
 
+@pytest.mark.slow
 def test_given_sequence_is_kept(ledge, clean):
     """With the scenario's sequence, detection keeps it and only estimates the impulse times."""
     _, trace, truth = clean
@@ -136,6 +141,7 @@ def test_mode_segments_fills_ambiguous_stretches_and_merges_short_runs():
     assert seq == ("b", "a", "b") and np.allclose(sw, [0.040, 0.080])
 
 
+@pytest.mark.slow
 def test_bic_selects_the_number_of_features(open_ledge, clean, flat_only):
     det_flat, flat_trace = flat_only
     det_ledge, ledge_trace, _ = clean
@@ -149,6 +155,7 @@ def test_bic_selects_the_number_of_features(open_ledge, clean, flat_only):
     assert ledge.table[2].rss < 1e-2 * ledge.table[0].rss and flat.table[0].rss < 1.0
 
 
+@pytest.mark.slow
 def test_cli_detect(tmp_path, flat_only):
     """``featloc detect`` on a scenario without [features] sequence: JSON with the hypothesis and the fit."""
     _, trace = flat_only
@@ -242,6 +249,7 @@ def test_refine_start_chooses_per_feature_among_the_candidate_times(ledge, ledge
     assert not changed2 and np.allclose(tau2, tau) and cost2 == pytest.approx(cost)
 
 
+@pytest.mark.slow
 def test_given_sequence_start_from_the_schedule(ledge, ledge_trace):
     """With a given sequence the nearest schedule is one of the first guesses, and the chosen start is at
     least as cheap as every hypothesis."""

@@ -57,6 +57,7 @@ def test_noise_free_converges_to_truth(noise_free_result):
     assert [(f.from_mode, f.to_mode) for f in res.features] == [("flat", "slope"), ("slope", "flat")]
 
 
+@pytest.mark.slow
 def test_noisy_trace_converges(ledge, ledge_trace):
     """sigma = 0.005 rad, smoothed (sigma_G = 5 samples) and splined: converges, within 10 ms of the truth
     (seed 4 gives 7 ms on the first corner: the noisy accuracy is worse than the paper's, see issue 3)."""
@@ -149,6 +150,7 @@ def test_no_impulse_hypothesis(ledge):
     assert res.cost < 1e-3
 
 
+@pytest.mark.slow
 def test_demo_end_to_end(tmp_path, capsys):
     """The README's main job: detection + localization of the noisy ledge, files written."""
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
@@ -236,6 +238,7 @@ def _stress_case(ledge, seed: int):
     return sc, trace, truth.delta + 0.05 * np.sign(truth.delta)
 
 
+@pytest.mark.slow
 def test_quasi_newton_steps_do_not_jump_in_tau(ledge):
     """Stress study, seed 1035: one quasi-Newton step (indefinite Hessian) moved tau_2 by 83 ms onto tau_1 and
     the run ended with the two pressed together.  Such steps are now capped in tau like a steepest-descent
@@ -248,6 +251,7 @@ def test_quasi_newton_steps_do_not_jump_in_tau(ledge):
     assert quasi and all(moves[i] <= 0.02 * 0.38 * (1 + 1e-9) for i in quasi)
 
 
+@pytest.mark.slow
 def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     """Stress study, seed 1060: the joint fit of (tau, delta, x0) crawls along a stiff direction of x0 (its
     gradient stays at 1 .. 500 while J changes by 1e-6 per iteration) and reaches the iteration limit.  The
@@ -277,6 +281,7 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
         assert abs((pb.cost(p + e) - pb.cost(p - e)) / 2e-5) < 1e-3
 
 
+@pytest.mark.slow
 def test_continuation_in_the_smoothing_escapes_the_start(ledge):
     """Stress study, seed 1003 (sigma = 0.1 rad): the plain fit from tau0 = (0.270, 0.350) leaves tau_1 at
     +25.9 ms, near its start; fitting the trace smoothed with sigma_G = 15 samples first brings it within 5 ms."""

@@ -62,6 +62,7 @@ def test_surface_chains_are_convex():
         assert np.all(np.diff(slopes) <= 1e-12)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("robot, model", [("finger3r", "chamfer"), ("omni", "flight")])
 def test_ledge_regression(robot, model):
     """MuJoCo ledge trace (noise-free) -> featloc detection + localization with ``convex="auto"`` within the
@@ -91,6 +92,7 @@ def test_ledge_regression(robot, model):
     assert np.all(pos_err <= 1e-3), pos_err
 
 
+@pytest.mark.slow
 def test_bump_omni_from_detection():
     """The Omni's bump from detection alone: its tip flies off both convex corners, and the cost-scored first
     guess alone does not lead to convergence there (seen: a stall; detection then fits its next hypothesis).

@@ -168,6 +168,7 @@ def test_first_segment_reuse_is_exact(problem_pair):
     assert pbx.trajectory(q, ws).cost != pb.trajectory(p, ws).cost
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("accurate", [False, True])
 def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):
     pb, p = problem_pair
@@ -267,6 +268,7 @@ echo "end $unit $(date +%s.%N)" >> "$FAKE_LOG"
 """
 
 
+@pytest.mark.slow
 def test_build_compiles_in_parallel_with_progress(tmp_path, monkeypatch, capsys):
     """The translation units compile at once, then link; each start and end is a line on stderr, with a
     heartbeat while they run; a failing unit is named, ends the build and leaves nothing in the cache."""

@@ -105,6 +105,7 @@ def test_mode_separation():
     assert np.all(np.isinf(mode_separation(F[:, :1], np.ones(4))))
 
 
+@pytest.mark.slow
 def test_relaxation_prefers_the_true_mode_on_a_short_trace(short_problem, ledge):
     """On [0.2, 0.28] s the slope mode is active after 0.247 s: its weight must rise there, and the impulse input
     must peak at the corner.  (At the optimum the weight stays near 0.3: just after the corner the two modes'
@@ -215,6 +216,7 @@ def noisy_ledge(ledge):
     return sc, trace, truth
 
 
+@pytest.mark.slow
 def test_relax_converges_on_the_noisy_ledge_trace(noisy_ledge):
     """The issue's case: the 0.38 s trace (380 intervals) reaches a stationary point of the exact discrete
     problem: the Gauss-Newton model predicts < 1e-6 relative decrease, the exact projected gradient fell by more
@@ -233,6 +235,7 @@ def test_relax_converges_on_the_noisy_ledge_trace(noisy_ledge):
     assert np.max(np.abs(cold.weights - res.weights)) < 0.05
 
 
+@pytest.mark.slow
 def test_relax_options_are_validated(short_problem, ledge):
     _, ref = short_problem
     with pytest.raises(RelaxationError, match="max_iter"):

@@ -35,6 +35,7 @@ def files(ledge_trace, tmp_path_factory):
     return d, truth
 
 
+@pytest.mark.slow
 def test_monte_carlo_and_control_figures(tmp_path):
     sig = np.array([0.0, 0.005, 0.01, 0.02])
     sd = np.column_stack((0.08 * sig, 0.12 * sig)) + 1e-5
@@ -59,6 +60,7 @@ def test_progress_quiet():
     assert list(report.progress(range(3), quiet=True, desc="x")) == [0, 1, 2]
 
 
+@pytest.mark.slow
 def test_report_with_tau0(files, tmp_path, capsys):
     d, truth = files
     out = tmp_path / "rep"
@@ -93,6 +95,7 @@ def test_report_without_detection_requires_tau0(files, tmp_path, monkeypatch, ca
     assert not (tmp_path / "r" / "index.html").exists()
 
 
+@pytest.mark.slow
 def test_report_uses_detection_when_available(files, tmp_path, monkeypatch, capsys):
     d, truth = files
     calls = []

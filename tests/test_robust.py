@@ -28,6 +28,7 @@ def test_add_outliers_is_deterministic_and_sized(noisy):
         add_outliers(trace, 1.5, 0.2)
 
 
+@pytest.mark.slow
 def test_huber_keeps_the_error_within_twice_the_clean_case(noisy):
     """With this seed the quadratic fit of the outlier trace fails (measured: not converged, tau2 off by 12 ms);
     the pseudo-Huber fit stays at the clean error (measured 0.58 / 1.86 ms vs 0.89 / 1.77 ms)."""

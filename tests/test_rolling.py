@@ -65,6 +65,7 @@ def _truth_trace(scenario, kind, split):
     return simulate_trace(rolled.scenario, tau_r, sequence=rolled.sequence)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind, split", [("chamfer", (-0.006, 0.006)), ("flight", (0.0, 0.015))])
 def test_convex_corner_models_recover_their_own_truth(finger, kind, split):
     """From one first guess per corner (a kink's, 3 ms late), the model finds both switches of the convex
@@ -89,6 +90,7 @@ def test_convex_corner_models_recover_their_own_truth(finger, kind, split):
     assert abs(res.features[0].time - truth.tau[0]) < 3e-4
 
 
+@pytest.mark.slow
 def test_auto_keeps_the_better_model(finger):
     """``auto`` picks the flight on a flight's trace, and the kink on a noisy kink's (the corner models' extra
     parameters do not pay there, by BIC; on a noise-free trace of the kink model itself BIC has no noise to
@@ -128,6 +130,7 @@ def test_scenario_file_sets_the_convex_model(tmp_path):
         load_scenario(tmp_path / "bad.toml")
 
 
+@pytest.mark.slow
 def test_cli_convex_option(finger, tmp_path):
     """``featloc localize --convex chamfer``: the JSON has the chamfered sequence and one feature per corner."""
     import json

@@ -21,6 +21,7 @@ KINDS = {"ledge": 2, "bump": 4, "hole": 4, "friction": 1}
 CASES = [(k, r) for r in ("finger3r", "omni") for k in KINDS]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind,robot", CASES)
 def test_scenario_is_realistic(kind, robot):
     sc = featloc.load_scenario(scenario_path(kind, robot))
@@ -50,6 +51,7 @@ def test_surface_point_offsets_by_the_tip_radius():
     assert p @ flat == pytest.approx(-0.008) and p @ up == pytest.approx(-0.008)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("kind,robot", [("bump", "finger3r"), ("friction", "omni")])
 def test_noise_free_localization(kind, robot):
     sc = featloc.load_scenario(scenario_path(kind, robot))

@@ -89,6 +89,7 @@ def test_sandwich_formula_on_linear_least_squares():
     assert ratio[0] > 0.9 and ratio[1] < 0.5  # no single scalar fixes sigma^2 H^-1 here
 
 
+@pytest.mark.slow
 def test_noise_jacobian_matches_brute_force(noisy):
     """Columns of B = d(dJ/dp)/dy against central differences of the adjoint gradient when one raw sample is
     perturbed and the reference rebuilt: the quadrature of dJ/dy is the cost's."""
@@ -97,7 +98,7 @@ def test_noise_jacobian_matches_brute_force(noisy):
     assert problem.estimate_x0
     p = problem.pack(res.tau, res.delta, res.x0)
     op = ReferenceOperator(problem.reference)
-    ws = problem.system.modes[0].workspace()
+    ws = problem.system.workspace()
     # dJ/dy itself against a finite difference of J
     g_y = reference_gradient(op, problem.trajectory(p, ws), problem.weights)
     y = np.array(trace.q)
@@ -120,6 +121,7 @@ def test_noise_jacobian_matches_brute_force(noisy):
         assert np.linalg.norm(B[:, s * n + j] - col) < 1e-3 * np.linalg.norm(col)
 
 
+@pytest.mark.slow
 def test_result_fields_on_section3(noisy):
     """By default tau_std is the Hessian formula's and the sandwich comes on request; both finite and positive,
     the noise SD estimated near the truth (0.01 rad), to_dict JSON-ready with the old keys."""
@@ -171,6 +173,7 @@ def test_std_method_sandwich_reports_it(noisy, monkeypatch):
     np.testing.assert_array_equal(r3.tau_std, r3.tau_std_hessian)
 
 
+@pytest.mark.slow
 def test_sandwich_with_x0_from_the_reference(noisy):
     """x0 = x_r(t0) (not fitted): the sandwich includes the noise of x0 through H[p, x0]; the covariance is over
     (tau, delta) only."""

@@ -148,6 +148,7 @@ def _ensure_chromium() -> str:
     return exe
 
 
+@pytest.mark.slow
 @pytest.mark.browser
 def test_browser_renders_the_static_page(ledge, data, tmp_path):
     from PIL import Image

@@ -13,8 +13,8 @@ from featloc.io.atomic import atomic_write_text, to_json
 
 
 def cmd_demo(args) -> int:
-    """Simulate the Section III ledge with noise; detect its features from the trace alone (relaxation, Sec.
-    II-A: mode sequence and first guesses), localize them (Sec. II-B), print and save the result."""
+    """Simulate the Section III ledge with noise; detect its features from the trace alone (the geometric stage:
+    mode sequence, corners and first guesses), localize them (Sec. II-B), print and save the result."""
     from featloc.detection import detect
     from featloc.io.files import write_trace
     from featloc.io.scenario_toml import load_scenario
@@ -31,7 +31,7 @@ def cmd_demo(args) -> int:
     # the user gives no sequence and no initial guess: both come from the relaxation
     det = detect(sc.with_sequence(None), trace, substeps=args.substeps)
     res = det.localization
-    print(f"detected sequence {' -> '.join(det.sequence)} (true: {' -> '.join(truth.sequence)}); "
+    print(f"detected ({det.method}) sequence {' -> '.join(det.sequence)} (true: {' -> '.join(truth.sequence)}); "
           f"first guesses tau0 = {np.round(det.tau0, 3).tolist()} s ({det.elapsed_s - res.elapsed_s:.1f} s)")
     sm = res.smoothing
     print(f"smoothing {sm.get('setting')}: noise estimated {sm.get('noise_estimate', float('nan')):.2g} rad, "

@@ -76,6 +76,8 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
 
     ``accurate`` evaluates ``D1^2 f`` by central instead of forward differences (about twice the cost)."""
     ws = system.workspace() if ws is None else ws
+    if not isinstance(ws, HybridWorkspace):
+        raise TypeError(f"ws must be a HybridWorkspace (system.workspace()), got {type(ws).__name__}")
     backend = backend_of(ws.dynamics)
     segs = traj.segments
     K = system.n_impulses

@@ -177,6 +177,8 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     if not plastic:
         delta = np.asarray(delta, float).reshape(K, system.impulse.m)
     ws = system.workspace() if ws is None else ws
+    if not isinstance(ws, HybridWorkspace):
+        raise TypeError(f"ws must be a HybridWorkspace (system.workspace()), got {type(ws).__name__}")
     nx = system.nx
     loss = as_loss(np.ones(nx) if weights is None else weights)
     bounds = np.concatenate(([t0], tau, [tf]))
