@@ -154,6 +154,7 @@ def test_std_method_sandwich_reports_it(noisy, monkeypatch):
         localization.localize(sc, trace, res.tau0, std="bootstrap")
     problem = res.problem
     real = results.sandwich_at
+    res.sandwich()  # computed (and cached on res) before the module's function is replaced
 
     def cached(pb, p, H):  # the module's sandwich at this result, computed once
         return (res.sandwich(), res.sandwich_note) if pb is problem else real(pb, p, H)
