@@ -588,8 +588,9 @@ def generate(out: Path, seed: int, indices, max_attempts: int = 20, verbose: boo
         if verbose:
             tr = res["truth"]
             print(f"{tr['id']}: {tr['robot']:8s} {tr['description']}, noise {tr['noise_rad']}, "
-                  f"r {tr['tip_radius'] * 1e3:.1f} mm, {tr['rate_hz']:.0f} Hz, {tr['duration_s']:.2f} s, tau {np.round(tr['tau'], 4).tolist()}, "
-                  f"attempt {tr['attempt']}, {time.perf_counter() - start:.1f} s", flush=True)
+                  f"r {tr['tip_radius'] * 1e3:.1f} mm, {tr['rate_hz']:.0f} Hz, {tr['duration_s']:.2f} s, "
+                  f"tau {np.round(tr['tau'], 4).tolist()}, attempt {tr['attempt']}, "
+                  f"{time.perf_counter() - start:.1f} s", flush=True)
     return ids
 
 
