@@ -1,0 +1,409 @@
+"""Model-mismatch accuracy benchmark: featloc's methods on MuJoCo traces it was not built from.
+
+    python -m benchmarks.mismatch.generate --n 60 --seed 0          # the traces (benchmarks/mismatch/out/)
+    python benchmarks/accuracy.py [--quick] [--methods pipeline geometric] [--workers 1] [--n 60] [--seed 0]
+
+Each trace directory (``benchmarks/mismatch/generate.py``) holds what a user brings: ``robot.urdf``,
+``trace.csv``, ``qd.csv``, ``scenario.toml``, and the MuJoCo ``truth.json``.  For every trace and method this
+script localizes the features with the scenario's sequence, and detects them with no sequence given, and prints,
+by surface type and noise level, the median and 95th percentile of |tau error| (ms) and of the position error
+(mm, the distance between the estimated and the true corner in x-z), the detection accuracy (the right number
+and types of features, with no sequence given; a type is the mode's angle and friction, so ``top`` and
+``flat`` are the same type), and the time per trace.  Estimated and true features are matched by order when
+the counts agree; otherwise the trace is a detection failure, counted in the table, not hidden.  All
+per-trace results go to a JSON file (``--json``).
+
+Methods are a registry (``METHODS``): a function ``(scenario, trace, with_sequence) -> Estimate``.  A method
+whose import fails is skipped with a message.  The settings featloc is run with are in ``SETTINGS`` (one place).
+Traces missing from ``--traces`` are generated first (seeded, ``--seed``).
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+    os.environ.setdefault(_var, "1")  # before numpy: one BLAS thread per worker process
+
+import argparse  # noqa: E402
+import json  # noqa: E402
+import math  # noqa: E402
+import multiprocessing as mp  # noqa: E402
+import subprocess  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import traceback  # noqa: E402
+from collections.abc import Callable  # noqa: E402
+from dataclasses import dataclass, field  # noqa: E402
+from pathlib import Path  # noqa: E402
+
+import numpy as np  # noqa: E402
+import tomllib  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+REPO = HERE.parent
+sys.path.insert(0, str(REPO))
+DEFAULT_TRACES = HERE / "mismatch" / "out"
+
+# The settings featloc runs with, in one place (defaults of featloc may change; these are explicit).
+SETTINGS = {
+    "smoothing_sigma_noisy": 5.0,  # [measurement] smoothing_sigma on traces with noise > 0 (samples)
+    "smoothing_sigma_clean": 0.0,  # ... and on noise-free traces
+    "convex": None,  # localize/detect convex-corner model: None = the scenario's [features] convex (default kink)
+    "detect_options": {},  # extra keyword arguments of featloc.detection.detect
+    "model_order_max_impulses": 4,  # select_model_order's largest K (only with --model-order)
+}
+QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Scenarios as the user wrote them, with the benchmark's settings
+# --------------------------------------------------------------------------------------------------------
+
+
+def _toml_value(v) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(type(v))
+
+
+def _dump_toml(doc: dict) -> str:
+    lines = [f"{k} = {_toml_value(v)}" for k, v in doc.items() if not isinstance(v, dict)]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            subtables = {s: x for s, x in v.items() if isinstance(x, dict) and k == "modes"}
+            if subtables:
+                for s, x in subtables.items():
+                    lines.append(f"\n[{k}.{s}]")
+                    lines.extend(f"{a} = {_toml_value(b)}" for a, b in x.items())
+                continue
+            lines.append(f"\n[{k}]")
+            lines.extend(f"{a} = {_toml_value(b)}" for a, b in v.items())
+    return "\n".join(lines) + "\n"
+
+
+def load_case(trace_dir: Path, with_sequence: bool):
+    """(scenario, trace, truth) of a trace directory: the user's scenario.toml with the benchmark's SETTINGS
+    (and without its sequence when ``with_sequence`` is false), loaded through ``featloc.load_scenario``."""
+    import featloc
+
+    truth = json.loads((trace_dir / "truth.json").read_text())
+    doc = tomllib.loads((trace_dir / "scenario.toml").read_text())
+    doc["robot"]["urdf"] = str((trace_dir / doc["robot"]["urdf"]).resolve())
+    doc["controller"]["desired"] = str((trace_dir / doc["controller"]["desired"]).resolve())
+    doc.setdefault("measurement", {})["smoothing_sigma"] = (
+        SETTINGS["smoothing_sigma_noisy"] if truth["noise_rad"] > 0 else SETTINGS["smoothing_sigma_clean"])
+    if not with_sequence:
+        doc["features"].pop("sequence", None)
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "scenario.toml"
+        path.write_text(_dump_toml(doc))
+        scenario = featloc.load_scenario(path)
+    trace = featloc.read_trace(trace_dir / "trace.csv")
+    return scenario, trace, truth
+
+
+# --------------------------------------------------------------------------------------------------------
+# Methods
+# --------------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class Estimate:
+    sequence: tuple[str, ...]
+    tau: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    tau_std: np.ndarray | None = None
+    converged: bool | None = None
+    note: str = ""
+
+
+def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
+    from featloc.detection import detect
+
+    opts = dict(SETTINGS["detect_options"])
+    loc_opts = {} if SETTINGS["convex"] is None else {"convex": SETTINGS["convex"]}
+    if not with_sequence:
+        res = detect(scenario, trace, localize_result=False, **opts)
+        return Estimate(tuple(res.sequence), note=f"start {res.start}")
+    res = detect(scenario, trace, localize_options=loc_opts, **opts)
+    loc = res.localization
+    feats = list(loc.features)
+    return Estimate(tuple(res.sequence), np.array([f.time for f in feats]),
+                    np.array([np.asarray(f.position, float)[:2] for f in feats]).reshape(-1, 2),
+                    np.array([f.time_std for f in feats]), bool(loc.converged), note=f"start {res.start}")
+
+
+def _model_order(scenario, trace, with_sequence: bool) -> Estimate:
+    """Detection only: featloc.detection.select_model_order (every candidate fitted; slow)."""
+    from featloc.detection import select_model_order
+
+    if with_sequence:
+        raise NotImplementedError("detection only")
+    res = select_model_order(scenario, trace, max_impulses=SETTINGS["model_order_max_impulses"])
+    return Estimate(tuple(res.choice.sequence), np.asarray(res.choice.tau), converged=bool(res.choice.converged))
+
+
+def _from_geometric(g) -> Estimate:
+    return Estimate(tuple(g.sequence), np.asarray(g.tau, float).ravel(),
+                    np.asarray(g.positions, float).reshape(-1, 2),
+                    None if getattr(g, "tau_std", None) is None else np.asarray(g.tau_std, float).ravel())
+
+
+def _geometric(scenario, trace, with_sequence: bool) -> Estimate:
+    from featloc.geometric import fit_geometry  # being written in parallel (issue 15, item 1)
+
+    return _from_geometric(fit_geometry(scenario, trace))
+
+
+def _geometric_standin(scenario, trace, with_sequence: bool) -> Estimate:
+    from benchmarks.mismatch.standin import fit_geometry  # benchmark-only stand-in, not featloc code
+
+    return _from_geometric(fit_geometry(scenario, trace))
+
+
+def _check_geometric() -> None:
+    from featloc.geometric import fit_geometry  # noqa: F401
+
+
+def _check_pipeline() -> None:
+    from featloc.detection import detect, select_model_order  # noqa: F401
+
+
+@dataclass(frozen=True)
+class Method:
+    name: str
+    run: Callable
+    check: Callable[[], None]  # raises ImportError when the method is unavailable
+    localizes: bool = True  # runs with the scenario's sequence
+    detects: bool = True  # runs without a sequence
+
+
+METHODS: dict[str, Method] = {
+    "pipeline": Method("pipeline", _pipeline, _check_pipeline),
+    "geometric": Method("geometric", _geometric, _check_geometric),
+    "geometric-standin": Method("geometric-standin", _geometric_standin, lambda: None),
+    "model-order": Method("model-order", _model_order, _check_pipeline, localizes=False),
+}
+
+
+# --------------------------------------------------------------------------------------------------------
+# Running and scoring
+# --------------------------------------------------------------------------------------------------------
+
+
+def _angle_friction(scenario_modes: dict, name: str) -> tuple[float, float]:
+    a, mu = scenario_modes[name]
+    return round(float(a), 6), round(float(mu), 6)
+
+
+def score(est: Estimate, truth: dict, modes: dict, with_sequence: bool) -> dict:
+    """Errors of ``est`` against ``truth`` (features matched by order when the counts agree)."""
+    K = len(truth["tau"])
+    out = {"sequence": list(est.sequence), "note": est.note, "converged": est.converged}
+    types = [_angle_friction(modes, s) for s in est.sequence]
+    true_types = [_angle_friction(modes, s) for s in truth["sequence"]]
+    out["count_ok"] = len(est.sequence) - 1 == K
+    out["types_ok"] = types == true_types
+    if not with_sequence:
+        return out
+    tau = np.asarray(est.tau, float)
+    out["tau"] = tau.tolist()
+    out["positions"] = np.asarray(est.positions, float).tolist()
+    if est.tau_std is not None:
+        out["tau_std"] = np.asarray(est.tau_std, float).tolist()
+    if tau.size != K or np.asarray(est.positions).shape[0] != K:
+        out["matched"] = False
+        return out
+    out["matched"] = True
+    out["tau_err_ms"] = ((tau - np.asarray(truth["tau"])) * 1e3).tolist()
+    out["pos_err_mm"] = (np.linalg.norm(np.asarray(est.positions) - np.asarray(truth["positions"]), axis=1)
+                         * 1e3).tolist()
+    return out
+
+
+def run_task(trace_dir: str, method: str, with_sequence: bool) -> dict:
+    d = Path(trace_dir)
+    rec = {"id": d.name, "method": method, "with_sequence": with_sequence}
+    try:
+        scenario, trace, truth = load_case(d, with_sequence)
+        modes = {k: (math.degrees(m.angle), m.friction) for k, m in scenario.modes.items()}
+        rec.update({k: truth[k] for k in ("robot", "surface", "noise_rad", "rate_hz", "description")})
+        start = time.perf_counter()
+        est = METHODS[method].run(scenario, trace, with_sequence)
+        rec["time_s"] = time.perf_counter() - start
+        rec.update(score(est, truth, modes, with_sequence))
+        rec["true_tau"] = truth["tau"]
+    except Exception as exc:  # a failure of the method on this trace is a result, not a crash
+        rec["error"] = f"{type(exc).__name__}: {exc}"
+        rec["traceback"] = traceback.format_exc(limit=6)
+        truth = json.loads((d / "truth.json").read_text())
+        rec.update({k: truth[k] for k in ("robot", "surface", "noise_rad", "rate_hz", "description")})
+    return rec
+
+
+def _worker(queue, args) -> None:
+    queue.put(run_task(*args))
+
+
+def run_all(tasks: list[tuple[str, str, bool]], workers: int, timeout: float, log) -> list[dict]:
+    """Each task in its own process (at most ``workers`` at a time), killed after ``timeout`` s."""
+    ctx = mp.get_context("fork")
+    pending = list(tasks)
+    running: list[tuple] = []
+    results = []
+    while pending or running:
+        while pending and len(running) < workers:
+            args = pending.pop(0)
+            q = ctx.Queue()
+            p = ctx.Process(target=_worker, args=(q, args), daemon=True)
+            p.start()
+            running.append((p, q, args, time.perf_counter()))
+        time.sleep(0.05)
+        for item in list(running):
+            p, q, args, t0 = item
+            rec = None
+            if not q.empty():
+                rec = q.get()
+                p.join()
+            elif not p.is_alive():
+                p.join()
+                rec = {"id": Path(args[0]).name, "method": args[1], "with_sequence": args[2],
+                       "error": f"worker exited with code {p.exitcode}"}
+            elif time.perf_counter() - t0 > timeout:
+                p.terminate()
+                p.join()
+                rec = {"id": Path(args[0]).name, "method": args[1], "with_sequence": args[2],
+                       "error": f"timeout after {timeout:.0f} s", "time_s": timeout}
+            if rec is not None:
+                if "robot" not in rec:
+                    truth = json.loads((Path(args[0]) / "truth.json").read_text())
+                    rec.update({k: truth[k] for k in ("robot", "surface", "noise_rad", "rate_hz", "description")})
+                running.remove(item)
+                results.append(rec)
+                log(rec)
+    return results
+
+
+def _pct(values, p) -> float:
+    return float(np.percentile(values, p)) if len(values) else float("nan")
+
+
+def table(results: list[dict], method: str) -> str:
+    """Markdown table of one method: rows by surface type and noise level, then totals."""
+    loc = [r for r in results if r["method"] == method and r["with_sequence"]]
+    det = [r for r in results if r["method"] == method and not r["with_sequence"]]
+    groups = sorted({(r["surface"], r["noise_rad"]) for r in loc + det})
+    rows = ["| surface | noise [rad] | traces | localized | \\|τ err\\| median / p95 [ms] | "
+            "position median / p95 [mm] | not converged | detection (no sequence) | time/trace median [s] |",
+            "|---|---|---|---|---|---|---|---|---|"]
+
+    def line(label_s, label_n, sel_loc, sel_det):
+        ok = [r for r in sel_loc if r.get("matched")]
+        tau = np.abs(np.concatenate([r["tau_err_ms"] for r in ok])) if ok else np.zeros(0)
+        pos = np.concatenate([r["pos_err_mm"] for r in ok]) if ok else np.zeros(0)
+        finite = np.isfinite(tau) & np.isfinite(pos)
+        nan_feats = int(np.count_nonzero(~finite))
+        tau, pos = tau[finite], pos[finite]
+        noconv = sum(1 for r in ok if r.get("converged") is False)
+        det_ok = sum(1 for r in sel_det if r.get("count_ok") and r.get("types_ok"))
+        times = [r["time_s"] for r in sel_loc + sel_det if "time_s" in r]
+        n = len({r["id"] for r in sel_loc + sel_det})
+        loc_s = f"{len(ok)}/{len(sel_loc)}" + (f" ({nan_feats} feat. NaN)" if nan_feats else "") if sel_loc else "–"
+        tau_s = f"{np.median(tau):.2f} / {_pct(tau, 95):.2f}" if tau.size else "–"
+        pos_s = f"{np.median(pos):.2f} / {_pct(pos, 95):.2f}" if pos.size else "–"
+        det_s = f"{det_ok}/{len(sel_det)}" if sel_det else "–"
+        t_s = f"{np.median(times):.1f}" if times else "–"
+        conv_s = str(noconv) if any(r.get("converged") is not None for r in ok) else "–"
+        rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} |")
+
+    for s, nz in groups:
+        line(s, f"{nz:g}", [r for r in loc if (r["surface"], r["noise_rad"]) == (s, nz)],
+             [r for r in det if (r["surface"], r["noise_rad"]) == (s, nz)])
+    for nz in sorted({g[1] for g in groups}):
+        line("**all**", f"{nz:g}", [r for r in loc if r["noise_rad"] == nz], [r for r in det if r["noise_rad"] == nz])
+    for s in sorted({g[0] for g in groups}):
+        line(s, "all", [r for r in loc if r["surface"] == s], [r for r in det if r["surface"] == s])
+    line("**all**", "all", loc, det)
+    return "\n".join(rows)
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--traces", type=Path, default=DEFAULT_TRACES, help="directory of trace folders")
+    ap.add_argument("--n", type=int, default=60, help="number of traces (mm000 .. mm{n-1})")
+    ap.add_argument("--seed", type=int, default=0, help="generator seed (traces are generated when missing)")
+    ap.add_argument("--quick", action="store_true", help=f"the first {QUICK} traces only")
+    ap.add_argument("--only", nargs="*", help="trace ids (mm003 ...)")
+    ap.add_argument("--methods", nargs="*", default=["pipeline", "geometric"], choices=sorted(METHODS))
+    ap.add_argument("--no-detection", action="store_true", help="skip the runs without a sequence")
+    ap.add_argument("--no-localization", action="store_true", help="skip the runs with the sequence")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--timeout", type=float, default=600.0, help="s per trace and method")
+    ap.add_argument("--json", type=Path, default=None, help="per-trace results (default: TRACES/accuracy.json)")
+    args = ap.parse_args(argv)
+
+    n = min(args.n, QUICK) if args.quick else args.n
+    ids = args.only or [f"mm{i:03d}" for i in range(n)]
+    missing = [int(i[2:]) for i in ids if not (args.traces / i / "truth.json").exists()]
+    if missing:
+        print(f"generating {len(missing)} traces (seed {args.seed}) into {args.traces}", flush=True)
+        subprocess.run([sys.executable, "-m", "benchmarks.mismatch.generate", "--out", str(args.traces),
+                        "--seed", str(args.seed), "--only", *map(str, missing)], cwd=REPO, check=True)
+    for i in ids:
+        seed = json.loads((args.traces / i / "truth.json").read_text())["seed"]
+        if seed != args.seed:
+            sys.exit(f"{args.traces / i} was generated with seed {seed}, not {args.seed}: regenerate or use --traces")
+
+    methods = []
+    for name in args.methods:
+        try:
+            METHODS[name].check()
+            methods.append(name)
+        except ImportError as exc:
+            print(f"SKIPPED method {name!r}: {exc}", flush=True)
+    tasks = []
+    for name in methods:
+        m = METHODS[name]
+        for i in ids:
+            if m.localizes and not args.no_localization:
+                tasks.append((str(args.traces / i), name, True))
+            if m.detects and not args.no_detection:
+                tasks.append((str(args.traces / i), name, False))
+    print(f"{len(tasks)} runs: methods {methods}, {len(ids)} traces, {args.workers} worker(s); settings {SETTINGS}",
+          flush=True)
+
+    def log(rec):
+        what = "localize" if rec["with_sequence"] else "detect"
+        if "error" in rec:
+            msg = f"ERROR {rec['error']}"
+        elif rec["with_sequence"]:
+            msg = (f"tau err {np.round(rec.get('tau_err_ms', []), 2).tolist()} ms, pos err "
+                   f"{np.round(rec.get('pos_err_mm', []), 2).tolist()} mm, converged {rec.get('converged')}")
+        else:
+            msg = f"sequence {rec['sequence']}, right: {bool(rec['count_ok'] and rec['types_ok'])}"
+        print(f"{rec['id']} {rec.get('robot', '?'):8s} {rec.get('surface', '?'):10s} noise {rec.get('noise_rad', '?')}"
+              f" {rec['method']:>17s} {what:8s} {rec.get('time_s', float('nan')):6.1f} s: {msg}", flush=True)
+
+    start = time.perf_counter()
+    results = run_all(tasks, args.workers, args.timeout, log)
+    wall = time.perf_counter() - start
+    out = args.json or (args.traces / "accuracy.json")
+    out.write_text(json.dumps({"settings": SETTINGS, "seed": args.seed, "ids": ids, "methods": methods,
+                               "wall_s": wall, "results": results}, indent=1, default=float) + "\n")
+    print(f"\n{len(results)} runs in {wall:.0f} s; per-trace results in {out}\n")
+    for name in methods:
+        print(f"### {name}\n\n{table(results, name)}\n")
+
+
+if __name__ == "__main__":
+    main()
