@@ -318,7 +318,9 @@ def table(results: list[dict], method: str) -> str:
         det_ok = sum(1 for r in sel_det if r.get("count_ok") and r.get("types_ok"))
         times = [r["time_s"] for r in sel_loc + sel_det if "time_s" in r]
         n = len({r["id"] for r in sel_loc + sel_det})
-        loc_s = f"{len(ok)}/{len(sel_loc)}" + (f" ({nan_feats} feat. NaN)" if nan_feats else "") if sel_loc else "–"
+        errors = sum(1 for r in sel_loc if "error" in r)
+        notes = ([f"{nan_feats} feat. NaN"] if nan_feats else []) + ([f"{errors} error/timeout"] if errors else [])
+        loc_s = (f"{len(ok)}/{len(sel_loc)}" + (f" ({', '.join(notes)})" if notes else "")) if sel_loc else "–"
         tau_s = f"{np.median(tau):.2f} / {_pct(tau, 95):.2f}" if tau.size else "–"
         pos_s = f"{np.median(pos):.2f} / {_pct(pos, 95):.2f}" if pos.size else "–"
         det_s = f"{det_ok}/{len(sel_det)}" if sel_det else "–"
@@ -333,6 +335,13 @@ def table(results: list[dict], method: str) -> str:
         line("**all**", f"{nz:g}", [r for r in loc if r["noise_rad"] == nz], [r for r in det if r["noise_rad"] == nz])
     for s in sorted({g[0] for g in groups}):
         line(s, "all", [r for r in loc if r["surface"] == s], [r for r in det if r["surface"] == s])
+    for rb in sorted({r["robot"] for r in loc + det}):
+        line(f"robot {rb}", "all", [r for r in loc if r["robot"] == rb], [r for r in det if r["robot"] == rb])
+
+    def target(r):  # issue 15's first target: ledges, bumps and holes at noise <= 0.005 rad
+        return r["surface"] != "friction" and r["noise_rad"] <= 0.005
+
+    line("ledges, bumps, holes", "≤ 0.005", [r for r in loc if target(r)], [r for r in det if target(r)])
     line("**all**", "all", loc, det)
     return "\n".join(rows)
 
@@ -350,8 +359,18 @@ def main(argv=None) -> None:
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--timeout", type=float, default=600.0, help="s per trace and method")
     ap.add_argument("--json", type=Path, default=None, help="per-trace results (default: TRACES/accuracy.json)")
+    ap.add_argument("--tables-from", type=Path, nargs="*", help="only print the tables of these result files")
     args = ap.parse_args(argv)
 
+    if args.tables_from:
+        results, methods = [], []
+        for path in args.tables_from:
+            doc = json.loads(path.read_text())
+            results += doc["results"]
+            methods += [m for m in doc["methods"] if m not in methods]
+        for name in methods:
+            print(f"### {name}\n\n{table(results, name)}\n")
+        return
     n = min(args.n, QUICK) if args.quick else args.n
     ids = args.only or [f"mm{i:03d}" for i in range(n)]
     missing = [int(i[2:]) for i in ids if not (args.traces / i / "truth.json").exists()]
