@@ -414,11 +414,24 @@ def main(argv=None) -> None:
               f" {rec['method']:>17s} {what:8s} {rec.get('time_s', float('nan')):6.1f} s: {msg}", flush=True)
 
     start = time.perf_counter()
-    results = run_all(tasks, args.workers, args.timeout, log)
-    wall = time.perf_counter() - start
     out = args.json or (args.traces / "accuracy.json")
-    out.write_text(json.dumps({"settings": SETTINGS, "seed": args.seed, "ids": ids, "methods": methods,
-                               "wall_s": wall, "results": results}, indent=1, default=float) + "\n")
+    done: list[dict] = []
+
+    def save(complete: bool) -> None:  # after every run (atomic), so an interrupted run keeps what it did
+        tmp = out.with_suffix(".tmp")
+        tmp.write_text(json.dumps({"settings": SETTINGS, "seed": args.seed, "ids": ids, "methods": methods,
+                                   "complete": complete, "wall_s": time.perf_counter() - start,
+                                   "results": done}, indent=1, default=float) + "\n")
+        tmp.replace(out)
+
+    def record(rec):
+        done.append(rec)
+        log(rec)
+        save(False)
+
+    results = run_all(tasks, args.workers, args.timeout, record)
+    wall = time.perf_counter() - start
+    save(True)
     print(f"\n{len(results)} runs in {wall:.0f} s; per-trace results in {out}\n")
     for name in methods:
         print(f"### {name}\n\n{table(results, name)}\n")
