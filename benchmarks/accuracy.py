@@ -304,7 +304,8 @@ def table(results: list[dict], method: str) -> str:
     det = [r for r in results if r["method"] == method and not r["with_sequence"]]
     groups = sorted({(r["surface"], r["noise_rad"]) for r in loc + det})
     rows = ["| surface | noise [rad] | traces | localized | \\|τ err\\| median / p95 [ms] | "
-            "position median / p95 [mm] | not converged | detection (no sequence) | time/trace median [s] |",
+            "position median / p95 [mm] | not converged | detection (no sequence) | "
+            "time median: localize / detect [s] |",
             "|---|---|---|---|---|---|---|---|---|"]
 
     def line(label_s, label_n, sel_loc, sel_det):
@@ -316,7 +317,8 @@ def table(results: list[dict], method: str) -> str:
         tau, pos = tau[finite], pos[finite]
         noconv = sum(1 for r in ok if r.get("converged") is False)
         det_ok = sum(1 for r in sel_det if r.get("count_ok") and r.get("types_ok"))
-        times = [r["time_s"] for r in sel_loc + sel_det if "time_s" in r]
+        t_loc = [r["time_s"] for r in sel_loc if "time_s" in r]
+        t_det = [r["time_s"] for r in sel_det if "time_s" in r]
         n = len({r["id"] for r in sel_loc + sel_det})
         errors = sum(1 for r in sel_loc if "error" in r)
         notes = ([f"{nan_feats} feat. NaN"] if nan_feats else []) + ([f"{errors} error/timeout"] if errors else [])
@@ -324,7 +326,7 @@ def table(results: list[dict], method: str) -> str:
         tau_s = f"{np.median(tau):.2f} / {_pct(tau, 95):.2f}" if tau.size else "–"
         pos_s = f"{np.median(pos):.2f} / {_pct(pos, 95):.2f}" if pos.size else "–"
         det_s = f"{det_ok}/{len(sel_det)}" if sel_det else "–"
-        t_s = f"{np.median(times):.1f}" if times else "–"
+        t_s = " / ".join(f"{np.median(x):.1f}" if x else "–" for x in (t_loc, t_det))
         conv_s = str(noconv) if any(r.get("converged") is not None for r in ok) else "–"
         rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} |")
 
