@@ -392,14 +392,15 @@ def main(argv=None) -> None:
             methods.append(name)
         except ImportError as exc:
             print(f"SKIPPED method {name!r}: {exc}", flush=True)
-    tasks = []
-    for name in methods:
-        m = METHODS[name]
+    tasks = []  # every localization first, then the detections (a run stopped early has the main metric)
+    for with_sequence in (True, False):
         for i in ids:
-            if m.localizes and not args.no_localization:
-                tasks.append((str(args.traces / i), name, True))
-            if m.detects and not args.no_detection:
-                tasks.append((str(args.traces / i), name, False))
+            for name in methods:
+                m = METHODS[name]
+                if with_sequence and m.localizes and not args.no_localization:
+                    tasks.append((str(args.traces / i), name, True))
+                if not with_sequence and m.detects and not args.no_detection:
+                    tasks.append((str(args.traces / i), name, False))
     print(f"{len(tasks)} runs: methods {methods}, {len(ids)} traces, {args.workers} worker(s); settings {SETTINGS}",
           flush=True)
 
