@@ -52,7 +52,9 @@ SETTINGS = {
     "smoothing_sigma_clean": 0.0,  # ... and on noise-free traces
     "convex": None,  # localize/detect convex-corner model: None = the scenario's [features] convex (default kink)
     "detect_options": {},  # extra keyword arguments of featloc.detection.detect
-    "model_order_max_impulses": 4,  # select_model_order's largest K (only with --model-order)
+    "model_order_max_impulses": 4,  # select_model_order's largest K (only with --methods model-order)
+    "geometric_options": {},  # keyword arguments of featloc.geometric.fit_geometry (its defaults: its own
+    #                           smoothing "auto", the scenario's mode angles, BIC penalty)
 }
 QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
 
@@ -162,7 +164,9 @@ def _from_geometric(g) -> Estimate:
 def _geometric(scenario, trace, with_sequence: bool) -> Estimate:
     from featloc.geometric import fit_geometry  # being written in parallel (issue 15, item 1)
 
-    return _from_geometric(fit_geometry(scenario, trace))
+    # its sequence=None means "find the segments" (detection); the scenario's sequence is passed explicitly
+    seq = {"sequence": list(scenario.sequence)} if with_sequence else {}
+    return _from_geometric(fit_geometry(scenario, trace, **seq, **SETTINGS["geometric_options"]))
 
 
 def _geometric_standin(scenario, trace, with_sequence: bool) -> Estimate:
