@@ -43,7 +43,7 @@ import tomllib  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
-sys.path.insert(0, str(REPO))
+sys.path.append(str(REPO))  # benchmarks.mismatch; featloc itself comes from the environment
 DEFAULT_TRACES = HERE / "mismatch" / "out"
 
 # The settings featloc runs with, in one place (defaults of featloc may change; these are explicit).
