@@ -374,6 +374,9 @@ def main(argv=None) -> None:
             doc = json.loads(path.read_text())
             results += doc["results"]
             methods += [m for m in doc["methods"] if m not in methods]
+        if args.quick or args.only:  # the tables of these traces only
+            keep = set(args.only or [f"mm{i:03d}" for i in range(QUICK)])
+            results = [r for r in results if r["id"] in keep]
         for name in methods:
             print(f"### {name}\n\n{table(results, name)}\n")
         return
