@@ -352,6 +352,44 @@ def table(results: list[dict], method: str) -> str:
     return "\n".join(rows)
 
 
+def side_by_side(results: list[dict], methods: list[str]) -> str:
+    """Compact markdown table, methods side by side: per noise level, per surface type and the sigma <= 0.005
+    target rows; per method: localized, |tau err| median / p95 (ms), position median / p95 (mm), detection."""
+    head = "| rows | traces | " + " | ".join(f"{m}: localized | τ med / p95 [ms] | pos med / p95 [mm] | detection"
+                                             for m in methods) + " |"
+    rows = [head, "|---|---|" + "---|---|---|---|" * len(methods)]
+
+    def cell(sel_loc, sel_det):
+        ok = [r for r in sel_loc if r.get("matched")]
+        tau = np.abs(np.concatenate([r["tau_err_ms"] for r in ok])) if ok else np.zeros(0)
+        pos = np.concatenate([r["pos_err_mm"] for r in ok]) if ok else np.zeros(0)
+        fin = np.isfinite(tau) & np.isfinite(pos)
+        tau, pos = tau[fin], pos[fin]
+        det_ok = sum(1 for r in sel_det if r.get("count_ok") and r.get("types_ok"))
+        return [f"{len(ok)}/{len(sel_loc)}" if sel_loc else "–",
+                f"{np.median(tau):.2f} / {_pct(tau, 95):.1f}" if tau.size else "–",
+                f"{np.median(pos):.2f} / {_pct(pos, 95):.1f}" if pos.size else "–",
+                f"{det_ok}/{len(sel_det)}" if sel_det else "–"]
+
+    def line(label, pred):
+        sel = [r for r in results if pred(r)]
+        n = len({r["id"] for r in sel})
+        cells = []
+        for m in methods:
+            cells += cell([r for r in sel if r["method"] == m and r["with_sequence"]],
+                          [r for r in sel if r["method"] == m and not r["with_sequence"]])
+        rows.append(f"| {label} | {n} | " + " | ".join(cells) + " |")
+
+    for nz in sorted({r["noise_rad"] for r in results}):
+        line(f"noise {nz:g}", lambda r, nz=nz: r["noise_rad"] == nz)
+    for sf in sorted({r["surface"] for r in results}):
+        line(sf, lambda r, sf=sf: r["surface"] == sf)
+    line("ledges, bumps, holes, σ ≤ 0.005", lambda r: r["surface"] != "friction" and r["noise_rad"] <= 0.005)
+    line("ledges, bumps, holes, σ ≥ 0.02", lambda r: r["surface"] != "friction" and r["noise_rad"] >= 0.02)
+    line("**all**", lambda r: True)
+    return "\n".join(rows)
+
+
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--traces", type=Path, default=DEFAULT_TRACES, help="directory of trace folders")
@@ -379,6 +417,7 @@ def main(argv=None) -> None:
             results = [r for r in results if r["id"] in keep]
         for name in methods:
             print(f"### {name}\n\n{table(results, name)}\n")
+        print(f"### side by side\n\n{side_by_side(results, methods)}\n")
         return
     n = min(args.n, QUICK) if args.quick else args.n
     ids = args.only or [f"mm{i:03d}" for i in range(n)]
@@ -445,6 +484,8 @@ def main(argv=None) -> None:
     print(f"\n{len(results)} runs in {wall:.0f} s; per-trace results in {out}\n")
     for name in methods:
         print(f"### {name}\n\n{table(results, name)}\n")
+    if len(methods) > 1:
+        print(f"### side by side\n\n{side_by_side(results, methods)}\n")
 
 
 if __name__ == "__main__":
