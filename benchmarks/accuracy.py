@@ -48,12 +48,14 @@ DEFAULT_TRACES = HERE / "mismatch" / "out"
 
 # The settings featloc runs with, in one place (defaults of featloc may change; these are explicit).
 SETTINGS = {
-    "smoothing_sigma_noisy": 5.0,  # [measurement] smoothing_sigma on traces with noise > 0 (samples)
-    "smoothing_sigma_clean": 0.0,  # ... and on noise-free traces
+    # [measurement] smoothing_sigma on traces with noise > 0 and on noise-free ones: featloc's default "auto"
+    # (None keeps what the user's scenario says: 5 samples on a noisy sensor)
+    "smoothing_sigma_noisy": "auto",
+    "smoothing_sigma_clean": "auto",
     "convex": None,  # localize/detect convex-corner model: None = the scenario's [features] convex (default kink)
     "detect_options": {},  # extra keyword arguments of featloc.detection.detect
     "model_order_max_impulses": 4,  # select_model_order's largest K (only with --methods model-order)
-    "geometric_options": {},  # keyword arguments of featloc.geometric.fit_geometry (its defaults: its own
+    "geometric_options": {},  # keyword arguments of featloc.detection.geometric.fit_geometry (its defaults: its own
     #                           smoothing "auto", the scenario's mode angles, BIC penalty)
 }
 QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
@@ -102,8 +104,9 @@ def load_case(trace_dir: Path, with_sequence: bool):
     doc = tomllib.loads((trace_dir / "scenario.toml").read_text())
     doc["robot"]["urdf"] = str((trace_dir / doc["robot"]["urdf"]).resolve())
     doc["controller"]["desired"] = str((trace_dir / doc["controller"]["desired"]).resolve())
-    doc.setdefault("measurement", {})["smoothing_sigma"] = (
-        SETTINGS["smoothing_sigma_noisy"] if truth["noise_rad"] > 0 else SETTINGS["smoothing_sigma_clean"])
+    smoothing = SETTINGS["smoothing_sigma_noisy"] if truth["noise_rad"] > 0 else SETTINGS["smoothing_sigma_clean"]
+    if smoothing is not None:
+        doc.setdefault("measurement", {})["smoothing_sigma"] = smoothing
     if not with_sequence:
         doc["features"].pop("sequence", None)
     with tempfile.TemporaryDirectory() as tmp:
@@ -162,7 +165,7 @@ def _from_geometric(g) -> Estimate:
 
 
 def _geometric(scenario, trace, with_sequence: bool) -> Estimate:
-    from featloc.geometric import fit_geometry  # being written in parallel (issue 15, item 1)
+    from featloc.detection.geometric import fit_geometry
 
     # its sequence=None means "find the segments" (detection); the scenario's sequence is passed explicitly
     seq = {"sequence": list(scenario.sequence)} if with_sequence else {}
@@ -176,7 +179,7 @@ def _geometric_standin(scenario, trace, with_sequence: bool) -> Estimate:
 
 
 def _check_geometric() -> None:
-    from featloc.geometric import fit_geometry  # noqa: F401
+    from featloc.detection.geometric import fit_geometry  # noqa: F401
 
 
 def _check_pipeline() -> None:
