@@ -71,10 +71,11 @@ def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstructi
         times = np.array([f.time for f in loc.features])
         positions = np.array([f.position for f in loc.features])
         np.testing.assert_allclose(positions, res.geometry.positions)
-        tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (4e-3, 5e-4)
+        tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (15e-3, 5e-4)  # the convex corner's geometric time
         assert np.all(np.abs(times - truth.tau) < tol_t), (sigma, times - truth.tau)
         assert np.all(np.linalg.norm(positions - truth.positions, axis=1) < tol_p), (sigma, positions)
-        assert res.choice.endswith("positions: reconstructed surface")
+        assert res.choice == "times: geometric, geometric; positions: reconstructed surface"
+        np.testing.assert_allclose(times, res.geometry.tau)
         assert res.to_dict()["method"] == "geometric" and res.to_dict()["geometry"]["sequence"] == list(TRUE_SEQ)
 
 

@@ -155,10 +155,14 @@ def test_demo_end_to_end(tmp_path, capsys):
     """The README's main job: detection + localization of the noisy ledge, files written."""
     assert main(["demo", "--out", str(tmp_path / "demo")]) == 0
     out = capsys.readouterr().out
-    assert "detected sequence flat -> slope -> flat" in out
+    assert "detected (geometric) sequence flat -> slope -> flat" in out
     res = json.loads((tmp_path / "demo" / "result.json").read_text())
     truth = json.loads((tmp_path / "demo" / "truth.json").read_text())
     assert res["converged"] and np.all(np.abs(np.array(res["tau"]) - truth["tau"]) < 5e-3)
+    times = np.array([f["time"] for f in res["features"]])
+    positions = np.array([f["position"] for f in res["features"]])
+    assert np.all(np.abs(times - truth["tau"]) < 0.015), times - truth["tau"]
+    assert np.all(np.linalg.norm(positions - np.array(truth["positions"]), axis=1) < 5e-4)
     assert (tmp_path / "demo" / "localization.png").stat().st_size > 10_000
 
 

@@ -23,7 +23,6 @@ fits the candidate hypotheses with the localization and compares them by BIC (se
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 
 import numpy as np
@@ -82,8 +81,9 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     guess, well under a second); ``"relaxation"``: the paper's relaxed hybrid problem (Sec. II-A);
     ``"auto"`` (default): geometric unless geometry cannot see the features (only some joints measured, or a
     given sequence with a change between modes of one angle: a friction change), then the relaxation.  With
-    the geometric stage, a feature's position is the corner of the reconstructed surface, and its time the
-    localization's unless that fit failed (:func:`with_geometry`; ``result.choice`` says which, per feature).
+    the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
+    geometric one (:func:`with_geometry`; ``result.choice`` says which, per feature); the localization from
+    there is the model fit (``result.localization.tau``).
     """
     start = time.perf_counter()
     if method not in ("auto", "geometric", "relaxation"):
@@ -208,6 +208,13 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     tau0 = np.asarray(geo.tau, float)
     if reference is None:
         reference = detection_reference(scenario, trace)
+    if not np.all(np.isfinite(tau0)):
+        # a corner the fit placed but could not time (too few samples on a side): the mid-point of its
+        # neighbours' times, or of the horizon, as the localization's start; its position stays the corner's
+        bounds = np.concatenate(([reference.t0], tau0, [reference.tf]))
+        idx = np.arange(bounds.size)
+        ok = np.isfinite(bounds)
+        tau0 = np.interp(idx, idx[ok], bounds[ok])[1:-1]  # evenly between the timed neighbours
     n = reference.n
     dt = float(np.median(np.diff(reference.samples.t)))
     delta0 = initial_delta(reference, tau0, 5 * dt) if tau0.size else np.zeros((0, n))
@@ -222,32 +229,32 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
                            **dict(localize_options or {}))
         except ValueError as exc:  # e.g. a corner too close to the trace's ends for the model
             raise DetectionError(f"localization from the geometric stage's tau0 failed: {exc}") from None
-        result.localization, result.choice = with_geometry(loc, geo, dt)
+        result.localization, result.choice = with_geometry(loc, geo)
     result.elapsed_s = time.perf_counter() - start
     return result
 
 
-def with_geometry(loc: LocalizationResult, geo, dt: float, k: float = 5.0, margin: int = 5
-                  ) -> tuple[LocalizationResult, str]:
-    """The localization with each feature's position taken from the reconstructed surface (the corner where
-    the fitted contact lines meet, independent of the model's drift along the trace), and its time kept unless
-    the fit failed: not converged, or more than ``k`` combined standard errors plus ``margin`` samples from
-    the geometric time; then the geometric time.  Returns ``(result, choice)``, naming the source of each time.
+def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str]:
+    """The localization with each feature taken from the reconstructed surface where the geometric stage saw
+    it: the position is the corner where the fitted contact lines meet, the time when the measured tip centre
+    crosses its bisector, with their standard errors.  Where the geometric time is not finite the feature
+    keeps the localization's time.  ``loc.tau`` stays the model fit's own times.  Returns ``(result, choice)``.
 
-    Why the localization's time by default: at a convex corner the tip rolls over the edge, and the geometric
-    time (where the path crosses the bisector) is the least certain part of the geometric fit (on the
-    Section III ledge at 0.005 rad: -5.5, -10.4 and -11.9 ms on three seeds where the localization gave -1.8,
-    -1.6 and -1.6 ms), while the corner's position is its most certain part."""
+    Why the geometric times, decided by measurement (``benchmarks/accuracy.py``, 60 MuJoCo traces drawn away
+    from featloc's model): on ledges, bumps and holes at sigma <= 0.005 rad the geometric times are off by
+    0.96 ms in the median (p95 10.7 ms), the localization's from the same start by 2.2 ms (p95 13.4 ms); over
+    all traces 3.2 against 5.5 ms.  On featloc's own traces the model fit is the better one at a convex corner
+    (the Section III ledge: -1.6 against -10 ms), which is the model agreeing with itself."""
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
     for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
-        sl = f.time_std if np.isfinite(f.time_std) else np.inf
-        agree = loc.converged and abs(f.time - tg) <= k * math.hypot(sg, min(sl, 1e3)) + margin * dt
-        time, time_std = (f.time, f.time_std) if agree else (float(tg), float(sg))
-        choice.append("localization" if agree else "geometric")
-        features.append(dataclasses.replace(f, time=time, time_std=time_std, position=np.asarray(pg, float),
-                                            position_std=np.asarray(psg, float)))
+        use = bool(np.isfinite(tg))
+        choice.append("geometric" if use else "localization")
+        features.append(dataclasses.replace(
+            f, time=float(tg) if use else f.time, time_std=float(sg) if use else f.time_std,
+            position=np.asarray(pg, float) if np.all(np.isfinite(pg)) else f.position,
+            position_std=np.asarray(psg, float) if np.all(np.isfinite(pg)) else f.position_std))
     loc.features = features
     return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface"
 
