@@ -51,6 +51,7 @@ from mujoco_validation import run_scenario  # noqa: E402
 
 from featloc.io.atomic import atomic_write_text, to_json  # noqa: E402
 from featloc.io.scenario_toml import scenario_from_dict  # noqa: E402
+from featloc.model.scenario import CONVEX_MODELS  # noqa: E402
 
 GAP = 1e-5  # m: the tip is "off" the surface when its gap exceeds 10 um (as MujocoRun.separated_s)
 
@@ -211,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cases", nargs="*", default=None, metavar="NAME", help="subset of case names")
     ap.add_argument("--out", default="mujoco-convex-study")
     ap.add_argument("--force", action="store_true", help="recompute cases already in DIR/cases")
-    ap.add_argument("--convex", default="kink", choices=("kink", "chamfer", "flight", "auto"),
+    ap.add_argument("--convex", default="kink", choices=CONVEX_MODELS,
                     help="featloc's convex-corner model (default kink: the paper's, whose bias this study measures)")
     args = ap.parse_args(argv)
     out = Path(args.out)

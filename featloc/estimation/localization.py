@@ -375,7 +375,8 @@ def _bisector_crossing(robot, traj: HybridTrajectory, t_in: float, t_out: float,
     t = np.linspace(t_in, t_out, n_points)[1:-1]
     X = traj.states(t)
     m = np.asarray(across, float)[[0, 2]]
-    g = np.array([(robot.tip_position(x[:robot.nv])[[0, 2]] - corner) @ m for x in X])
+    data = robot.create_data()  # one Pinocchio Data for the whole scan
+    g = np.array([(robot.tip_position(x[:robot.nv], data)[[0, 2]] - corner) @ m for x in X])
     j = np.flatnonzero(np.sign(g[:-1]) != np.sign(g[1:]))
     if j.size == 0:
         tc = 0.5 * (t_in + t_out)
