@@ -209,8 +209,8 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     if reference is None:
         reference = detection_reference(scenario, trace)
     if not np.all(np.isfinite(tau0)):
-        # a corner the fit placed but could not time (too few samples on a side): the mid-point of its
-        # neighbours' times, or of the horizon, as the localization's start; its position stays the corner's
+        # a corner the fit placed but could not time (too few samples on a side) starts the localization evenly
+        # between its timed neighbours (or the horizon's ends); its position stays the corner's
         bounds = np.concatenate(([reference.t0], tau0, [reference.tf]))
         idx = np.arange(bounds.size)
         ok = np.isfinite(bounds)
@@ -249,12 +249,12 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
     for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
-        use = bool(np.isfinite(tg))
+        use, placed = bool(np.isfinite(tg)), bool(np.all(np.isfinite(pg)))
         choice.append("geometric" if use else "localization")
         features.append(dataclasses.replace(
             f, time=float(tg) if use else f.time, time_std=float(sg) if use else f.time_std,
-            position=np.asarray(pg, float) if np.all(np.isfinite(pg)) else f.position,
-            position_std=np.asarray(psg, float) if np.all(np.isfinite(pg)) else f.position_std))
+            position=np.asarray(pg, float) if placed else f.position,
+            position_std=np.asarray(psg, float) if placed else f.position_std))
     loc.features = features
     return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface"
 
