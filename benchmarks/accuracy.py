@@ -55,6 +55,7 @@ SETTINGS = {
     "convex": None,  # localize/detect convex-corner model: None = the scenario's [features] convex (default kink)
     "detect_options": {},  # extra keyword arguments of featloc.detection.detect
     "model_order_max_impulses": 4,  # select_model_order's largest K (only with --methods model-order)
+    "window_options": {},  # keyword arguments of featloc.estimation.windows.localize_windows (its defaults)
     "geometric_options": {},  # keyword arguments of featloc.detection.geometric.fit_geometry (its defaults: its own
     #                           smoothing "auto", the scenario's mode angles, BIC penalty)
 }
@@ -148,6 +149,25 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
                     np.array([f.time_std for f in feats]), bool(loc.converged), note=f"start {res.start}")
 
 
+def _windows(scenario, trace, with_sequence: bool) -> Estimate:
+    """The geometric stage's sequence and times, then one model fit per feature on its own window
+    (featloc.estimation.windows): times and positions from the window fits."""
+    from featloc.detection import detect
+    from featloc.estimation.windows import localize_windows
+
+    if not with_sequence:
+        raise NotImplementedError("localization only (detection is the geometric stage's)")
+    det = detect(scenario, trace, localize_result=False, method="geometric")
+    loc_opts = {} if SETTINGS["convex"] is None else {"convex": SETTINGS["convex"]}
+    res = localize_windows(scenario, trace, det.tau0, sequence=det.sequence, **loc_opts,
+                           **SETTINGS["window_options"])
+    pos = np.full((res.tau.size, 2), np.nan)
+    for f in res.features:
+        pos[f.index] = np.asarray(f.position, float)[:2]
+    return Estimate(tuple(res.sequence), np.asarray(res.tau, float), pos, np.asarray(res.tau_std, float),
+                    res.converged, note=res.reason[:200])
+
+
 def _model_order(scenario, trace, with_sequence: bool) -> Estimate:
     """Detection only: featloc.detection.select_model_order (every candidate fitted; slow)."""
     from featloc.detection import select_model_order
@@ -199,6 +219,7 @@ METHODS: dict[str, Method] = {
     "pipeline": Method("pipeline", _pipeline, _check_pipeline),
     "geometric": Method("geometric", _geometric, _check_geometric),
     "geometric-standin": Method("geometric-standin", _geometric_standin, lambda: None),
+    "windows": Method("windows", _windows, _check_pipeline, detects=False),
     "model-order": Method("model-order", _model_order, _check_pipeline, localizes=False),
 }
 

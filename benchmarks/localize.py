@@ -12,7 +12,13 @@
     tau_1 = 0.1 s and the others evenly up to 0.35 s, so that the swept span [tau_1, tf] is the same);
 (e) one gradient+Hessian evaluation / one forward simulation ``pb.trajectory(p)`` (the paper counts
     n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x);
-(f) convergence with 1 and 2 RK4 steps per sample on noisy traces (sigma = 0.1 rad): the default's reason.
+(f) convergence with 1 and 2 RK4 steps per sample on noisy traces (sigma = 0.1 rad): the default's reason;
+(g) speed on noisy traces, side by side: the exact Hessian (Theorems 1-3) and the Gauss-Newton Omega (no
+    D1^2 f), at 2 and 1 RK4 steps per sample, from the fixed far start of (a) and from the geometric stage's
+    times (the pipeline's start), on the noise-free trace and on sigma = 0.05 rad traces (sigma_G = 5):
+    real-time factor, iterations and |tau error|; with the time of one iteration against one forward
+    simulation, and the share of the kernels that call Pinocchio;
+(h) the whole pipeline on a 0.5 s trace, no sequence given (``detect``: geometric stage + localization).
 
 Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SECONDS]
 """
@@ -240,6 +246,9 @@ def main(argv=None) -> int:
         wall_f = statistics.median(w for _, w in rows_f[ss])
         print(f"  substeps={ss}: {conv}/{n_f} converged, median wall {wall_f:.2f} s")
 
+    rows_g = speed_on_noise(sc, TAU0, n_seeds=1 if args.quick else 3)
+    rows_h = pipeline_speed(sc, n_seeds=1 if args.quick else 3)
+
     total = time.perf_counter() - t_start
     # summary -----------------------------------------------------------------------------------------------
     print("\n## Summary (markdown)\n")
@@ -267,8 +276,119 @@ def main(argv=None) -> int:
         print(f"| (d) grad+Hess, K={K} ({npar} params) | {t_d:.2f} s | – | {t_d / rows_d[0][2]:.2f}× K=1 |")
     print(f"| (d) exponent, time ∝ K^p | p = {exp_d:.2f} | – | – |")
     print(f"| (e) grad+Hess / forward simulation | {t_de / t_fe:.1f}× | paper count {paper:.0f}× | – |")
+    for (name, noise, start), v in rows_g.items():
+        print(f"| (g) {name}, sigma {noise:g}, {start} start: real-time factor / iterations / max abs tau error | "
+              f"{v['rtf']:.2f} / {v['iterations']:.0f} / {v['err_ms']:.2f} ms | – | – |")
+    for noise, v in rows_h.items():
+        print(f"| (h) pipeline (detect, no sequence) on a {v['duration']:.2f} s trace, sigma {noise:g}: time / "
+              f"duration | {v['rtf']:.2f} | – | – |")
     print(f"\n(total benchmark time {total:.0f} s)")
     return 0
+
+
+VARIANTS = (("exact Hessian, 2 steps", "exact", 2), ("Gauss-Newton, 2 steps", "gauss-newton", 2),
+            ("exact Hessian, 1 step", "exact", 1), ("Gauss-Newton, 1 step", "gauss-newton", 1))
+
+
+def speed_on_noise(sc, tau_fixed, n_seeds: int) -> dict:
+    """(g): every variant on the same traces, in one run; medians over the seeds."""
+    import cProfile
+    import pstats
+
+    from featloc.detection.geometric import fit_geometry
+    from featloc.model.scenario import MeasurementSpec
+
+    print(f"\n(g) speed on noisy traces: {len(VARIANTS)} variants x (noise-free + sigma = 0.05 rad, {n_seeds} "
+          "seed(s)) x (fixed start, geometric start); rtf = wall / duration (the geometric stage's time included "
+          "in the geometric start's)")
+    traces = []
+    for noise in (0.0, 0.05):
+        scn = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0 if noise else 0.0))
+        for seed in range(n_seeds if noise else 1):
+            tr, th = simulate_trace(scn, scn.simulation.tau, noise=noise, seed=seed)
+            traces.append((noise, seed, scn, tr, th))
+    rows = {}
+    for name, model, ss in VARIANTS:
+        for start in ("fixed", "geometric"):
+            per_noise: dict = {}
+            for noise, _seed, scn, tr, th in traces:
+                t0 = time.perf_counter()
+                if start == "fixed":
+                    tau0, d0 = np.asarray(tau_fixed, float), th.delta + 0.05 * np.sign(th.delta)
+                else:
+                    tau0, d0 = fit_geometry(scn, tr, sequence="scenario").tau, None
+                r = localize(scn, tr, tau0=tau0, delta0=d0, substeps=ss, hessian_model=model)
+                wall = time.perf_counter() - t0
+                per_noise.setdefault(noise, []).append(
+                    (wall / float(tr.t[-1] - tr.t[0]), r.iterations, float(np.max(np.abs(r.tau - th.tau))) * 1e3,
+                     r.converged))
+            for noise, vals in per_noise.items():
+                rtf = statistics.median(v[0] for v in vals)
+                its = statistics.median(v[1] for v in vals)
+                err = statistics.median(v[2] for v in vals)
+                rows[(name, noise, start)] = {"rtf": rtf, "iterations": its, "err_ms": err}
+                print(f"  {name:22s} sigma {noise:<5g} {start:9s} start: rtf {rtf:5.2f} (each "
+                      f"{', '.join(f'{v[0]:.2f}' for v in vals)}), iterations {', '.join(str(v[1]) for v in vals)}, "
+                      f"max|tau err| {', '.join(f'{v[2]:.2f}' for v in vals)} ms, converged "
+                      f"{sum(v[3] for v in vals)}/{len(vals)}")
+    # one iteration against one forward simulation, on the first noisy trace, and where the time goes
+    noise, seed, scn, tr, th = traces[1] if len(traces) > 1 else traces[0]
+    ref = scn_reference(scn, tr)
+    for name, model, ss in VARIANTS[:2]:
+        pb = build_problem(scn, ref, substeps=ss, estimate_x0=True, hessian_model=model)
+        p = pb.pack(th.tau, th.delta)
+        t_d, _ = timed(lambda: pb.derivatives(p, hessian=True), 5)
+        t_f, _ = timed(lambda: pb.trajectory(p), 5)
+        prof = cProfile.Profile()
+        prof.enable()
+        for _ in range(3):
+            pb.derivatives(p, hessian=True)
+        prof.disable()
+        st = pstats.Stats(prof).stats
+        total = sum(v[2] for v in st.values())  # tottime summed = the profiled wall
+        kern: dict = {}
+        for (path, _line, func), v in st.items():  # the ctypes calls are timed in their native.py callers
+            if path.endswith("native.py") and func in ("simulate", "linearize", "backward", "transition"):
+                kern[func] = kern.get(func, 0.0) + v[2]
+        pin = 100 * (kern.get("simulate", 0.0) + kern.get("linearize", 0.0)) / total
+        eig = 100 * (kern.get("backward", 0.0) + kern.get("transition", 0.0)) / total
+        what = "dynamics, D1f, D1^2 f" if model == "exact" else "dynamics, D1f"
+        print(f"  {name}: one gradient+Hessian {t_d * 1e3:.1f} ms = {t_d / t_f:.1f} x one forward simulation "
+              f"({t_f * 1e3:.1f} ms, with x0 fitted); of it, kernels that call Pinocchio ({what}) {pin:.0f} %, "
+              f"Eigen-only sweeps {eig:.0f} %, Python and the reference spline the rest")
+    return rows
+
+
+def scn_reference(scn, trace):
+    from featloc.estimation.reference import scenario_reference
+
+    return scenario_reference(scn, trace)
+
+
+def pipeline_speed(sc, n_seeds: int) -> dict:
+    """(h): ``detect`` with no sequence on a 0.5 s trace (the scenario's surface, simulated 0.5 s long)."""
+    from featloc.detection.detector import detect
+    from featloc.model.scenario import MeasurementSpec
+
+    print(f"\n(h) the whole pipeline (detect, no sequence given) on a 0.5 s trace, {n_seeds} seed(s) per noise level")
+    rows = {}
+    t0 = sc.simulation.t0
+    for noise in (0.0, 0.005, 0.05):
+        scn = sc.replace(measurement=MeasurementSpec(smoothing_sigma="auto" if noise < 0.05 else 5.0))
+        scn = scn.replace(sequence=None)
+        vals = []
+        for seed in range(n_seeds):
+            tr, th = simulate_trace(sc, sc.simulation.tau, tf=t0 + 0.5, noise=noise, seed=seed)
+            duration = float(tr.t[-1] - tr.t[0])
+            w0 = time.perf_counter()
+            res = detect(scn, tr)
+            wall = time.perf_counter() - w0
+            right = tuple(res.sequence) == tuple(sc.sequence)
+            vals.append((wall / duration, right, duration))
+        rows[noise] = {"rtf": statistics.median(v[0] for v in vals), "duration": vals[0][2]}
+        print(f"  sigma {noise:<5g}: time / duration {', '.join(f'{v[0]:.2f}' for v in vals)}; sequence right "
+              f"{sum(v[1] for v in vals)}/{len(vals)}")
+    return rows
 
 
 if __name__ == "__main__":

@@ -199,3 +199,50 @@ def make_quadratic(pb):
     import dataclasses
 
     return dataclasses.replace(pb, huber=None)
+
+
+def _segment_times(bounds, n=201):
+    """Simpson nodes inside each segment between consecutive ``bounds`` (the jumps themselves left out)."""
+    return [np.linspace(a + 1e-9, b - 1e-9, n) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("backend", ["python", "auto"])
+def test_gauss_newton_hessian_is_the_gram_of_state_sensitivities(ledge, ledge_trace, backend):
+    """The Gauss-Newton Omega (no psi . D1^2 f) gives H[delta, delta] = int S^T Q S dt, S = dx/ddelta, here
+    from central differences of the simulated states, integrated by Simpson's rule segment by segment."""
+    import dataclasses
+
+    from scipy.integrate import simpson
+
+    pb, p = _problem(ledge, ledge_trace, 2, substeps=4)
+    pb = dataclasses.replace(pb, hessian_model="gauss-newton")
+    K, m = pb.K, pb.m
+    _, res = pb.derivatives(p, hessian=True, ws=pb.system.workspace(backend))
+    bounds = np.concatenate(([pb.grid[0]], p[:K], [pb.grid[-1]]))
+    times = _segment_times(bounds)
+    h = 1e-6
+    cols = []
+    for j in range(K, K + K * m):
+        e = np.zeros_like(p)
+        e[j] = h
+        up, down = pb.trajectory(p + e), pb.trajectory(p - e)
+        cols.append([(up.states(t) - down.states(t)) / (2 * h) for t in times])
+    gram = np.zeros((K * m, K * m))
+    for s, t in enumerate(times):
+        S = np.stack([c[s] for c in cols], axis=-1)  # (n_t, nx, K m)
+        gram += simpson(np.einsum("tai,a,taj->tij", S, pb.weights, S), x=t, axis=0)
+    H = res.hess[K:, K:]
+    err = np.max(np.abs(H - gram)) / np.max(np.abs(gram))
+    assert err < 1e-4, err
+    # and it is not the exact Hessian's block (the psi . D1^2 f term is there, and matters)
+    _, exact = dataclasses.replace(pb, hessian_model="exact").derivatives(p, hessian=True)
+    assert np.max(np.abs(exact.hess[K:, K:] - gram)) / np.max(np.abs(gram)) > 10 * err
+
+
+def test_hessian_model_is_checked(ledge, ledge_trace):
+    from featloc.estimation.results import LocalizationError
+
+    trace, _ = ledge_trace
+    with pytest.raises(LocalizationError, match="hessian_model must be one of"):
+        build_problem(ledge, make_reference(trace, ledge.robot), hessian_model="newton")

@@ -295,3 +295,35 @@ def test_continuation_in_the_smoothing_escapes_the_start(ledge):
     assert not np.allclose(res.tau0, [0.270, 0.350])  # the final fit started from the smoothed fit
     with pytest.raises(LocalizationError, match="continuation widths must be numbers > 0"):
         localize(sc, trace, [0.270, 0.350], delta0, continuation=(0,))
+
+
+@pytest.mark.slow
+def test_a_newton_step_far_below_the_standard_errors_is_convergence(ledge, ledge_trace):
+    """At sigma = 0.05 rad the gradient sits above tol at its integration-error floor, where the line search
+    only backtracks; the step rule stops there instead, at the point the gradient-only run reaches later."""
+    from featloc.model.scenario import MeasurementSpec
+    from featloc.simulation.noise import add_noise
+
+    trace, truth = ledge_trace
+    sc = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    noisy = add_noise(trace, 0.05, seed=0)
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    ruled = localize(sc, noisy, [0.27, 0.35], delta0, substeps=2)
+    plain = localize(sc, noisy, [0.27, 0.35], delta0, substeps=2, step_tol=None)
+    assert ruled.converged and "standard errors" in ruled.reason, ruled.reason
+    assert "standard errors" not in plain.reason
+    assert ruled.iterations < plain.iterations
+    assert np.all(np.abs(ruled.tau - plain.tau) < 0.05 * ruled.tau_std)
+
+
+@pytest.mark.slow
+def test_gauss_newton_reaches_the_exact_hessians_minimum(ledge, ledge_trace):
+    trace, truth = ledge_trace
+    delta0 = truth.delta + 0.05 * np.sign(truth.delta)
+    exact = localize(ledge, trace, [0.27, 0.35], delta0, substeps=2)
+    gn = localize(ledge, trace, [0.27, 0.35], delta0, substeps=2, hessian_model="gauss-newton")
+    assert exact.converged and gn.converged, (exact.reason, gn.reason)
+    np.testing.assert_allclose(gn.tau, exact.tau, atol=1e-6)
+    np.testing.assert_allclose(gn.tau_std, exact.tau_std, rtol=0.2)
+    with pytest.raises(LocalizationError, match="hessian_model"):
+        localize(ledge, trace, [0.27, 0.35], delta0, hessian_model="bfgs")

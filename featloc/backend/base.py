@@ -37,7 +37,8 @@ class Backend(Protocol):
 
     def backward(self, psi: np.ndarray, Om: np.ndarray | None, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid,
                  loss) -> tuple[np.ndarray, np.ndarray | None]:
-        """psi (eq. 6) and Omega (eq. 16) swept back over one segment."""
+        """psi (eq. 6) and Omega (eq. 16) swept back over one segment; ``T_nodes``/``T_mid`` None with ``Om``
+        given: the Gauss-Newton Omega, without the ``psi . D1^2 f`` term."""
         ...
 
     def transition(self, h, A_nodes, A_mid) -> np.ndarray:

@@ -380,7 +380,8 @@ _SIGNATURES = {
                                    _D]),
     "fl_linearize": (ctypes.c_int, [ctypes.c_void_p, _D, ctypes.c_long, _D, _D, _D, _D, _D, _D, ctypes.c_int,
                                     ctypes.c_double, ctypes.c_int]),
-    "fl_backward": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D]),
+    "fl_backward": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D, _D, _D, _D, _D, _D, _D,
+                                   ctypes.c_int]),
     "fl_transition": (ctypes.c_int, [ctypes.c_long, ctypes.c_int, _D, _D, _D, _D]),
 }
 
@@ -508,13 +509,14 @@ class NativeRobot:
         return A, ft, T
 
 
-def backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, Q):
-    """One segment of the backward psi/Omega sweep (quadratic cost), in place on ``psi`` and ``Om``."""
+def backward(lib, psi, Om, h, A_nodes, A_mid, T_nodes, T_mid, e_nodes, e_mid, Q, omega: bool = True):
+    """One segment of the backward psi/Omega sweep (quadratic cost), in place on ``psi`` and ``Om``; ``omega``
+    with no ``T``: the Gauss-Newton Omega (no psi . D1^2 f term)."""
     m, nx = A_nodes.shape[0], A_nodes.shape[1]
     rc = lib.fl_backward(m, nx, _ptr(_c(h)), _ptr(_c(A_nodes)), _ptr(_c(A_mid)), _ptr(None if T_nodes is None else
                                                                                       _c(T_nodes)),
                          _ptr(None if T_mid is None else _c(T_mid)), _ptr(_c(e_nodes)), _ptr(_c(e_mid)), _ptr(_c(Q)),
-                         _ptr(psi), _ptr(Om))
+                         _ptr(psi), _ptr(Om), int(omega))
     _checked(lib, rc, "adjoint sweep")
 
 
@@ -607,7 +609,7 @@ class NativeBackend:
         hessian = Om is not None
         Om = np.array(Om, dtype=float) if hessian else np.zeros((psi.size, psi.size))
         backward(self.lib, psi, Om, h, A_nodes, A_mid, T_nodes if hessian else None, T_mid if hessian else None,
-                 e_nodes, e_mid, loss.weights)
+                 e_nodes, e_mid, loss.weights, hessian)
         return psi, (Om if hessian else None)
 
     def transition(self, h, A_nodes, A_mid) -> np.ndarray:

@@ -13,6 +13,11 @@ import numpy as np
 __all__ = ["PythonBackend", "PYTHON"]
 
 
+def _at(T: np.ndarray | None, k: int) -> np.ndarray | None:
+    """``T[k]``, or None for the Gauss-Newton Omega (no D1^2 f)."""
+    return None if T is None else T[k]
+
+
 class PythonBackend:
     """RK4 segments, linearizations and adjoint sweeps with the modes' Python vector fields."""
 
@@ -99,22 +104,23 @@ class PythonBackend:
 
         def g_Om(p, O, A, T, e):
             L = Qm if Qm is not None else np.diag(loss.curvature(e))
-            return -L - np.einsum("j,jkl->kl", p[n:], T) - A.T @ O - O @ A
+            curvature = 0.0 if T is None else np.einsum("j,jkl->kl", p[n:], T)  # None: Gauss-Newton Omega
+            return -L - curvature - A.T @ O - O @ A
 
         for k in range(len(h) - 1, -1, -1):
             hk = h[k]
             if Om is not None:
                 k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])
-                K1 = g_Om(psi, Om, A_nodes[k + 1], T_nodes[k + 1], e_nodes[k + 1])
+                K1 = g_Om(psi, Om, A_nodes[k + 1], _at(T_nodes, k + 1), e_nodes[k + 1])
                 p2, O2 = psi - 0.5 * hk * k1, Om - 0.5 * hk * K1
                 k2 = g_psi(p2, A_mid[k], e_mid[k])
-                K2 = g_Om(p2, O2, A_mid[k], T_mid[k], e_mid[k])
+                K2 = g_Om(p2, O2, A_mid[k], _at(T_mid, k), e_mid[k])
                 p3, O3 = psi - 0.5 * hk * k2, Om - 0.5 * hk * K2
                 k3 = g_psi(p3, A_mid[k], e_mid[k])
-                K3 = g_Om(p3, O3, A_mid[k], T_mid[k], e_mid[k])
+                K3 = g_Om(p3, O3, A_mid[k], _at(T_mid, k), e_mid[k])
                 p4, O4 = psi - hk * k3, Om - hk * K3
                 k4 = g_psi(p4, A_nodes[k], e_nodes[k])
-                K4 = g_Om(p4, O4, A_nodes[k], T_nodes[k], e_nodes[k])
+                K4 = g_Om(p4, O4, A_nodes[k], _at(T_nodes, k), e_nodes[k])
                 Om = Om - hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4)
             else:
                 k1 = g_psi(psi, A_nodes[k + 1], e_nodes[k + 1])

@@ -25,6 +25,8 @@ from featloc.backend.select import backend_of
 from featloc.estimation.loss import Loss, as_loss
 from featloc.model.hybrid import HybridSystem, HybridTrajectory, HybridWorkspace
 
+HESSIAN_MODELS = ("exact", "gauss-newton")
+
 
 @dataclass(eq=False)
 class AdjointResult:
@@ -68,13 +70,22 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Hy
 
 def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weights: np.ndarray | Loss | None = None,
                   hessian: bool = True, ws: HybridWorkspace | None = None,
-                  accurate: bool = False, initial_state: bool = False) -> AdjointResult:
+                  accurate: bool = False, initial_state: bool = False,
+                  hessian_model: str = "exact") -> AdjointResult:
     """Gradient (Lemmas 1-2) and Hessian (Theorems 1-3) of J at the trajectory ``traj``.
+
+    ``hessian_model="gauss-newton"`` sweeps Omega without its ``psi . D1^2 f`` term (beyond the paper): the
+    continuous part of the Hessian is then ``int Phi^T Q Phi``, the Gauss-Newton curvature, and D1^2 f, the
+    costliest part of the sweep (a difference of D1f per state dimension at every RK4 stage), is not
+    computed.  The terms at the impulse instants stay exact: they need only D1f and D2f, and carry the
+    curvature of the cost in tau (``benchmarks/localize.py`` measures what each choice costs in iterations).
 
     ``initial_state`` appends ``x0`` to the parameters (beyond the paper): ``D_x0 J = psi(t0)`` and the
     Hessian blocks ``Omega(t0)`` and ``row(tau_i) Phi(tau_i, t0)``, as for an impulse at ``t0`` with ``E = I``.
 
     ``accurate`` evaluates ``D1^2 f`` by central instead of forward differences (about twice the cost)."""
+    if hessian_model not in HESSIAN_MODELS:
+        raise ValueError(f"hessian_model must be one of {HESSIAN_MODELS}, got {hessian_model!r}")
     ws = system.workspace() if ws is None else ws
     if not isinstance(ws, HybridWorkspace):
         raise TypeError(f"ws must be a HybridWorkspace (system.workspace()), got {type(ws).__name__}")
@@ -85,7 +96,8 @@ def sensitivities(system: HybridSystem, traj: HybridTrajectory, reference, weigh
     E = system.impulse.E
     mdim = E.shape[1]
     loss = as_loss(np.ones(nx) if weights is None else weights)
-    lin = _segment_linearizations(system, traj, ws, hessian, accurate, first_segment=initial_state or K == 0)
+    lin = _segment_linearizations(system, traj, ws, hessian and hessian_model == "exact", accurate,
+                                  first_segment=initial_state or K == 0)
     # the sweep ends at tau_1 unless psi(t0) and Omega(t0) are wanted (the initial-state parameters)
     s_last = 0 if (initial_state or K == 0) else 1
 

@@ -24,7 +24,8 @@ from featloc.model.surface import contact_point
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             continuation=(), convex: str | None = None, std: str = "hessian", **options) -> LocalizationResult:
+             continuation=(), convex: str | None = None, std: str = "hessian", hessian_model: str = "exact",
+             **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
     ``delta0`` defaults to the measured velocity jump around each ``tau0``.  ``weights`` is the diagonal of Q
@@ -58,6 +59,10 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     Carlo spread only with positions-only Q: ``docs/architecture.md``).  Either way ``result.sandwich()``
     computes the other on request.
 
+    ``hessian_model``: ``"exact"`` (Theorems 1-3) or ``"gauss-newton"``, Omega without its ``psi . D1^2 f``
+    term (:func:`featloc.estimation.adjoints.sensitivities`): cheaper iterations, perhaps more of them; the
+    standard errors then come from that Hessian, the usual least-squares approximation.
+
     ``convex``: how a convex corner is crossed (:mod:`featloc.model.rolling`; beyond the paper), by default the
     scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  Otherwise the kink model
     is fitted first from ``tau0`` (one time per corner of ``sequence``), and each convex corner of that fit is
@@ -79,17 +84,19 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         return _localize_convex(scenario, trace, tau0, delta0, convex, reference=reference, sequence=sequence,
                                 weights=weights, substeps=substeps, delta_window=delta_window,
                                 estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
-                                refine_on_stall=refine_on_stall, continuation=continuation, std=std, **options)
+                                refine_on_stall=refine_on_stall, continuation=continuation, std=std,
+                                hessian_model=hessian_model, **options)
     if continuation:
         tau0, delta0 = _continuation(scenario, trace, tau0, delta0, continuation, reference=reference,
                                      sequence=sequence, weights=weights, substeps=substeps,
-                                     estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale, **options)
+                                     estimate_x0=estimate_x0, loss=loss, huber_scale=huber_scale,
+                                     hessian_model=hessian_model, **options)
     if reference is None:
         reference = scenario_reference(scenario, trace)
     if estimate_x0 is None:
         estimate_x0 = reference.smoothing_sigma > 0
     problem = build_problem(scenario, reference, sequence, substeps=substeps, weights=weights,
-                            estimate_x0=estimate_x0)
+                            estimate_x0=estimate_x0, hessian_model=hessian_model)
     K = problem.K
     tau0 = _checked_tau0(tau0, problem.grid[0], problem.grid[-1], problem.sequence)
     if delta0 is None:

@@ -7,7 +7,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from featloc.estimation.adjoints import AdjointResult, sensitivities
+from featloc.estimation.adjoints import HESSIAN_MODELS, AdjointResult, sensitivities
 from featloc.estimation.loss import Loss, huber_thresholds
 from featloc.estimation.results import LocalizationError
 from featloc.model.grid import refine_grid
@@ -26,6 +26,7 @@ class LocalizationProblem:
     sequence: tuple[str, ...]
     estimate_x0: bool = False  # append x0 to the parameters (beyond the paper, which takes x0 = x_r(t0))
     huber: np.ndarray | None = None  # pseudo-Huber thresholds per state component (None: the paper's quadratic)
+    hessian_model: str = "exact"  # or "gauss-newton": Omega without psi . D1^2 f (estimation.adjoints)
 
     @property
     def loss(self) -> Loss:
@@ -69,13 +70,17 @@ class LocalizationProblem:
         traj = self.trajectory(p, ws) if traj is None else traj
         with np.errstate(over="ignore", invalid="ignore"):  # an overflowing Hessian sweep is checked by optimize
             return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
-                                       initial_state=self.estimate_x0)
+                                       initial_state=self.estimate_x0, hessian_model=self.hessian_model)
 
 
 def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
-                  weights: np.ndarray | None = None, estimate_x0: bool = False) -> LocalizationProblem:
+                  weights: np.ndarray | None = None, estimate_x0: bool = False,
+                  hessian_model: str = "exact") -> LocalizationProblem:
     """Assemble the hybrid system of ``scenario`` along ``sequence`` (default: the scenario's) on the
-    reference's sample grid; ``x0 = x_r(t0)`` (the starting value when ``estimate_x0``)."""
+    reference's sample grid; ``x0 = x_r(t0)`` (the starting value when ``estimate_x0``).  ``hessian_model``:
+    :func:`featloc.estimation.adjoints.sensitivities`."""
+    if hessian_model not in HESSIAN_MODELS:
+        raise LocalizationError(f"hessian_model must be one of {HESSIAN_MODELS}, got {hessian_model!r}")
     if sequence is None:
         if scenario.sequence is None:
             raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")
@@ -98,7 +103,8 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
         # its least reliable value) that would lift the model's tip off the data (seen 0.7 mm on the Omni)
         n = x0.size // 2
         x0 = consistent_state(system.modes[0], x0[:n], x0[n:])
-    return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0)
+    return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0,
+                               hessian_model=hessian_model)
 
 
 def initial_state_guess(system: HybridSystem, reference, window: int = 15) -> np.ndarray:

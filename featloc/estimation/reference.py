@@ -241,6 +241,23 @@ class Reference:
     def qdot(self, t) -> np.ndarray:
         return self(t)[..., self.n:]
 
+    def window(self, t_start: float, t_end: float) -> Reference:
+        """The reference restricted to the samples in ``[t_start, t_end]``: the same (already smoothed) samples,
+        weights and smoothing record, with a spline through only those samples.  The samples are not filtered
+        again, so the window has no filter edge of its own (only the spline's ends, as any reference)."""
+        t = np.asarray(self._samples.t, float)
+        sel = np.flatnonzero((t >= t_start - self._tol) & (t <= t_end + self._tol))
+        where = self._samples.source or "trace"
+        if sel.size < MIN_TRACE_SAMPLES:
+            raise TraceError(f"{where}: the window {t_start:g} .. {t_end:g} s holds {sel.size} sample(s) of the "
+                             f"trace ({self._t0:g} .. {self._tf:g} s); a reference needs at least {MIN_TRACE_SAMPLES}")
+        part = slice(int(sel[0]), int(sel[-1]) + 1)
+        s = self._samples
+        raw = None if self._raw is None else Trace(self._raw.t[part], self._raw.q[part], self._raw.joint_names,
+                                                   self._raw.source)
+        return Reference(Trace(s.t[part], s.q[part], s.joint_names, s.source), self._weights, spline_degree=self._k,
+                         raw=raw, smoothing_sigma=self._sigma_g, q_from_measured=self._qfm, smoothing=self._smoothing)
+
     def __repr__(self) -> str:
         return (f"Reference(n={self.n}, t=[{self.t0:g}, {self.tf:g}], samples={self._samples.n_samples}, "
                 f"degree={self._k}, weights={self._weights.tolist()})")

@@ -43,8 +43,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
              steepest_descent_iterations: int | None = None, armijo_c: float = 1e-4,
              eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
              max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
-             stall_iterations: int = 3, stall_rtol: float = 1e-12, callback=None,
-             backend: str | None = None) -> tuple[np.ndarray, dict]:
+             stall_iterations: int = 3, stall_rtol: float = 1e-12, step_tol: float | None = 0.01,
+             callback=None, backend: str | None = None) -> tuple[np.ndarray, dict]:
     """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
 
     ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
@@ -55,8 +55,12 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     uses 1) or ``"abs"`` (default: their magnitude, floored at ``eig_threshold`` times the largest, which
     keeps the step's scale right when tau and delta curvatures differ by orders of magnitude).
     ``backend``: what runs the simulations and sweeps (``"auto"``, ``"native"``, ``"python"``; None:
-    ``FEATLOC_NATIVE``; :mod:`featloc.backend.select`).  Returns ``(p, info)`` with the history and the last
-    adjoint result.
+    ``FEATLOC_NATIVE``; :mod:`featloc.backend.select`).  ``step_tol``: also converged when the Hessian is
+    positive definite and the Newton step would move every parameter by less than this fraction of its
+    standard error (``sqrt(diag(H^-1) s^2)``, ``s^2 = 2 J / dof``): what is left to gain is far below what the
+    data can resolve, while the gradient may sit above ``tol`` at its integration-error floor, where the line
+    search would only backtrack (seen on noisy traces: 14-31 simulations per iteration there).  ``None``: the
+    gradient test only.  Returns ``(p, info)`` with the history and the last adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K
@@ -75,6 +79,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
         max_tau_step = 0.02 * (tf - t0)
     hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": [], "substeps": []}
     n_samples = np.asarray(problem.reference.samples.t).size
+    dof = max(int(np.count_nonzero(problem.weights)) * n_samples - p.size, 1)
     substeps = int(round((problem.grid.size - 1) / max(n_samples - 1, 1)))
     sd_alpha = np.inf
     converged, reason = False, f"maximum number of iterations ({max_iter}) reached"
@@ -122,6 +127,16 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 z_newton = -np.linalg.solve(Hs, g)
             else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
                 z_newton, pd = np.full_like(g, np.nan), False
+            if step_tol is not None and pd:
+                se = np.sqrt(np.maximum(np.diag(np.linalg.inv(Hs)), 0.0) * 2.0 * J / dof)
+                ratio = float(np.max(np.abs(z_newton) / np.maximum(se, 1e-300)))
+                if np.all(se > 0) and ratio < step_tol:
+                    converged = True
+                    reason = (f"Newton step below {step_tol:g} standard errors (at most {ratio:.2g} of one) at "
+                              f"|DJ| = {gn:.3g}")
+                    hist["step"].append(0.0)
+                    hist["method"].append("converged")
+                    break
             # automatic: the (modified) Newton step first, steepest descent when its line search fails
             use_newton = True if steepest_descent_iterations is None else it >= steepest_descent_iterations
             best = None  # (J_new, alpha, z, method, trajectory)

@@ -9,10 +9,11 @@ using namespace featloc_native;
 // start (adjoints.py: sensitivities' backward loop).
 FL_API int fl_backward(long m, int nx, const double* h, const double* A_nodes, const double* A_mid,
                        const double* T_nodes, const double* T_mid, const double* e_nodes, const double* e_mid,
-                       const double* Q, double* psi, double* Om) {
+                       const double* Q, double* psi, double* Om, int omega) {
   return guarded([&] {
     const int n = nx / 2;
-    const bool hess = T_nodes != nullptr;
+    // omega without T: the Gauss-Newton Omega, whose sweep leaves out psi . D1^2 f (adjoints.py)
+    const bool hess = omega != 0, curvature = T_nodes != nullptr;
     const CMapV Qv(Q, nx);
     MapV p(psi, nx);
     MapR O(Om, nx, nx);
@@ -25,7 +26,8 @@ FL_API int fl_backward(long m, int nx, const double* h, const double* A_nodes, c
     auto g_Om = [&](const Vec& pp, const Mat& OO, const double* A, const double* T, Mat& out) {
       const CMapR Am(A, nx, nx);
       L.setZero();
-      for (int j = 0; j < n; ++j) L += pp[n + j] * CMapR(T + j * sa, nx, nx);
+      if (curvature)
+        for (int j = 0; j < n; ++j) L += pp[n + j] * CMapR(T + j * sa, nx, nx);
       out = -L - Am.transpose() * OO - OO * Am;
       out.diagonal() -= Qv;
     };
@@ -34,24 +36,24 @@ FL_API int fl_backward(long m, int nx, const double* h, const double* A_nodes, c
       const double *An = A_nodes + (k + 1) * sa, *Am = A_mid + k * sa, *A0 = A_nodes + k * sa;
       const double *en = e_nodes + (k + 1) * nx, *em = e_mid + k * nx, *e0 = e_nodes + k * nx;
       g_psi(pv, An, en, k1);
-      if (hess) g_Om(pv, Ov, An, T_nodes + (k + 1) * st, K1);
+      if (hess) g_Om(pv, Ov, An, curvature ? T_nodes + (k + 1) * st : nullptr, K1);
       ps = pv - 0.5 * hk * k1;
       g_psi(ps, Am, em, k2);
       if (hess) {
         Os = Ov - 0.5 * hk * K1;
-        g_Om(ps, Os, Am, T_mid + k * st, K2);
+        g_Om(ps, Os, Am, curvature ? T_mid + k * st : nullptr, K2);
       }
       ps = pv - 0.5 * hk * k2;
       g_psi(ps, Am, em, k3);
       if (hess) {
         Os = Ov - 0.5 * hk * K2;
-        g_Om(ps, Os, Am, T_mid + k * st, K3);
+        g_Om(ps, Os, Am, curvature ? T_mid + k * st : nullptr, K3);
       }
       ps = pv - hk * k3;
       g_psi(ps, A0, e0, k4);
       if (hess) {
         Os = Ov - hk * K3;
-        g_Om(ps, Os, A0, T_nodes + k * st, K4);
+        g_Om(ps, Os, A0, curvature ? T_nodes + k * st : nullptr, K4);
         Ov -= hk / 6.0 * (K1 + 2 * K2 + 2 * K3 + K4);
       }
       pv -= hk / 6.0 * (k1 + 2 * k2 + 2 * k3 + k4);
