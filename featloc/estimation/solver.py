@@ -59,8 +59,9 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     positive definite and the Newton step would move every parameter by less than this fraction of its
     standard error (``sqrt(diag(H^-1) s^2)``, ``s^2 = 2 J / dof``): what is left to gain is far below what the
     data can resolve, while the gradient may sit above ``tol`` at its integration-error floor, where the line
-    search would only backtrack (seen on noisy traces: 14-31 simulations per iteration there).  ``None``: the
-    gradient test only.  Returns ``(p, info)`` with the history and the last adjoint result.
+    search would only backtrack (seen on noisy traces: 14-31 simulations per iteration there).  The line search
+    also stops halving once the trial step is below ``step_tol`` standard errors in every parameter.  ``None``:
+    the gradient test only, and ``max_backtracks`` halvings.  Returns ``(p, info)`` with the history and the last adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K
@@ -127,10 +128,13 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 z_newton = -np.linalg.solve(Hs, g)
             else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
                 z_newton, pd = np.full_like(g, np.nan), False
-            if step_tol is not None and pd:
+            se = None  # the parameters' standard errors from the (modified) Hessian: the resolution of the data
+            if step_tol is not None and np.all(np.isfinite(z_newton)):
                 se = np.sqrt(np.maximum(np.diag(np.linalg.inv(Hs)), 0.0) * 2.0 * J / dof)
-                ratio = float(np.max(np.abs(z_newton) / np.maximum(se, 1e-300)))
-                if np.all(se > 0) and ratio < step_tol:
+                se = se if np.all(se > 0) else None
+            if se is not None and pd:
+                ratio = float(np.max(np.abs(z_newton) / se))
+                if ratio < step_tol:
                     converged = True
                     reason = (f"Newton step below {step_tol:g} standard errors (at most {ratio:.2g} of one) at "
                               f"|DJ| = {gn:.3g}")
@@ -160,6 +164,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                     alpha = min(sd_alpha, cap)
                 alpha = min(alpha, 0.95 * a_max)
                 for _ in range(max_backtracks):
+                    if se is not None and np.all(alpha * np.abs(z) < step_tol * se):
+                        break  # a trial step this small cannot matter: stop halving (seen: 80 simulations a failure)
                     try:
                         trial = problem.trajectory(p + alpha * z, ws)
                         Jn = trial.cost
