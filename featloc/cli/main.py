@@ -1,4 +1,4 @@
-"""Command line: ``featloc simulate | localize | detect | demo | report | view | batch | native``.
+"""Command line: ``featloc simulate | localize | detect | demo | report | view | batch | native | watch``.
 
 Every command reads the scenario TOML; outputs are written atomically, inputs are never modified.  Errors in
 the inputs are reported in one line naming the file and key, with exit status 2; a localization that does
@@ -16,7 +16,7 @@ from featloc.cli.common import unavailable
 # One module per command, each adding its subcommand with ``register_cli(subparsers)`` (which sets ``func`` to
 # a ``f(args) -> int``); a command whose optional dependencies are missing says so when it is asked for.
 COMMAND_MODULES: tuple[str, ...] = tuple(f"featloc.cli.{name}" for name in (
-    "simulate", "localize", "demo", "report", "view", "detect", "batch", "native"))
+    "simulate", "localize", "demo", "report", "view", "detect", "batch", "native", "watch"))
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -45,7 +45,7 @@ from featloc.util import suggest
 if TYPE_CHECKING:  # pragma: no cover
     from featloc.model.robot import Robot
 
-__all__ = ["parse_csv", "read_trace", "write_trace"]
+__all__ = ["is_npz", "parse_csv", "parse_csv_header", "read_trace", "write_trace"]
 _GENERIC = re.compile(r"^q([1-9][0-9]*)$")
 
 
@@ -105,15 +105,10 @@ def _read_text(path: Path, err: type[ValueError], where: str) -> str:
                   "'t,q1,...,qn' and comma-separated numbers") from None
 
 
-def parse_csv(path: Path, err: type[ValueError], where: str, expected: Sequence[str] | None,
-               min_samples: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
-    """Parse a ``t,<joints>`` CSV file; returns ``(t, q, joint_names)`` with ``q`` in joint order."""
-    text = _read_text(path, err, where)
-    lines = [(i + 1, s.strip()) for i, s in enumerate(text.splitlines())]
-    lines = [(no, s) for no, s in lines if s and not s.startswith("#")]
-    if not lines:
-        raise err(f"{where}: empty file (only blank or comment lines)")
-    head_no, head = lines[0]
+def parse_csv_header(head: str, head_no: int, err: type[ValueError], where: str, expected: Sequence[str] | None
+                     ) -> tuple[list[str], list[int], tuple[str, ...]]:
+    """Check the header line ``head`` (line number ``head_no``) of a trace CSV.  Returns ``(header, idx,
+    joint_names)``: the column names, and joint ``k`` is file column ``idx[k] + 1`` (see :func:`parse_csv`)."""
     header = [h.strip() for h in head.split(",")]
     if header[0].lower() not in TIME_HEADERS:
         raise err(f"{where}: bad header on line {head_no}: first column must be 't' (time in seconds), "
@@ -130,6 +125,19 @@ def parse_csv(path: Path, err: type[ValueError], where: str, expected: Sequence[
     if dup:
         raise err(f"{where}: bad header on line {head_no}: duplicate column(s) {', '.join(dup)}")
     idx, joint_names = _column_order(names, expected, err, where)
+    return header, idx, joint_names
+
+
+def parse_csv(path: Path, err: type[ValueError], where: str, expected: Sequence[str] | None,
+               min_samples: int) -> tuple[np.ndarray, np.ndarray, tuple[str, ...]]:
+    """Parse a ``t,<joints>`` CSV file; returns ``(t, q, joint_names)`` with ``q`` in joint order."""
+    text = _read_text(path, err, where)
+    lines = [(i + 1, s.strip()) for i, s in enumerate(text.splitlines())]
+    lines = [(no, s) for no, s in lines if s and not s.startswith("#")]
+    if not lines:
+        raise err(f"{where}: empty file (only blank or comment lines)")
+    head_no, head = lines[0]
+    header, idx, joint_names = parse_csv_header(head, head_no, err, where, expected)
 
     data = lines[1:]
     ncol = len(header)
@@ -217,7 +225,8 @@ def _parse_npz(path: Path, err: type[ValueError], where: str, expected: Sequence
     return t, q[:, idx], joint_names
 
 
-def _is_npz(path: Path) -> bool:
+def is_npz(path: Path) -> bool:
+    """Whether ``path`` is an NPZ trace (by its suffix, or a zip archive's magic bytes)."""
     if path.suffix.lower() == ".npz":
         return True
     try:
@@ -253,7 +262,7 @@ def read_trace(path: str | Path, robot: Robot | None = None, *, topic: str | Non
                              f"joint names; traces need one column per velocity coordinate")
     if not path.exists():
         raise TraceError(f"{where}: file not found")
-    parse = _parse_npz if _is_npz(path) else parse_csv
+    parse = _parse_npz if is_npz(path) else parse_csv
     t, q, names = parse(path, TraceError, where, expected, MIN_TRACE_SAMPLES)
     warn_degrees(q, where)
     return Trace(t, q, names, where)
