@@ -41,7 +41,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -202,6 +202,10 @@ class OnlineDetector:
     Args:
         scenario: the robot (kinematics, tip radius) and the modes (angles) of the geometric fit.
         options: :class:`OnlineOptions`; keyword arguments override its fields (``window=0.2``, ...).
+        fit: the window fitter, called as ``fit(scenario, trace, smoothing_sigma=..., min_segment=...)``; it
+            must return what :func:`fit_geometry` returns (``tau``, ``tau_std``, ``positions``,
+            ``position_std``, ``lines`` labels) and raise :class:`GeometricError` for a window it cannot fit.
+            Default :func:`fit_geometry`; another fitter (or a scripted one, in the tests) can be plugged in.
 
     Use :meth:`push` (or :meth:`push_many`) per sample as it arrives and :meth:`finish` at the end of the
     stream; each returns the :class:`FeatureEvent` s it produced.  :attr:`features` is the current list of
@@ -213,7 +217,8 @@ class OnlineDetector:
             sample.
     """
 
-    def __init__(self, scenario: Scenario, options: OnlineOptions | None = None, **overrides):
+    def __init__(self, scenario: Scenario, options: OnlineOptions | None = None, *,
+                 fit: Callable[..., GeometricResult] = fit_geometry, **overrides):
         if not isinstance(scenario, Scenario):
             raise OnlineError(f"OnlineDetector expects a featloc Scenario, got {type(scenario).__name__}")
         opts = options if options is not None else OnlineOptions()
@@ -233,6 +238,7 @@ class OnlineDetector:
                               "one angle, which have no corner: the geometric stage (and so online mode) is blind")
         self.scenario = scenario
         self.options = opts
+        self._fitter = fit
         self.joint_names: tuple[str, ...] = tuple(scenario.robot.joint_names)
         n = len(self.joint_names)
         self._t = np.empty(1024)
@@ -376,7 +382,7 @@ class OnlineDetector:
         trace = Trace(t, q, self.joint_names, source="online window")
         start = time.perf_counter()
         try:
-            res = fit_geometry(self.scenario, trace, smoothing_sigma=sigma, min_segment=self.options.min_segment)
+            res = self._fitter(self.scenario, trace, smoothing_sigma=sigma, min_segment=self.options.min_segment)
         except GeometricError:
             # a window the fit cannot segment (e.g. shorter than its minimum segment): no information
             self.stats.failed_fits += 1
