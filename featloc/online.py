@@ -82,7 +82,7 @@ class OnlineOptions:
     """
 
     window: float = 0.16
-    every: float = 0.025
+    every: float = 0.03
     settle: float = 0.04
     lead: float = 0.03
     match_tol: float = 0.015

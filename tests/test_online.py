@@ -157,7 +157,7 @@ def test_rules_emit_revise_retract(ledge):
     moved = (0.056, 0.10)  # +6 ms: beyond max(2 SE, 1 ms) = 1 ms
     script = [[c], [c], [c], [moved], [(0.0502, 0.10)], [moved], [moved], [], [], []]
     fit, calls = _scripted(script)
-    det = OnlineDetector(ledge, fit=fit, window=0.3)  # not yet full: the corner stays covered to the end
+    det = OnlineDetector(ledge, fit=fit, window=0.3, every=0.025)  # not yet full: the corner stays covered to the end
     events = _feed(det, 0.32)
     assert calls[:3] == pytest.approx([0.070, 0.095, 0.120])
     kinds = [(ev.kind, round(ev.reported_at, 3)) for ev in events]
@@ -175,7 +175,7 @@ def test_rules_emit_revise_retract(ledge):
 def test_rules_one_sighting_is_not_enough_and_failed_fits_neither_confirm_nor_deny(ledge):
     c = (0.05, 0.1)
     fit, _ = _scripted([[c], None, [(0.0535, 0.1)], [(0.0534, 0.1)], [c]])
-    det = OnlineDetector(ledge, fit=fit, window=0.2)
+    det = OnlineDetector(ledge, fit=fit, window=0.2, every=0.025)
     events = _feed(det, 0.2)
     # fit 2 fails (no information); fit 3 disagrees with fit 1 by 3.5 ms; fit 4 agrees with fit 3: new at 0.145
     assert [(ev.kind, round(ev.reported_at, 3)) for ev in events] == [("new", 0.145)]
@@ -188,14 +188,14 @@ def test_rules_final_after_leaving_window_and_no_double_report(ledge):
     # the corner is found by every fit until it leaves the trusted part of the window, then a fit finds a
     # corner 10 ms off it: matched to the final feature, not reported again
     fit, _ = _scripted([[c]] * 6 + [[(0.06, 0.1)]] * 6)
-    det = OnlineDetector(ledge, fit=fit, window=0.1, settle=0.04, lead=0.03)
+    det = OnlineDetector(ledge, fit=fit, window=0.1, every=0.025, settle=0.04, lead=0.03)
     events = _feed(det, 0.3) + det.finish()
     assert [ev.kind for ev in events] == ["new"]
 
 
 def test_finish_emits_a_corner_confirmed_too_late_to_settle(ledge):
     fit, _ = _scripted([[], [(0.08, 0.1)], [(0.08, 0.1)]])
-    det = OnlineDetector(ledge, fit=fit, window=0.2)
+    det = OnlineDetector(ledge, fit=fit, window=0.2, every=0.025)
     events = _feed(det, 0.1)  # fits at 0.070, 0.095: the corner has 15 ms of data after it
     assert events == []
     events = det.finish()  # the last fit confirms it: emitted, saying why

@@ -86,7 +86,7 @@ def register_cli(subparsers) -> None:
     w.add_argument("--realtime", action="store_true",
                    help="replay at real speed: push each sample when the wall clock reaches its time")
     w.add_argument("--window", type=float, default=None, help="sliding window (s, default 0.16)")
-    w.add_argument("--every", type=float, default=None, help="refit cadence in seconds of data (default 0.025)")
+    w.add_argument("--every", type=float, default=None, help="refit cadence in seconds of data (default 0.03)")
     w.add_argument("--settle", type=float, default=None, help="data needed after a corner to emit it (s, default 0.04)")
     w.add_argument("--json", default=None, help="write the events, features and compute to this JSON (atomically)")
     w.set_defaults(func=cmd_watch)
