@@ -46,7 +46,6 @@ def _check_stream(events: list[FeatureEvent], truth_tau, tol_ms: float) -> None:
     assert np.all(err < tol_ms), f"time errors {err} ms"
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("name", ["ledge_finger3r", "bump_omni", "hole_finger3r"])
 def test_simulated_corners_emitted_once_in_order(name):
     sc = _scenario(name)
