@@ -20,7 +20,8 @@ from featloc.model.scenario import MeasurementSpec
 def noise_free_result(ledge, ledge_trace):
     trace, truth = ledge_trace
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
-    return localize(ledge, trace, [0.27, 0.35], delta0, substeps=2), truth
+    # step_tol=None: the paper's gradient test only, so that the Newton phase's quadratic convergence shows
+    return localize(ledge, trace, [0.27, 0.35], delta0, substeps=2, step_tol=None), truth
 
 
 def test_noise_free_positions_only_reach_the_truth_within_0_1_ms(ledge, ledge_trace):
@@ -55,6 +56,17 @@ def test_noise_free_converges_to_truth(noise_free_result):
     for f, pos in zip(res.features, truth.positions, strict=True):
         assert np.linalg.norm(f.position - pos) < 1e-3  # within 1 mm
     assert [(f.from_mode, f.to_mode) for f in res.features] == [("flat", "slope"), ("slope", "flat")]
+
+
+def test_the_step_rule_stops_where_the_gradient_rule_would(ledge, ledge_trace, noise_free_result):
+    """The default also stops on a Newton step below 0.01 standard errors: one iteration or so earlier, at a
+    point within a thousandth of a standard error of the gradient rule's."""
+    plain, truth = noise_free_result
+    trace, _ = ledge_trace
+    res = localize(ledge, trace, [0.27, 0.35], truth.delta + 0.05 * np.sign(truth.delta), substeps=2)
+    assert res.converged and "standard errors" in res.reason, res.reason
+    assert res.iterations <= plain.iterations
+    assert np.all(np.abs(res.tau - plain.tau) < 1e-3 * res.tau_std)
 
 
 @pytest.mark.slow
@@ -272,7 +284,8 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     res = localize(sc, trace, [0.270, 0.350], delta0)
     assert res.converged and "with x0 held at its fit" in res.reason
     assert "maximum number of iterations (60) reached" in res.reason
-    assert res.grad_norm < 1e-5 and res.hessian.shape == (8, 8)
+    # converged by the gradient rule or the step rule (a Newton step below 0.01 standard errors)
+    assert ("gradient norm" in res.reason or "standard errors" in res.reason) and res.hessian.shape == (8, 8)
     assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)
     ref = make_reference(trace, sc.robot, smoothing_sigma=5.0, measured_joints=sc.measurement.measured_joints)
     pb = dataclasses.replace(build_problem(sc, ref, substeps=2), x0=res.x0)
@@ -281,8 +294,11 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     for k in range(2):  # a minimum in each tau at the 10 us scale (the adjoint gradient's own error is ~1e-4)
         e = np.zeros_like(p)
         e[k] = 1e-5
-        assert pb.cost(p + e) > J and pb.cost(p - e) > J
-        assert abs((pb.cost(p + e) - pb.cost(p - e)) / 2e-5) < 1e-3
+        up, down = pb.cost(p + e), pb.cost(p - e)
+        assert up > J and down > J
+        # the Newton step of the cost's own differences is far below the standard error
+        g, h = (up - down) / 2e-5, (up - 2 * J + down) / 1e-10
+        assert abs(g / h) < 0.01 * res.tau_std[k], (g, h, res.tau_std[k])
 
 
 @pytest.mark.slow
