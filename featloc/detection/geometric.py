@@ -79,6 +79,13 @@ __all__ = [
 NOISE_FLOOR = 1e-5
 """Smallest tip-path noise (m) used for the penalty: a noise-free trace is not fitted to rounding errors."""
 
+RESOLUTION = 2e-4
+"""Default ``resolution`` of :func:`fit_geometry` (m): the unit of misfit of the segmentation's penalty is
+``max(noise_sigma, resolution)``.  Soft contact, fingertip compliance and surface finish bend a traced face by
+tens of micrometres; on a noise-free trace the penalty in units of the (tiny) noise would cut each face into
+extra segments (MuJoCo benchmark, 12 noise-free ledge/bump/hole traces: the right segments in 2 of 12 at
+1e-5 m, 3 at 5e-5, 6 at 1e-4, 9 at 2e-4; noisy traces unchanged).  It does not enter the standard errors."""
+
 _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
 
@@ -680,7 +687,8 @@ def _resolve_sequence(scenario: Scenario, sequence) -> tuple[str, ...] | None:
 def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | str | None = None,
                  angles: str = "scenario", smoothing_sigma: str | float = "auto",
                  penalty: str | float = "bic", min_segment: float | None = None,
-                 guard: int | None = None, min_angle: float = 2.0) -> GeometricResult:
+                 guard: int | None = None, min_angle: float = 2.0,
+                 resolution: float = RESOLUTION) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -703,6 +711,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         min_angle: degrees; with free angles and no sequence, adjacent segments must turn by at least this
             much and by 3 standard errors of the turn (else the fit is redone with one segment fewer): a
             smaller turn is no corner that can be localized.
+        resolution: m; the segmentation's misfit is counted in units of ``max(noise, resolution)``
+            (:data:`RESOLUTION`: a traced face is straight only to tens of micrometres).  0: the noise alone.
 
     Returns:
         :class:`GeometricResult`.  Speed: 60-150 ms for a 0.5 s trace at 1 kHz, O(n²) in the samples
@@ -748,6 +758,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     path = robot.tip_positions(qs)[:, [0, 2]] if sigma > 0 else raw
     w2 = _filter_weight_sq(sigma)
     noise = max(_local_noise(raw), NOISE_FLOOR)
+    try:
+        res_m = float(resolution)
+    except (TypeError, ValueError):
+        res_m = float("nan")
+    if not math.isfinite(res_m) or res_m < 0:
+        raise GeometricError(f"resolution must be a length >= 0 (m), got {resolution!r}")
+    misfit_unit = max(noise, res_m)
     r = float(robot.tip_radius)
 
     # 2. classes, guard, problem
@@ -802,7 +819,11 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     # the smoothing's rounding of a corner costs every cut there alike.  The final line fits use the full guard.
     g_dp = min(arc + 1 if guard is None else g, g)
     end_g = int(math.ceil(2.0 * sigma))
-    pr = _Problem(_Moments(path - centre), N, g_dp, end_g, min_seg, w2, 1.0 / noise**2)
+    mom = _Moments(path - centre)
+    pr = _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / noise**2)
+    # the number of segments is chosen with misfit in units of the resolution; the cuts, given those segments,
+    # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
+    pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
     n_eff = max(N * w2, 2.0)
     p_par = 2 if angles == "scenario" else 3
     if isinstance(penalty, str):
@@ -822,16 +843,18 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         trans: tuple[int, ...] | None = tuple(transitions)
     else:
         if angles == "scenario":
-            cuts, cls, cost = _dp_classes(pr, all_angles, pen)
+            cuts, cls, cost = _dp_classes(pr_select, all_angles, pen)
             fit_angles = [all_angles[c] for c in cls]
             labels = _label_classes(scenario, cls, all_angles, class_names)
         else:
-            cuts, cls, cost = _dp_classes(pr, [None], pen, adjacent_differ=False)
+            cuts, cls, cost = _dp_classes(pr_select, [None], pen, adjacent_differ=False)
             # adjacent free lines closer than min_angle are not a corner: one segment fewer, until none is
             while len(cuts) and _weak_turn(path, cuts, N, g, end_g, noise, w2, min_ang):
-                cuts, cost = _dp_sequence(pr, [None] * len(cuts))
+                cuts, cost = _dp_sequence(pr_select, [None] * len(cuts))
             fit_angles = [None] * (len(cuts) + 1)
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
+        if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
+            cuts, cost = _dp_sequence(pr, fit_angles)
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
