@@ -2,7 +2,7 @@
 
 ::
 
-    featloc batch DIR_OR_MANIFEST --out DIR [--workers N] [--scheduler ADDRESS] [--substeps 2] [--topic T] [--quiet]
+    featloc batch DIR_OR_MANIFEST --out DIR [--workers N] [--scheduler ADDRESS] [--substeps 1] [--topic T] [--quiet]
 
 The input is a folder (every ``DIR/*.csv`` but the scenario's desired trajectory, every ROS 1 ``DIR/*.bag`` and
 ROS 2 bag folder ``DIR/<name>/metadata.yaml``, with ``DIR/scenario.toml``) or a manifest of (scenario, trace)
@@ -37,6 +37,7 @@ try:  # Python >= 3.11
 except ModuleNotFoundError:  # pragma: no cover - Python 3.10
     import tomli as tomllib
 
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 from featloc.io.atomic import atomic_write_text, to_json
 from featloc.io.rosbag import is_bag
 from featloc.util import ONE_BLAS_THREAD
@@ -248,7 +249,7 @@ def _row(job: Job, doc: dict | None, status: str, error: str | None = None, elap
     return row
 
 
-def run_job(job: Job | dict, substeps: int = 2) -> tuple[dict, str | None]:
+def run_job(job: Job | dict, substeps: int = DEFAULT_SUBSTEPS) -> tuple[dict, str | None]:
     """Detect and localize one trace; returns ``(summary row, result JSON text or None on error)``.
 
     Input errors (bad scenario, trace) and diverging simulations are caught into the row (status
@@ -363,9 +364,9 @@ def _dask_results(jobs: list[Job], scheduler: str, substeps: int, task) -> Itera
         client.close()
 
 
-def run_batch(source, out, *, workers: int | None = None, scheduler: str | None = None, substeps: int = 2,
-              quiet: bool = False, task: Callable | None = None, topic: str | None = None,
-              smoothing: float | str | None = None) -> BatchSummary:
+def run_batch(source, out, *, workers: int | None = None, scheduler: str | None = None,
+              substeps: int = DEFAULT_SUBSTEPS, quiet: bool = False, task: Callable | None = None,
+              topic: str | None = None, smoothing: float | str | None = None) -> BatchSummary:
     """Run every job of ``source`` (folder or manifest) not yet finished in ``out``; see the module doc.
 
     ``topic``: the ``JointState`` topic of the bag traces that do not give their own (see :func:`discover`).

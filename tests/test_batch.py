@@ -18,6 +18,7 @@ import pytest
 
 from featloc import batch
 from featloc.batch import BatchError, Job, discover, run_batch, summary_table
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 
 ROOT = Path(__file__).resolve().parent.parent
 SCEN_DIR = ROOT / "examples" / "scenarios"
@@ -175,7 +176,7 @@ def test_dask_local_cluster(folder, tmp_path):
         assert cluster.scheduler_address.startswith("tcp://127.0.0.1:")
         s = run_batch(folder, tmp_path / "out", scheduler=cluster.scheduler_address, quiet=True, task=fake_task)
     assert [r["status"] for r in s.rows] == ["ok", "ok"]
-    assert json.loads((tmp_path / "out" / "b.json").read_text())["batch"]["substeps"] == 2
+    assert json.loads((tmp_path / "out" / "b.json").read_text())["batch"]["substeps"] == DEFAULT_SUBSTEPS
 
 
 @pytest.mark.dask

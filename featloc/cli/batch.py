@@ -7,6 +7,7 @@ import sys
 
 from featloc.batch import run_batch, summary_table
 from featloc.cli.common import add_smoothing_argument
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 
 
 def cmd_batch(args) -> int:
@@ -29,7 +30,7 @@ def register_cli(subparsers) -> None:
     b.add_argument("--out", required=True, help="result folder: one <trace>.json per trace, summary.json/.csv")
     b.add_argument("--workers", type=int, default=None, help="local worker processes (default: CPU count)")
     b.add_argument("--scheduler", default=None, help="Dask distributed scheduler address, e.g. tcp://host:8786")
-    b.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    b.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS, help="RK4 steps per sample of the localization")
     add_smoothing_argument(b)
     b.add_argument("--topic", default=None,
                    help="JointState topic of every ROS bag trace without its own manifest topic (default: each "

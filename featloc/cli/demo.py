@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 
 from featloc.cli.common import print_features
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 from featloc.io.atomic import atomic_write_text, to_json
 
 
@@ -61,5 +62,5 @@ def register_cli(sub) -> None:
     d.add_argument("--out", default="featloc-demo")
     d.add_argument("--noise", type=float, default=0.005)
     d.add_argument("--seed", type=int, default=1)
-    d.add_argument("--substeps", type=int, default=2)
+    d.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS)
     d.set_defaults(func=cmd_demo)

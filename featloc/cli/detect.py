@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 from featloc.viz.figures import plot_detection
 
 # --------------------------------------------------------------------------------------------------------
@@ -57,7 +58,7 @@ def register_cli(subparsers) -> None:
     add_trace_arguments(d)
     add_convex_argument(d)
     add_smoothing_argument(d)
-    d.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample of the localization")
+    d.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS, help="RK4 steps per sample of the localization")
     d.add_argument("--max-passes", type=int, default=1,
                    help="warm-start linearization passes of the relaxation (before its Gauss-Newton phase)")
     d.add_argument("--json", default=None)

@@ -14,6 +14,7 @@ from featloc.cli.common import (
     with_convex,
     write_result,
 )
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 
 
 def cmd_localize(args) -> int:
@@ -45,7 +46,8 @@ def register_cli(sub) -> None:
     loc.add_argument("--tau0", type=lambda v: parse_floats(v, "--tau0"), required=True)
     loc.add_argument("--delta0", type=parse_delta, default=None)
     add_smoothing_argument(loc)
-    loc.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
+    loc.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS,
+                     help=f"RK4 steps per sample (default {DEFAULT_SUBSTEPS})")
     loc.add_argument("--tol", type=float, default=1e-5, help="stop when |DJ| < tol")
     loc.add_argument("--max-iter", type=int, default=60)
     loc.add_argument("--loss", default="squared",

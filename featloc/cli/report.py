@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 from featloc.viz.report import run_report
 
 # ------------------------------------------------------------------------------------------------------------
@@ -53,7 +54,8 @@ def register_cli(subparsers) -> None:
     r.add_argument("--delta0", type=parse_delta, default=None)
     r.add_argument("--truth", default=None, help="truth JSON from 'featloc simulate --truth' (compared in the report)")
     add_smoothing_argument(r)
-    r.add_argument("--substeps", type=int, default=2, help="RK4 steps per sample (default 2)")
+    r.add_argument("--substeps", type=int, default=DEFAULT_SUBSTEPS,
+                   help=f"RK4 steps per sample (default {DEFAULT_SUBSTEPS})")
     r.add_argument("--tol", type=float, default=1e-5)
     r.add_argument("--max-iter", type=int, default=60)
     r.add_argument("--sd-iterations", type=int, default=None)

@@ -43,7 +43,7 @@ from featloc.detection.hypotheses import (
 from featloc.detection.relaxation import RelaxationResult, relax
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
-from featloc.estimation.problem import initial_delta
+from featloc.estimation.problem import DEFAULT_SUBSTEPS, initial_delta
 from featloc.estimation.results import LocalizationResult
 
 
@@ -63,9 +63,9 @@ _HYPOTHESIS_DEFAULTS = {"threshold": 0.5, "match_window": 0.01, "min_segment": 0
 
 def detect(scenario, trace, *, sequence=None, localize_result: bool = True, threshold: float | None = None,
            match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
-           min_segment: float | None = None, ambiguity: float | None = None, substeps: int = 2, reference=None,
-           localize_options: dict | None = None, refine: bool = True, relaxation: RelaxationResult | None = None,
-           method: str = "auto", **options) -> DetectionResult:
+           min_segment: float | None = None, ambiguity: float | None = None, substeps: int = DEFAULT_SUBSTEPS,
+           reference=None, localize_options: dict | None = None, refine: bool = True,
+           relaxation: RelaxationResult | None = None, method: str = "auto", **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
 
     ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.

@@ -12,7 +12,13 @@ import time
 
 import numpy as np
 
-from featloc.estimation.problem import LocalizationProblem, build_problem, initial_delta, with_huber
+from featloc.estimation.problem import (
+    DEFAULT_SUBSTEPS,
+    LocalizationProblem,
+    build_problem,
+    initial_delta,
+    with_huber,
+)
 from featloc.estimation.results import Feature, LocalizationError, LocalizationResult
 from featloc.estimation.solver import optimize
 from featloc.estimation.statistics import bic, integrated_autocorrelation
@@ -22,7 +28,7 @@ from featloc.model.surface import contact_point
 
 
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
-             substeps: int = 2, delta_window: float | None = None, estimate_x0: bool | None = None,
+             substeps: int = DEFAULT_SUBSTEPS, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
              continuation=(), convex: str | None = None, std: str = "hessian", hessian_model: str = "exact",
              **options) -> LocalizationResult:
@@ -185,7 +191,7 @@ def _localize_convex(scenario, trace, tau0, delta0, convex, *, reference, sequen
             delta_r += pair if is_convex else [delta_c[k]]
         delta_r = np.array(delta_r)
         tau_r = _convex_start(robot, rolled, reference, tau_c, delta_r, speeds, gaps, dt, window,
-                              kwargs.get("substeps", 2))
+                              kwargs.get("substeps", DEFAULT_SUBSTEPS))
         try:
             return localize(rolled.scenario, trace, tau_r, delta_r, reference=reference,
                             sequence=rolled.sequence, delta_window=window, convex="kink", **kwargs)

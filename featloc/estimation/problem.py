@@ -13,6 +13,12 @@ from featloc.estimation.results import LocalizationError
 from featloc.model.grid import refine_grid
 from featloc.model.hybrid import HybridSystem, HybridTrajectory, simulate
 
+DEFAULT_SUBSTEPS = 1
+"""RK4 steps per sample of the localization by default.  Measured (benchmarks/localize.py (f) and (g)): since
+the step rule of :func:`featloc.estimation.solver.optimize`, one step converges as often as two (12/12 on the
+sigma = 0.1 rad stress traces; 20/20 at sigma = 0.005 and 0.05) to the same times, at about half the cost; a
+stall near a stationary point is still polished with twice the steps (``localize(refine_on_stall=...)``)."""
+
 
 @dataclass(frozen=True, eq=False)
 class LocalizationProblem:

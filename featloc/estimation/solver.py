@@ -61,7 +61,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     data can resolve, while the gradient may sit above ``tol`` at its integration-error floor, where the line
     search would only backtrack (seen on noisy traces: 14-31 simulations per iteration there).  The line search
     also stops halving once the trial step is below ``step_tol`` standard errors in every parameter.  ``None``:
-    the gradient test only, and ``max_backtracks`` halvings.  Returns ``(p, info)`` with the history and the last adjoint result.
+    the gradient test only, and ``max_backtracks`` halvings.  Returns ``(p, info)`` with the history and the
+    last adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K

@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
 from featloc.io.atomic import atomic_write_text, to_json
 
 FIGURES = {
@@ -71,7 +72,7 @@ class Report:
 
 
 
-def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, substeps: int = 2,
+def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, substeps: int = DEFAULT_SUBSTEPS,
                smoothing_sigma: float | str | None = None, quiet: bool = False, animate: bool = True,
                detect_options: dict | None = None, topic: str | None = None, **localize_options) -> Report:
     """Detect (unless ``tau0``), localize and write the report directory ``out``.

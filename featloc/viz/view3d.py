@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from featloc.estimation.problem import DEFAULT_SUBSTEPS
+
 ROOT = "featloc"
 PLAYBACK_SECONDS = 8.0
 ANIMATION_FRAMES = 120
@@ -125,8 +127,8 @@ def _get(result, key):
     return result[key] if isinstance(result, dict) else getattr(result, key)
 
 
-def fitted_trajectory(scenario, trace, tau, delta, *, sequence=None, substeps: int = 2, smoothing_sigma=None,
-                      reference=None):
+def fitted_trajectory(scenario, trace, tau, delta, *, sequence=None, substeps: int = DEFAULT_SUBSTEPS,
+                      smoothing_sigma=None, reference=None):
     """The hybrid trajectory for impulse times ``tau`` and impulses ``delta`` (the fit the optimizer made)."""
     from featloc.estimation.problem import build_problem
     from featloc.estimation.reference import make_reference
@@ -141,8 +143,8 @@ def fitted_trajectory(scenario, trace, tau, delta, *, sequence=None, substeps: i
     return problem.trajectory(np.concatenate((tau, delta.ravel()))), reference
 
 
-def view_data(scenario, trace, result, *, truth=None, trajectory=None, substeps: int = 2, smoothing_sigma=None,
-              initial: bool = True, meta: dict | None = None) -> ViewData:
+def view_data(scenario, trace, result, *, truth=None, trajectory=None, substeps: int = DEFAULT_SUBSTEPS,
+              smoothing_sigma=None, initial: bool = True, meta: dict | None = None) -> ViewData:
     """Assemble :class:`ViewData` from a scenario, the trace and a result (``LocalizationResult`` or its JSON
     dict).  The fitted trajectory is ``result.trajectory`` when present, else recomputed from tau and delta
     (one forward simulation); with ``initial`` the initial guess (tau0, delta0) is simulated too (Fig. 11)."""
@@ -226,7 +228,7 @@ def load_view_data(result_json, *, scenario=None, trace=None, truth=None, subste
     tr = read_trace(trace, sc.robot, topic=inputs.get("topic")) if isinstance(trace, (str, Path)) else trace
     if isinstance(truth, (str, Path)):
         truth = json.loads(Path(truth).read_text(encoding="utf-8"))
-    sub = substeps if substeps is not None else int(inputs.get("substeps", 2))
+    sub = substeps if substeps is not None else int(inputs.get("substeps", DEFAULT_SUBSTEPS))
     data = view_data(sc, tr, result, truth=truth, substeps=sub, smoothing_sigma=inputs.get("smoothing_sigma"),
                      initial=False, meta={"result": str(path)})
     return sc, data
