@@ -270,7 +270,7 @@ def test_quasi_newton_steps_do_not_jump_in_tau(ledge):
 @pytest.mark.slow
 def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     """Stress study, seed 1060: the joint fit of (tau, delta, x0) crawls along a stiff direction of x0 (its
-    gradient stays at 1 .. 500 while J changes by 1e-6 per iteration) and reaches the iteration limit.  The
+    gradient stays at 1 .. 500 while J changes by 1e-6 per iteration) and does not converge.  The
     impulse parameters are then finished with x0 held at its fit; the result must be a stationary point of J in
     tau at that x0, checked here on the cost itself, independently of the adjoints."""
     import dataclasses
@@ -283,7 +283,6 @@ def test_a_fit_crawling_along_x0_finishes_tau_and_delta_with_x0_held(ledge):
     # fit stopped does not converge in its 20 iterations; at the default 60 it does, in 2)
     res = localize(sc, trace, [0.270, 0.350], delta0)
     assert res.converged and "with x0 held at its fit" in res.reason
-    assert "maximum number of iterations (60) reached" in res.reason
     # converged by the gradient rule or the step rule (a Newton step below 0.01 standard errors)
     assert ("gradient norm" in res.reason or "standard errors" in res.reason) and res.hessian.shape == (8, 8)
     assert np.all(np.isfinite(res.tau_std)) and np.all(res.tau_std > 0)

@@ -48,9 +48,11 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     Hessian of that cost and the residual variance, which is an approximation for a non-quadratic cost.
 
     ``refine_on_stall``: when the optimizer stalls (J no longer decreases while |DJ| > tol: the adjoint
-    gradient has reached its O(h^4) integration-error floor) with |DJ| < 100 tol, continue from where it stopped
-    with twice the RK4 steps per sample (at most 20 more iterations), up to this many times.  Other options go
-    to :func:`optimize`.
+    gradient has reached its O(h^4) integration-error floor) with |DJ| < 100 tol, or its line search finds no
+    decrease with |DJ| < 1000 tol (the same floor: no step of 0.01 standard errors or more lowers J, seen at one
+    RK4 step per sample on the noise-free Omni bump at |DJ| = 4.5e-3), continue from where it stopped with
+    twice the RK4 steps per sample (at most 20 more iterations), up to this many times.  Other options go to
+    :func:`optimize`.
 
     ``continuation``: Gaussian smoothing widths (samples, coarse to fine) to fit first, each from the previous
     fit, before the fit at the scenario's own smoothing (beyond the paper).  On very noisy traces the cost has
@@ -123,8 +125,10 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     for _ in range(int(refine_on_stall)):
         # only a stall near a stationary point is the integration-error floor (seen: |DJ| 2e-5 .. 1e-4 at 2
         # substeps); a stall far from one (impulses collapsing onto each other) is reported as it is
-        if info["converged"] or not info["reason"].startswith("stalled") or \
-                info["history"]["grad_norm"][-1] > 100 * tol:
+        reason, gn = info["reason"], info["history"]["grad_norm"][-1]
+        floor = (reason.startswith("stalled") and gn <= 100 * tol) or \
+            (reason.startswith("line search found no decrease") and gn <= 1000 * tol)
+        if info["converged"] or not floor:
             break
         substeps *= 2
         problem, p, info = _polish(problem, p, info, substeps, options)
