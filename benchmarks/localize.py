@@ -2,9 +2,9 @@
 
 (a) ours (``localize``: steepest descent then Newton on the adjoint gradient and Hessian) vs
     ``scipy.optimize.minimize(method="BFGS")`` with finite-difference gradients of ``pb.cost`` -- same problem
-    (substeps=2), same initial guess, BFGS capped at maxiter=200 and a wall-time guard;
+    (the default RK4 steps per sample), same initial guess, BFGS capped at maxiter=200 and a wall-time guard;
 (b) real-time factor = wall time of our localization / trace duration (0.38 s), median of the repeats, at the
-    default 2 RK4 steps per sample and at 1; and the same localization on the Python path (``FEATLOC_NATIVE=0``,
+    default 1 RK4 step per sample and at 2; and the same localization on the Python path (``FEATLOC_NATIVE=0``,
     the reference implementation of the native kernels) for the native/Python ratio;
 (c) time of one gradient+Hessian evaluation ``pb.derivatives(p, hessian=True)`` vs the sample step dt
     (substeps=1), with the exponent of a log-log fit;
@@ -18,7 +18,8 @@
     times (the pipeline's start), on the noise-free trace and on sigma = 0.05 rad traces (sigma_G = 5):
     real-time factor, iterations and |tau error|; with the time of one iteration against one forward
     simulation, and the share of the kernels that call Pinocchio;
-(h) the whole pipeline on a 0.5 s trace, no sequence given (``detect``: geometric stage + localization).
+(h) the whole pipeline on a 0.5 s trace, no sequence given: ``detect`` (geometric stage + localization), the
+    geometric stage alone, and the geometric stage + one model fit per feature on its window.
 
 Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SECONDS]
 """
@@ -37,7 +38,7 @@ import scipy
 from scipy.optimize import minimize
 
 from featloc.estimation.localization import localize
-from featloc.estimation.problem import build_problem
+from featloc.estimation.problem import DEFAULT_SUBSTEPS, build_problem
 from featloc.estimation.reference import make_reference
 from featloc.io.scenario_toml import load_scenario
 from featloc.simulation.simulate import simulate_trace
@@ -129,15 +130,16 @@ def main(argv=None) -> int:
     delta0 = truth.delta + 0.05 * np.sign(truth.delta)
     tau0 = np.asarray(TAU0, float)
     p0 = np.concatenate((tau0, delta0.ravel()))
-    pb2 = build_problem(sc, ref, substeps=2)
+    SS = DEFAULT_SUBSTEPS
+    pb2 = build_problem(sc, ref, substeps=SS)
     print(f"featloc localization benchmark  (scenario {Path(args.scenario).name}, trace {duration:.2f} s at "
           f"dt={sc.simulation.dt:g}, K={K0}, true tau={truth.tau.tolist()}, repeats={repeat}"
           f"{', quick' if args.quick else ''})")
     print(f"numpy {np.__version__}, scipy {scipy.__version__}")
 
     # (a) + (b) ---------------------------------------------------------------------------------------------
-    print(f"\n(a) ours vs scipy BFGS (FD gradients), substeps=2, tau0={TAU0}, delta0 = truth.delta + 0.05 sign")
-    ours = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=2)
+    print(f"\n(a) ours vs scipy BFGS (FD gradients), substeps={SS}, tau0={TAU0}, delta0 = truth.delta + 0.05 sign")
+    ours = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=SS)
     ours_cost_check = pb2.cost(np.concatenate((ours.tau, ours.delta.ravel())))
     n_der = len(ours.history["cost"])
     print(f"  ours : cost {ours.cost:.6e} (re-evaluated {ours_cost_check:.6e}), iterations {ours.iterations}, "
@@ -166,18 +168,17 @@ def main(argv=None) -> int:
         print(f"  substeps={ss}: {walls[ss]:.3f} s / {duration:.2f} s = {walls[ss] / duration:.2f}  ({r.iterations} "
               f"iterations, converged {r.converged}, |tau-tau*|max {np.max(np.abs(r.tau - truth.tau)):.2e} s; "
               f"walls {', '.join(f'{x.elapsed_s:.3f}' for x in runs)} s)")
-    rtf = walls[2] / duration
     saved = os.environ.get("FEATLOC_NATIVE")
     os.environ["FEATLOC_NATIVE"] = "0"
     try:
-        slow = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=2)
+        slow = localize(sc, trace, tau0=tau0, delta0=delta0, reference=ref, substeps=SS)
     finally:
         if saved is None:
             os.environ.pop("FEATLOC_NATIVE")
         else:
             os.environ["FEATLOC_NATIVE"] = saved
-    r_native = slow.elapsed_s / walls[2]
-    print(f"  Python path (FEATLOC_NATIVE=0), substeps=2: {slow.elapsed_s:.2f} s ({slow.iterations} iterations, "
+    r_native = slow.elapsed_s / walls[SS]
+    print(f"  Python path (FEATLOC_NATIVE=0), substeps={SS}: {slow.elapsed_s:.2f} s ({slow.iterations} iterations, "
           f"|tau - native tau|max {np.max(np.abs(slow.tau - ours.tau)):.1e} s): native is {r_native:.1f}x faster")
 
     # (c) ---------------------------------------------------------------------------------------------------
@@ -215,7 +216,7 @@ def main(argv=None) -> int:
     print(f"  log-log fit: time ~ K^{exp_d:.2f}")
 
     # (e) ---------------------------------------------------------------------------------------------------
-    print("\n(e) one gradient+Hessian evaluation / one forward simulation (substeps=2 problem of (a))")
+    print(f"\n(e) one gradient+Hessian evaluation / one forward simulation (substeps={SS} problem of (a))")
     p_true = np.concatenate((truth.tau, truth.delta.ravel()))
     t_de, _ = timed(lambda: pb2.derivatives(p_true, hessian=True), repeat)
     t_ge, _ = timed(lambda: pb2.derivatives(p_true, hessian=False), repeat)
@@ -256,16 +257,17 @@ def main(argv=None) -> int:
           f"scipy {scipy.__version__}{', quick mode' if args.quick else ''}.\n")
     print("| item | ours | baseline | ratio |")
     print("|---|---:|---:|---:|")
-    print(f"| (a) final cost (substeps=2) | {ours.cost:.4e} | BFGS+FD {bf['cost']:.4e} | {r_cost:.3g}× |")
+    print(f"| (a) final cost (substeps={SS}) | {ours.cost:.4e} | BFGS+FD {bf['cost']:.4e} | {r_cost:.3g}× |")
     print(f"| (a) iterations | {ours.iterations} | {bf['nit']} ({bf['nfev']} cost evals) | – |")
     guard = "guard" in bf["reason"]
     print(f"| (a) wall time | {ours.elapsed_s:.1f} s | {bf['elapsed']:.1f} s{' (guard)' if guard else ''} | "
           f"{r_time:.2f}×{' (lower bound)' if guard else ''} |")
     print(f"| (a) max abs tau error | {np.max(np.abs(ours.tau - truth.tau)):.1e} s | "
           f"{np.max(np.abs(bf_tau - truth.tau)):.1e} s | – |")
-    print(f"| (b) real-time factor, substeps=2 (default) | {rtf:.2f} | – | – |")
-    print(f"| (b) real-time factor, substeps=1 | {walls[1] / duration:.2f} | – | – |")
-    print(f"| (b) native kernels vs Python path, substeps=2 | {walls[2]:.2f} s | {slow.elapsed_s:.2f} s | "
+    for ss in (2, 1):
+        label = " (default)" if ss == SS else ""
+        print(f"| (b) real-time factor, substeps={ss}{label} | {walls[ss] / duration:.2f} | – | – |")
+    print(f"| (b) native kernels vs Python path, substeps={SS} | {walls[SS]:.2f} s | {slow.elapsed_s:.2f} s | "
           f"{r_native:.1f}× |")
     print(f"| (f) converged on sigma = 0.1 traces, substeps 1 vs 2 | {sum(c for c, _ in rows_f[1])}/{n_f} | "
           f"{sum(c for c, _ in rows_f[2])}/{n_f} | – |")
@@ -280,8 +282,9 @@ def main(argv=None) -> int:
         print(f"| (g) {name}, sigma {noise:g}, {start} start: real-time factor / iterations / max abs tau error | "
               f"{v['rtf']:.2f} / {v['iterations']:.0f} / {v['err_ms']:.2f} ms | – | – |")
     for noise, v in rows_h.items():
-        print(f"| (h) pipeline (detect, no sequence) on a {v['duration']:.2f} s trace, sigma {noise:g}: time / "
-              f"duration | {v['rtf']:.2f} | – | – |")
+        print(f"| (h) pipeline (no sequence) on a {v['duration']:.2f} s trace, sigma {noise:g}: time / duration, "
+              f"detect / geometric stage alone / geometric + windows | {v['rtf']:.2f} / {v['rtf_geometric']:.2f} / "
+              f"{v['rtf_windows']:.2f} | – | – |")
     print(f"\n(total benchmark time {total:.0f} s)")
     return 0
 
@@ -366,11 +369,16 @@ def scn_reference(scn, trace):
 
 
 def pipeline_speed(sc, n_seeds: int) -> dict:
-    """(h): ``detect`` with no sequence on a 0.5 s trace (the scenario's surface, simulated 0.5 s long)."""
+    """(h): ``detect`` with no sequence on a 0.5 s trace (the scenario's surface, simulated 0.5 s long): the
+    default pipeline (geometric stage + one model fit over the trace), the geometric stage alone
+    (``localize_result=False``), and the geometric stage + one model fit per feature on its own window
+    (:func:`featloc.estimation.windows.localize_windows`)."""
     from featloc.detection.detector import detect
+    from featloc.estimation.windows import localize_windows
     from featloc.model.scenario import MeasurementSpec
 
-    print(f"\n(h) the whole pipeline (detect, no sequence given) on a 0.5 s trace, {n_seeds} seed(s) per noise level")
+    print(f"\n(h) the whole pipeline (no sequence given) on a 0.5 s trace, {n_seeds} seed(s) per noise level: "
+          "time / trace duration")
     rows = {}
     t0 = sc.simulation.t0
     for noise in (0.0, 0.005, 0.05):
@@ -383,11 +391,24 @@ def pipeline_speed(sc, n_seeds: int) -> dict:
             w0 = time.perf_counter()
             res = detect(scn, tr)
             wall = time.perf_counter() - w0
+            w0 = time.perf_counter()
+            geo = detect(scn, tr, localize_result=False)
+            wall_geo = time.perf_counter() - w0
+            win = localize_windows(scn, tr, geo.tau0, sequence=geo.sequence) if geo.tau0.size else None
+            wall_win = time.perf_counter() - w0
             right = tuple(res.sequence) == tuple(sc.sequence)
-            vals.append((wall / duration, right, duration))
-        rows[noise] = {"rtf": statistics.median(v[0] for v in vals), "duration": vals[0][2]}
-        print(f"  sigma {noise:<5g}: time / duration {', '.join(f'{v[0]:.2f}' for v in vals)}; sequence right "
-              f"{sum(v[1] for v in vals)}/{len(vals)}")
+            err = (float(np.max(np.abs(np.asarray(res.localization.tau) - th.tau))) * 1e3
+                   if right and res.localization is not None else float("nan"))
+            err_w = (float(np.max(np.abs(win.tau - th.tau))) * 1e3 if right and win is not None else float("nan"))
+            vals.append((wall / duration, wall_geo / duration, wall_win / duration, right, duration, err, err_w))
+        rows[noise] = {"rtf": statistics.median(v[0] for v in vals),
+                       "rtf_geometric": statistics.median(v[1] for v in vals),
+                       "rtf_windows": statistics.median(v[2] for v in vals), "duration": vals[0][4]}
+        print(f"  sigma {noise:<5g}: detect (default) {', '.join(f'{v[0]:.2f}' for v in vals)}; geometric stage "
+              f"alone {', '.join(f'{v[1]:.2f}' for v in vals)}; geometric + windows "
+              f"{', '.join(f'{v[2]:.2f}' for v in vals)}; sequence right {sum(v[3] for v in vals)}/{len(vals)}; "
+              f"model max|tau err| whole {', '.join(f'{v[5]:.2f}' for v in vals)} ms, windows "
+              f"{', '.join(f'{v[6]:.2f}' for v in vals)} ms")
     return rows
 
 
