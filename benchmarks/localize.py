@@ -231,7 +231,7 @@ def main(argv=None) -> int:
     # (f) ---------------------------------------------------------------------------------------------------
     n_f = 4 if args.quick else 12
     print(f"\n(f) 1 vs 2 RK4 steps per sample on {n_f} noisy traces (sigma = 0.1 rad, sigma_G = 5; the stress "
-          "study's seeds 1000...): why the default is 2")
+          "study's seeds 1000...): the default (1) must converge as often as 2")
     from featloc.model.scenario import MeasurementSpec
 
     sc_n = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
