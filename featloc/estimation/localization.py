@@ -125,7 +125,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     for _ in range(int(refine_on_stall)):
         # only a stall near a stationary point is the integration-error floor (seen: |DJ| 2e-5 .. 1e-4 at 2
         # substeps); a stall far from one (impulses collapsing onto each other) is reported as it is
-        reason, gn = info["reason"], info["history"]["grad_norm"][-1]
+        reason, norms = info["reason"], info["history"]["grad_norm"]
+        gn = norms[-1] if norms else np.inf  # no gradient at all: the first simulation diverged
         floor = (reason.startswith("stalled") and gn <= 100 * tol) or \
             (reason.startswith("line search found no decrease") and gn <= 1000 * tol)
         if info["converged"] or not floor:
