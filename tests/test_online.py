@@ -225,6 +225,19 @@ def test_follow_csv_holds_a_partial_line_and_stops_when_idle(tmp_path, ledge):
     assert rows[1][1].tolist() == [0.1, 0.2, 0.3]
 
 
+def test_follow_csv_keeps_a_last_row_without_newline_once_the_writer_is_idle(tmp_path, ledge):
+    path = tmp_path / "done.csv"
+    path.write_text("t,joint1,joint2,joint3\n0,0.1,0.2,0.3\n0.001,0.4,0.5,0.6")
+    clock = [0.0]
+
+    def sleep(dt):
+        clock[0] += dt
+
+    rows = list(follow_csv(path, ledge.robot, follow=True, idle_timeout=0.02, poll=0.01, sleep=sleep,
+                           clock=lambda: clock[0]))
+    assert [t for t, _ in rows] == [0.0, 0.001] and rows[1][1].tolist() == [0.4, 0.5, 0.6]
+
+
 def test_follow_csv_errors_name_file_and_line(tmp_path, ledge):
     path = tmp_path / "bad.csv"
     path.write_text("t,joint1,joint2,joint3\n0,0,0,0\n0.001,0,nan,0\n")

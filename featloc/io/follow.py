@@ -77,9 +77,7 @@ def follow_csv(path: str | Path, robot: Robot | None = None, *, follow: bool = F
                         header, idx, _ = parse_csv_header(s, line_no, TraceError, where, expected)
                         continue
                     t, q = _row(s, header, idx, where, line_no)
-                    if not t > last_t:
-                        raise TraceError(f"{where}: line {line_no}, column 't': times must be strictly "
-                                         f"increasing: t = {t!r} after t = {last_t!r}")
+                    _check_increasing(t, last_t, where, line_no)
                     last_t = t
                     last_new = clock()
                     yield t, q
@@ -89,14 +87,13 @@ def follow_csv(path: str | Path, robot: Robot | None = None, *, follow: bool = F
             if clock() - last_new > idle_timeout:
                 break
             sleep(poll)
-        if pending.strip() and not follow:  # a complete file whose last row has no newline
+        # the file is complete (read to its end, or idle for the timeout): a last row without its newline counts
+        if pending.strip():
             line_no += 1
             s = _decode(pending, where, line_no).strip()
             if header is not None and s and not s.startswith("#"):
                 t, q = _row(s, header, idx, where, line_no)
-                if not t > last_t:
-                    raise TraceError(f"{where}: line {line_no}, column 't': times must be strictly increasing: "
-                                     f"t = {t!r} after t = {last_t!r}")
+                _check_increasing(t, last_t, where, line_no)
                 yield t, q
         if header is None:
             raise TraceError(f"{where}: no header line 't,<joints>'" + (
@@ -104,6 +101,12 @@ def follow_csv(path: str | Path, robot: Robot | None = None, *, follow: bool = F
     finally:
         if fh is not None:
             fh.close()
+
+
+def _check_increasing(t: float, last: float, where: str, line_no: int) -> None:
+    if not t > last:
+        raise TraceError(f"{where}: line {line_no}, column 't': times must be strictly increasing: t = {t!r} "
+                         f"after t = {last!r}")
 
 
 def _decode(raw: bytes, where: str, line_no: int) -> str:
