@@ -329,6 +329,8 @@ def test_a_newton_step_far_below_the_standard_errors_is_convergence(ledge, ledge
     assert "standard errors" not in plain.reason
     assert ruled.iterations < plain.iterations
     assert np.all(np.abs(ruled.tau - plain.tau) < 0.05 * ruled.tau_std)
+    with pytest.raises(LocalizationError, match="step_tol must be"):
+        localize(sc, noisy, [0.27, 0.35], delta0, step_tol=-1.0)
 
 
 @pytest.mark.slow

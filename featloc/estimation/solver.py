@@ -66,6 +66,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K
+    if step_tol is not None and not (isinstance(step_tol, (int, float)) and np.isfinite(step_tol) and step_tol > 0):
+        raise LocalizationError(f"step_tol must be a fraction of a standard error > 0, or None, got {step_tol!r}")
     tau0 = check_times(tau0, t0, tf, K)
     delta0 = np.asarray(delta0, float)
     if delta0.shape != (K, problem.m):
