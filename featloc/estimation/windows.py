@@ -12,6 +12,13 @@ A window reaches ``half_width`` either side of ``tau0_k``, but never past the mi
 guess (so that no window holds two features) nor past the trace's ends.  The reference of a window is the
 trace's reference restricted to its samples (:meth:`featloc.estimation.reference.Reference.window`: smoothed
 once, over the whole trace).
+
+Measured, and why :func:`featloc.detection.detect` does not use them by default: on featloc's own traces the
+windows agree with the whole-trace fit (Section III ledge, sigma = 0.005 rad: -0.90 / -1.78 ms against
+-0.91 / -1.59 ms) at a fraction of its time on noisy traces (``benchmarks/localize.py`` (h)); on the 60
+independent MuJoCo traces of ``benchmarks/accuracy.py`` (``--methods windows geometric``) they lose to the
+geometric stage (ledges, bumps, holes at sigma <= 0.005: |tau error| 2.36 / 15.7 ms median / p95 against
+0.96 / 10.7 ms): a model that is wrong stays wrong over 80 ms.
 """
 
 from __future__ import annotations
