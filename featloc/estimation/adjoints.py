@@ -25,7 +25,7 @@ from featloc.backend.select import backend_of
 from featloc.estimation.loss import Loss, as_loss
 from featloc.model.hybrid import HybridSystem, HybridTrajectory, HybridWorkspace
 
-HESSIAN_MODELS = ("exact", "gauss-newton")
+HESSIAN_MODELS = ("exact", "gauss-newton")  # of one sweep; a problem may also say "auto" (estimation.solver)
 
 
 @dataclass(eq=False)

@@ -30,7 +30,7 @@ from featloc.model.surface import contact_point
 def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=None, weights=None,
              substeps: int = DEFAULT_SUBSTEPS, delta_window: float | None = None, estimate_x0: bool | None = None,
              loss: str = "squared", huber_scale: float = 1.345, refine_on_stall: int = 1,
-             continuation=(), convex: str | None = None, std: str = "hessian", hessian_model: str = "exact",
+             continuation=(), convex: str | None = None, std: str = "hessian", hessian_model: str = "auto",
              **options) -> LocalizationResult:
     """Localize the features of ``trace`` for the scenario's mode sequence from initial impulse times ``tau0``.
 
@@ -49,10 +49,10 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
 
     ``refine_on_stall``: when the optimizer stalls (J no longer decreases while |DJ| > tol: the adjoint
     gradient has reached its O(h^4) integration-error floor) with |DJ| < 100 tol, or its line search finds no
-    decrease with |DJ| < 1000 tol (the same floor: no step of 0.01 standard errors or more lowers J, seen at one
-    RK4 step per sample on the noise-free Omni bump at |DJ| = 4.5e-3), continue from where it stopped with
-    twice the RK4 steps per sample (at most 20 more iterations), up to this many times.  Other options go to
-    :func:`optimize`.
+    decrease at all (no step of 0.01 standard errors or more lowers J along the Newton or the gradient direction:
+    the computed gradient is not that of the computed J; seen at one RK4 step per sample on noise-free traces at
+    |DJ| = 4.5e-3 .. 0.14), continue from where it stopped with twice the RK4 steps per sample (at most 20 more
+    iterations), up to this many times.  Other options go to :func:`optimize`.
 
     ``continuation``: Gaussian smoothing widths (samples, coarse to fine) to fit first, each from the previous
     fit, before the fit at the scenario's own smoothing (beyond the paper).  On very noisy traces the cost has
@@ -67,9 +67,13 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     Carlo spread only with positions-only Q: ``docs/architecture.md``).  Either way ``result.sandwich()``
     computes the other on request.
 
-    ``hessian_model``: ``"exact"`` (Theorems 1-3) or ``"gauss-newton"``, Omega without its ``psi . D1^2 f``
-    term (:func:`featloc.estimation.adjoints.sensitivities`): cheaper iterations, perhaps more of them; the
-    standard errors then come from that Hessian, the usual least-squares approximation.
+    ``hessian_model``: ``"exact"`` (Theorems 1-3), ``"gauss-newton"`` (Omega without its ``psi . D1^2 f``
+    term, :func:`featloc.estimation.adjoints.sensitivities`: cheaper iterations, more of them, and standard
+    errors from that Hessian, the usual least-squares approximation) or ``"auto"`` (default): Gauss-Newton
+    while the Newton step is longer than one standard error, then exact for the last steps and the standard
+    errors.  Measured on 54 traces (9 shipped scenarios, noise 0 / 0.005 / 0.02 rad, 2 seeds, tau0 = truth +
+    5 ms): 37 % less CPU than "exact", the same iterations (490 against 497), the same errors (median 1.81 ms,
+    p95 17.7 against 17.6 ms), converged 52/54 against 48/54.
 
     ``convex``: how a convex corner is crossed (:mod:`featloc.model.rolling`; beyond the paper), by default the
     scenario's ``[features] convex``.  ``"kink"`` (the default there): as the paper.  Otherwise the kink model
@@ -127,8 +131,7 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
         # substeps); a stall far from one (impulses collapsing onto each other) is reported as it is
         reason, norms = info["reason"], info["history"]["grad_norm"]
         gn = norms[-1] if norms else np.inf  # no gradient at all: the first simulation diverged
-        floor = (reason.startswith("stalled") and gn <= 100 * tol) or \
-            (reason.startswith("line search found no decrease") and gn <= 1000 * tol)
+        floor = (reason.startswith("stalled") and gn <= 100 * tol) or reason.startswith("line search found no decrease")
         if info["converged"] or not floor:
             break
         substeps *= 2

@@ -32,7 +32,9 @@ class LocalizationProblem:
     sequence: tuple[str, ...]
     estimate_x0: bool = False  # append x0 to the parameters (beyond the paper, which takes x0 = x_r(t0))
     huber: np.ndarray | None = None  # pseudo-Huber thresholds per state component (None: the paper's quadratic)
-    hessian_model: str = "exact"  # or "gauss-newton": Omega without psi . D1^2 f (estimation.adjoints)
+    # "exact" (Theorems 1-3), "gauss-newton" (Omega without psi . D1^2 f, estimation.adjoints) or "auto" (the
+    # optimizer's choice, estimation.solver; a single evaluation of an "auto" problem is exact)
+    hessian_model: str = "exact"
 
     @property
     def loss(self) -> Loss:
@@ -76,7 +78,8 @@ class LocalizationProblem:
         traj = self.trajectory(p, ws) if traj is None else traj
         with np.errstate(over="ignore", invalid="ignore"):  # an overflowing Hessian sweep is checked by optimize
             return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
-                                       initial_state=self.estimate_x0, hessian_model=self.hessian_model)
+                                       initial_state=self.estimate_x0,
+                                       hessian_model="exact" if self.hessian_model == "auto" else self.hessian_model)
 
 
 def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
@@ -85,8 +88,8 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
     """Assemble the hybrid system of ``scenario`` along ``sequence`` (default: the scenario's) on the
     reference's sample grid; ``x0 = x_r(t0)`` (the starting value when ``estimate_x0``).  ``hessian_model``:
     :func:`featloc.estimation.adjoints.sensitivities`."""
-    if hessian_model not in HESSIAN_MODELS:
-        raise LocalizationError(f"hessian_model must be one of {HESSIAN_MODELS}, got {hessian_model!r}")
+    if hessian_model not in (*HESSIAN_MODELS, "auto"):
+        raise LocalizationError(f"hessian_model must be one of {(*HESSIAN_MODELS, 'auto')}, got {hessian_model!r}")
     if sequence is None:
         if scenario.sequence is None:
             raise LocalizationError("the scenario gives no [features] sequence: pass sequence=... or run detection")

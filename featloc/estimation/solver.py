@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 
 from featloc.estimation.problem import LocalizationProblem
@@ -24,6 +26,18 @@ def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float
     else:
         lam_star = np.where(bad, float(replacement), lam)
     return (P * lam_star) @ P.T, not bool(np.any(bad))
+
+
+AUTO_SWITCH = 1.0
+"""``hessian_model="auto"`` switches from the Gauss-Newton Omega to the exact Hessian once the Newton step is
+shorter than this many standard errors in every parameter (benchmarks/localize.py (g))."""
+
+
+def _standard_errors(Hs: np.ndarray, J: float, dof: int) -> np.ndarray | None:
+    """``sqrt(diag(Hs^-1) s^2)``, ``s^2 = 2 J / dof``: the resolution of the data in each parameter (None when
+    one is not positive)."""
+    se = np.sqrt(np.maximum(np.diag(np.linalg.inv(Hs)), 0.0) * 2.0 * J / dof)
+    return se if np.all(se > 0) else None
 
 
 def _max_feasible_step(tau: np.ndarray, dtau: np.ndarray, t0: float, tf: float, margin: float) -> float:
@@ -76,12 +90,17 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     if not np.all(np.isfinite(delta0)):
         raise LocalizationError("delta0 contains non-finite values")
     ws = problem.system.workspace(backend)  # one per call tree: it also keeps the first segment's flow
+    # "auto": the Gauss-Newton Omega while the Newton step is more than AUTO_SWITCH standard errors long, then
+    # the exact Hessian for the last Newton steps (and the standard errors at the result)
+    auto = problem.hessian_model == "auto"
+    if auto:
+        problem = dataclasses.replace(problem, hessian_model="gauss-newton")
     p = problem.pack(tau0, delta0)
     dt_grid = float(np.min(np.diff(problem.grid)))
     margin = min_gap if min_gap is not None else 2.0 * dt_grid
     if max_tau_step is None:
         max_tau_step = 0.02 * (tf - t0)
-    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": [], "substeps": []}
+    hist = {"cost": [], "grad_norm": [], "step": [], "method": [], "tau": [], "substeps": [], "hessian": []}
     n_samples = np.asarray(problem.reference.samples.t).size
     dof = max(int(np.count_nonzero(problem.weights)) * n_samples - p.size, 1)
     substeps = int(round((problem.grid.size - 1) / max(n_samples - 1, 1)))
@@ -98,6 +117,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             hist["grad_norm"].append(gn)
             hist["tau"].append(p[:K].tolist())
             hist["substeps"].append(substeps)
+            hist["hessian"].append(problem.hessian_model)  # the model of the step taken from here
             if callback is not None:
                 callback(it, p, J, gn)
             if not (np.isfinite(J) and np.isfinite(gn)):
@@ -131,10 +151,19 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 z_newton = -np.linalg.solve(Hs, g)
             else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
                 z_newton, pd = np.full_like(g, np.nan), False
-            se = None  # the parameters' standard errors from the (modified) Hessian: the resolution of the data
-            if step_tol is not None and np.all(np.isfinite(z_newton)):
-                se = np.sqrt(np.maximum(np.diag(np.linalg.inv(Hs)), 0.0) * 2.0 * J / dof)
-                se = se if np.all(se > 0) else None
+            se = _standard_errors(Hs, J, dof) if np.all(np.isfinite(z_newton)) else None
+            if auto and problem.hessian_model == "gauss-newton" and se is not None and pd and \
+                    float(np.max(np.abs(z_newton) / se)) < AUTO_SWITCH:
+                problem = dataclasses.replace(problem, hessian_model="exact")
+                traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=traj)
+                if np.all(np.isfinite(res.hess)):
+                    Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
+                    z_newton = -np.linalg.solve(Hs, g)
+                    se = _standard_errors(Hs, J, dof)
+                else:
+                    z_newton, pd, se = np.full_like(g, np.nan), False, None
+                hist["hessian"][-1] = "exact"
+            se = se if step_tol is not None else None
             if se is not None and pd:
                 ratio = float(np.max(np.abs(z_newton) / se))
                 if ratio < step_tol:
