@@ -14,8 +14,9 @@
     n(2n+1) = 42 integrations vs n = 6 for the forward pass, i.e. 7x);
 (f) convergence with 1 and 2 RK4 steps per sample on noisy traces (sigma = 0.1 rad): the default's reason;
 (g) speed on noisy traces, side by side: the exact Hessian (Theorems 1-3) and the Gauss-Newton Omega (no
-    D1^2 f), at 2 and 1 RK4 steps per sample, from the fixed far start of (a) and from the geometric stage's
-    times (the pipeline's start), on the noise-free trace and on sigma = 0.05 rad traces (sigma_G = 5):
+    D1^2 f) at 2 and 1 RK4 steps per sample, and the default "auto" (Gauss-Newton, then exact near the end),
+    from the fixed far start of (a) and from the geometric stage's times (the pipeline's start), on the
+    noise-free trace and on sigma = 0.05 rad traces (sigma_G = 5):
     real-time factor, iterations and |tau error|; with the time of one iteration against one forward
     simulation, and the share of the kernels that call Pinocchio;
 (h) the whole pipeline on a 0.5 s trace, no sequence given: ``detect`` (geometric stage + localization), the
@@ -290,7 +291,8 @@ def main(argv=None) -> int:
 
 
 VARIANTS = (("exact Hessian, 2 steps", "exact", 2), ("Gauss-Newton, 2 steps", "gauss-newton", 2),
-            ("exact Hessian, 1 step", "exact", 1), ("Gauss-Newton, 1 step", "gauss-newton", 1))
+            ("exact Hessian, 1 step", "exact", 1), ("Gauss-Newton, 1 step", "gauss-newton", 1),
+            ("auto (default), 1 step", "auto", 1))
 
 
 def speed_on_noise(sc, tau_fixed, n_seeds: int) -> dict:
