@@ -345,3 +345,17 @@ def test_gauss_newton_reaches_the_exact_hessians_minimum(ledge, ledge_trace):
     np.testing.assert_allclose(gn.tau_std, exact.tau_std, rtol=0.2)
     with pytest.raises(LocalizationError, match="hessian_model"):
         localize(ledge, trace, [0.27, 0.35], delta0, hessian_model="bfgs")
+
+
+def test_auto_hessian_ends_on_the_exact_hessian(ledge, ledge_trace):
+    """hessian_model="auto" (the default) sweeps Gauss-Newton first and the exact Omega at the end, so that the
+    Hessian at the result (the standard errors) is the exact one whichever rule stopped it."""
+    from featloc.estimation.adjoints import sensitivities
+
+    trace, truth = ledge_trace
+    res = localize(ledge, trace, truth.tau + 0.003)
+    assert res.converged, res.reason
+    assert res.history["hessian"][0] == "gauss-newton" and len(res.history["hessian"]) == len(res.history["cost"])
+    pb = res.problem
+    exact = sensitivities(pb.system, res.trajectory, pb.reference, pb.loss, True, initial_state=pb.estimate_x0)
+    np.testing.assert_allclose(res.hessian, exact.hess, rtol=1e-10, atol=0)

@@ -224,6 +224,10 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
             hist["method"].append(method)
             p = p + alpha * z
             traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=trial)  # the accepted trial's trajectory
+        if auto and converged and problem.hessian_model == "gauss-newton":
+            # converged before the switch: the standard errors at the result still come from the exact Hessian
+            problem = dataclasses.replace(problem, hessian_model="exact")
+            traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=traj)
     except FloatingPointError as exc:
         reason = f"simulation diverged: {exc}" + (divergence_hint(problem) if it == 0 else "")
     if not converged:
