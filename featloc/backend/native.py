@@ -245,8 +245,9 @@ def _say(verbose: bool, text: str) -> None:
         print(f"featloc: {text}", file=sys.stderr, flush=True)
 
 
-def _tail(path: Path) -> str:
-    return "\n".join(_read(path).decode(errors="replace").strip().splitlines()[-15:])
+def _tail(text: str) -> str:
+    """The last 15 lines of a compiler's output."""
+    return "\n".join(text.strip().splitlines()[-15:])
 
 
 def _reap(proc: subprocess.Popen) -> tuple[int | None, float | None]:
@@ -289,7 +290,8 @@ def _compile_all(jobs: list[tuple[str, list[str]]], workdir: Path, verbose: bool
                     continue
                 del running[name]
                 if rc != 0:
-                    raise NativeUnavailableError(f"compiling {name} failed (exit {rc}):\n{_tail(log)}")
+                    output = _read(log).decode(errors="replace")
+                    raise NativeUnavailableError(f"compiling {name} failed (exit {rc}):\n{_tail(output)}")
                 done += 1
                 cpu_s = "" if cpu is None else f" ({cpu:.0f} s CPU)"
                 _say(verbose, f"[{done}/{total}] {name} compiled in {now - t0:.0f} s{cpu_s}")
@@ -348,8 +350,8 @@ def build(verbose: bool = True) -> Path:
             except (OSError, subprocess.TimeoutExpired) as exc:
                 raise NativeUnavailableError(f"linking the native kernels failed: {exc}") from exc
             if proc.returncode != 0:
-                tail = "\n".join((proc.stderr or proc.stdout).strip().splitlines()[-15:])
-                raise NativeUnavailableError(f"linking the native kernels failed (exit {proc.returncode}):\n{tail}")
+                raise NativeUnavailableError(f"linking the native kernels failed (exit {proc.returncode}):\n"
+                                             f"{_tail(proc.stderr or proc.stdout)}")
             os.replace(tmp, path)
         finally:
             shutil.rmtree(workdir, ignore_errors=True)

@@ -724,12 +724,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     t_start = time.perf_counter()
     if not isinstance(scenario, Scenario):
         raise GeometricError(f"fit_geometry expects a featloc Scenario, got {type(scenario).__name__}")
-    try:
-        min_ang = math.radians(float(min_angle))
-    except (TypeError, ValueError):
-        min_ang = float("nan")
-    if not math.isfinite(min_ang) or min_ang < 0:
-        raise GeometricError(f"min_angle must be a number of degrees >= 0, got {min_angle!r}")
+    min_ang = math.radians(_non_negative(min_angle, f"min_angle must be a number of degrees >= 0, got {min_angle!r}"))
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
     robot = scenario.robot
@@ -758,13 +753,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     path = robot.tip_positions(qs)[:, [0, 2]] if sigma > 0 else raw
     w2 = _filter_weight_sq(sigma)
     noise = max(_local_noise(raw), NOISE_FLOOR)
-    try:
-        res_m = float(resolution)
-    except (TypeError, ValueError):
-        res_m = float("nan")
-    if not math.isfinite(res_m) or res_m < 0:
-        raise GeometricError(f"resolution must be a length >= 0 (m), got {resolution!r}")
-    misfit_unit = max(noise, res_m)
+    misfit_unit = max(noise, _non_negative(resolution, f"resolution must be a length >= 0 (m), got {resolution!r}"))
     r = float(robot.tip_radius)
 
     # 2. classes, guard, problem
@@ -920,6 +909,17 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
         min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,
         unseen=tuple(unseen), elapsed=time.perf_counter() - t_start)
+
+
+def _non_negative(value, message: str) -> float:
+    """``value`` as a finite float >= 0, else a :class:`GeometricError` with ``message``."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = float("nan")
+    if not math.isfinite(x) or x < 0:
+        raise GeometricError(message)
+    return x
 
 
 def _label_classes(scenario: Scenario, cls: Sequence[int], angles: Sequence[float],

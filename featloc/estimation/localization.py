@@ -282,7 +282,6 @@ def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, windo
 def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs):
     """Fit at each smoothing width of ``widths`` in turn, each from the previous fit; returns the last fit's
     ``(tau, delta)`` (a stage that diverged passes its start on)."""
-    import dataclasses
 
     if trace is None or reference is not None:
         raise LocalizationError("continuation re-smooths the trace: pass the trace, not a prepared reference")
@@ -294,7 +293,7 @@ def _continuation(scenario, trace, tau0, delta0, widths, *, reference, **kwargs)
         raise LocalizationError(f"continuation widths must be numbers > 0 (samples), got {widths}")
     tau, delta = tau0, delta0
     for w in widths:
-        sc = scenario.replace(measurement=dataclasses.replace(scenario.measurement, smoothing_sigma=w))
+        sc = scenario.with_smoothing(w)
         res = localize(sc, trace, tau, delta, refine_on_stall=0, convex="kink", **kwargs)
         if res.trajectory is not None and np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.delta)):
             tau, delta = res.tau, res.delta
