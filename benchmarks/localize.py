@@ -40,7 +40,7 @@ from scipy.optimize import minimize
 
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import DEFAULT_SUBSTEPS, build_problem
-from featloc.estimation.reference import make_reference
+from featloc.estimation.reference import make_reference, scenario_reference
 from featloc.io.scenario_toml import load_scenario
 from featloc.simulation.simulate import simulate_trace
 
@@ -338,7 +338,7 @@ def speed_on_noise(sc, tau_fixed, n_seeds: int) -> dict:
                       f"{sum(v[3] for v in vals)}/{len(vals)}")
     # one iteration against one forward simulation, on the first noisy trace, and where the time goes
     noise, seed, scn, tr, th = traces[1] if len(traces) > 1 else traces[0]
-    ref = scn_reference(scn, tr)
+    ref = scenario_reference(scn, tr)
     for name, model, ss in VARIANTS[:2]:
         pb = build_problem(scn, ref, substeps=ss, estimate_x0=True, hessian_model=model)
         p = pb.pack(th.tau, th.delta)
@@ -362,12 +362,6 @@ def speed_on_noise(sc, tau_fixed, n_seeds: int) -> dict:
               f"({t_f * 1e3:.1f} ms, with x0 fitted); of it, kernels that call Pinocchio ({what}) {pin:.0f} %, "
               f"Eigen-only sweeps {eig:.0f} %, Python and the reference spline the rest")
     return rows
-
-
-def scn_reference(scn, trace):
-    from featloc.estimation.reference import scenario_reference
-
-    return scenario_reference(scn, trace)
 
 
 def pipeline_speed(sc, n_seeds: int) -> dict:
