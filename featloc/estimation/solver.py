@@ -33,6 +33,18 @@ AUTO_SWITCH = 1.0
 shorter than this many standard errors in every parameter (benchmarks/localize.py (g))."""
 
 
+def _newton_step(H: np.ndarray, g: np.ndarray, J: float, dof: int, eig_threshold: float,
+                 eig_replacement: float | str) -> tuple[np.ndarray, bool, np.ndarray | None]:
+    """``(z, positive_definite, standard errors)`` of the (modified) Newton step on ``H``; a Hessian sweep that
+    overflowed gives no Newton step (NaN, not positive definite, no standard errors): steepest descent still
+    works."""
+    if not np.all(np.isfinite(H)):
+        return np.full_like(g, np.nan), False, None
+    Hs, pd = modified_hessian(H, eig_threshold, eig_replacement)
+    z = -np.linalg.solve(Hs, g)
+    return z, pd, (_standard_errors(Hs, J, dof) if np.all(np.isfinite(z)) else None)
+
+
 def _standard_errors(Hs: np.ndarray, J: float, dof: int) -> np.ndarray | None:
     """``sqrt(diag(Hs^-1) s^2)``, ``s^2 = 2 J / dof``: the resolution of the data in each parameter (None when
     one is not positive)."""
@@ -146,22 +158,12 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 hist["step"].append(0.0)
                 hist["method"].append("stalled")
                 break
-            if np.all(np.isfinite(res.hess)):
-                Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
-                z_newton = -np.linalg.solve(Hs, g)
-            else:  # a Hessian sweep that overflowed: no Newton step from it, steepest descent still works
-                z_newton, pd = np.full_like(g, np.nan), False
-            se = _standard_errors(Hs, J, dof) if np.all(np.isfinite(z_newton)) else None
+            z_newton, pd, se = _newton_step(res.hess, g, J, dof, eig_threshold, eig_replacement)
             if auto and problem.hessian_model == "gauss-newton" and se is not None and pd and \
                     float(np.max(np.abs(z_newton) / se)) < AUTO_SWITCH:
                 problem = dataclasses.replace(problem, hessian_model="exact")
                 traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=traj)
-                if np.all(np.isfinite(res.hess)):
-                    Hs, pd = modified_hessian(res.hess, eig_threshold, eig_replacement)
-                    z_newton = -np.linalg.solve(Hs, g)
-                    se = _standard_errors(Hs, J, dof)
-                else:
-                    z_newton, pd, se = np.full_like(g, np.nan), False, None
+                z_newton, pd, se = _newton_step(res.hess, g, J, dof, eig_threshold, eig_replacement)
                 hist["hessian"][-1] = "exact"
             se = se if step_tol is not None else None
             if se is not None and pd:
