@@ -131,6 +131,7 @@ class Estimate:
     tau_std: np.ndarray | None = None
     converged: bool | None = None
     note: str = ""
+    extra: dict = field(default_factory=dict)  # recorded as is: what a method's stages gave on their own
 
 
 def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
@@ -144,9 +145,14 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
     res = detect(scenario, trace, localize_options=loc_opts, **opts)
     loc = res.localization
     feats = list(loc.features)
+    extra = {"model_tau": np.asarray(loc.tau, float).tolist(), "model_tau_std": np.asarray(loc.tau_std, float).tolist()}
+    if res.geometry is not None:
+        extra.update(geo_tau=np.asarray(res.geometry.tau, float).tolist(),
+                     geo_tau_std=np.asarray(res.geometry.tau_std, float).tolist())
     return Estimate(tuple(res.sequence), np.array([f.time for f in feats]),
                     np.array([np.asarray(f.position, float)[:2] for f in feats]).reshape(-1, 2),
-                    np.array([f.time_std for f in feats]), bool(loc.converged), note=f"start {res.start}")
+                    np.array([f.time_std for f in feats]), bool(loc.converged), note=f"start {res.start}",
+                    extra=extra)
 
 
 def _windows(scenario, trace, with_sequence: bool) -> Estimate:
@@ -270,6 +276,7 @@ def run_task(trace_dir: str, method: str, with_sequence: bool) -> dict:
         est = METHODS[method].run(scenario, trace, with_sequence)
         rec["time_s"] = time.perf_counter() - start
         rec.update(score(est, truth, modes, with_sequence))
+        rec.update(est.extra)
         rec["true_tau"] = truth["tau"]
     except Exception as exc:  # a failure of the method on this trace is a result, not a crash
         rec["error"] = f"{type(exc).__name__}: {exc}"

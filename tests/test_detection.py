@@ -13,7 +13,7 @@ from conftest import LEDGE
 import featloc
 from featloc.cli.main import main
 from featloc.detection import DetectionError
-from featloc.detection.detector import detect
+from featloc.detection.detector import combined_time, detect, with_geometry
 from featloc.detection.hypotheses import mode_segments
 from featloc.detection.model_order import select_model_order
 from featloc.io.files import write_trace
@@ -74,9 +74,53 @@ def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstructi
         tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (15e-3, 5e-4)  # the convex corner's geometric time
         assert np.all(np.abs(times - truth.tau) < tol_t), (sigma, times - truth.tau)
         assert np.all(np.linalg.norm(positions - truth.positions, axis=1) < tol_p), (sigma, positions)
-        assert res.choice == "times: geometric, geometric; positions: reconstructed surface"
-        np.testing.assert_allclose(times, res.geometry.tau)
+        parts = res.choice.removeprefix("times: ").removesuffix("; positions: reconstructed surface").split(", ")
+        assert len(parts) == 2 and set(parts) <= {"geometric", "combined"}, res.choice
+        for k, part in enumerate(parts):  # each time is the geometric one, or its combination with the fit's
+            both = combined_time(res.geometry.tau[k], res.geometry.tau_std[k], loc.tau[k], loc.tau_std[k])
+            assert (both is None) == (part == "geometric"), (part, both)
+            expected = res.geometry.tau[k] if both is None else both[0]
+            np.testing.assert_allclose(times[k], expected)
         assert res.to_dict()["method"] == "geometric" and res.to_dict()["geometry"]["sequence"] == list(TRUE_SEQ)
+
+
+def test_combined_time_weights_by_variance_and_falls_back_on_disagreement():
+    """The model fit's time joins the geometric one only where they agree; the weights are the inverse
+    variances, the standard error the correlation-free bound (the weighted mean of the two)."""
+    t, s = combined_time(0.100, 0.002, 0.103, 0.001)  # 3 ms apart, 1.34 ms SE of the difference: consistent
+    np.testing.assert_allclose(t, 0.8 * 0.103 + 0.2 * 0.100)
+    np.testing.assert_allclose(s, 0.8 * 0.001 + 0.2 * 0.002)
+    assert 0.100 < t < 0.103 and 0.001 < s < 0.002
+    assert combined_time(0.100, 0.002, 0.110, 0.001) is None  # 10 ms apart: 4.5 SE, the fit disagrees
+    assert combined_time(0.100, 0.002, 0.110, 0.001, consistency=5.0) is not None
+    for bad in ((np.nan, 0.002, 0.1, 0.001), (0.1, np.nan, 0.1, 0.001), (0.1, 0.002, 0.1, 0.0),
+                (0.1, np.inf, 0.1, 0.001)):
+        assert combined_time(*bad) is None, bad
+
+
+def test_with_geometry_combines_only_a_converged_fit():
+    """Per feature: combined where the converged fit agrees, geometric where it disagrees, the fit's own time
+    where the geometric one is not finite; positions always from the reconstruction when placed; and an
+    unconverged fit is never mixed in."""
+    from types import SimpleNamespace
+
+    from featloc.estimation.results import Feature
+
+    def feature(i, t, s):
+        return Feature(index=i, time=t, time_std=s, position=np.zeros(2), position_std=np.zeros(2),
+                       tip=np.zeros(3), q=np.zeros(3), from_mode="a", to_mode="b")
+
+    geo = SimpleNamespace(tau=np.array([0.100, 0.200, np.nan]), tau_std=np.array([0.002, 0.002, np.nan]),
+                          positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
+                          position_std=np.full((3, 2), 1e-4))
+    fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
+    loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
+    assert choice == "times: combined, geometric, localization; positions: reconstructed surface"
+    np.testing.assert_allclose([f.time for f in loc.features], [0.8 * 0.103 + 0.2 * 0.100, 0.200, 0.300])
+    np.testing.assert_allclose([f.position for f in loc.features], geo.positions)
+    loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
+    assert choice == "times: geometric, geometric, localization; positions: reconstructed surface"
+    np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
 
 
 def test_geometry_blind_cases_use_the_relaxation(ledge):

@@ -23,6 +23,7 @@ fits the candidate hypotheses with the localization and compares them by BIC (se
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 
 import numpy as np
@@ -82,8 +83,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     ``"auto"`` (default): geometric unless geometry cannot see the features (only some joints measured, or a
     given sequence with a change between modes of one angle: a friction change), then the relaxation.  With
     the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
-    geometric one (:func:`with_geometry`; ``result.choice`` says which, per feature); the localization from
-    there is the model fit (``result.localization.tau``).
+    geometric one, combined with the model fit's where the two agree (:func:`with_geometry`;
+    ``result.choice`` says which, per feature); the model fit's own times are ``result.localization.tau``.
     """
     start = time.perf_counter()
     if method not in ("auto", "geometric", "relaxation"):
@@ -234,25 +235,53 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     return result
 
 
+CONSISTENCY = 3.0
+"""Standard errors of their difference within which :func:`with_geometry` combines the model fit's time of a
+feature with the geometric one; beyond it the two disagree (model mismatch) and the geometric time stands."""
+
+
+def combined_time(t_geo: float, s_geo: float, t_model: float, s_model: float,
+                  consistency: float = CONSISTENCY) -> tuple[float, float] | None:
+    """The inverse-variance weighted mean of a geometric and a model-fit time and its standard error, or None
+    when either has no finite positive standard error or they differ by more than ``consistency`` standard
+    errors of their difference.  Both come from the same samples, so they are correlated: the standard error
+    is the weighted mean of the two, the bound for any correlation, not the smaller independent-case value."""
+    if not all(math.isfinite(x) for x in (t_geo, s_geo, t_model, s_model)) or s_geo <= 0 or s_model <= 0:
+        return None
+    if abs(t_model - t_geo) > consistency * math.hypot(s_geo, s_model):
+        return None
+    w = s_geo**2 / (s_geo**2 + s_model**2)  # the model's weight, 1/s_m^2 over the sum of both
+    return w * t_model + (1.0 - w) * t_geo, w * s_model + (1.0 - w) * s_geo
+
+
 def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str]:
     """The localization with each feature taken from the reconstructed surface where the geometric stage saw
-    it: the position is the corner where the fitted contact lines meet, the time when the measured tip centre
-    crosses its bisector, with their standard errors.  Where the geometric time is not finite the feature
-    keeps the localization's time.  ``loc.tau`` stays the model fit's own times.  Returns ``(result, choice)``.
+    it.  The position is the corner where the fitted contact lines meet.  The time is the geometric one (when
+    the measured tip centre crosses the corner's bisector) combined with the model fit's
+    (:func:`combined_time`) where the fit converged and the two agree within :data:`CONSISTENCY` standard
+    errors, else the geometric one alone; where that is not finite the model fit's.  ``loc.tau`` stays the
+    model fit's own times.  Returns ``(result, choice)``.
 
-    Why the geometric times, decided by measurement (``benchmarks/accuracy.py``, 60 MuJoCo traces drawn away
-    from featloc's model): on ledges, bumps and holes at sigma <= 0.005 rad the geometric times are off by
-    0.96 ms in the median (p95 10.7 ms), the localization's from the same start by 2.2 ms (p95 13.4 ms); over
-    all traces 3.2 against 5.5 ms.  On featloc's own traces the model fit is the better one at a convex corner
-    (the Section III ledge: -1.6 against -10 ms), which is the model agreeing with itself."""
+    Why, decided by measurement (``benchmarks/accuracy.py``; docs/detection.md has the tables): on the 60
+    MuJoCo traces drawn away from featloc's model, the model fit's times alone are worse than the geometric
+    ones at every noise level (ledges, bumps and holes at sigma <= 0.005 rad: median 2.7 against 1.1 ms), so
+    the geometry leads; where the model is right (featloc's own traces) the model fit is 2-3 times better
+    than the geometry at sigma = 0.02-0.05 rad, and the combination keeps most of that gain there while a
+    disagreement beyond the consistency test falls back to the geometry."""
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
     for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
-        use, placed = bool(np.isfinite(tg)), bool(np.all(np.isfinite(pg)))
-        choice.append("geometric" if use else "localization")
+        placed = bool(np.all(np.isfinite(pg)))
+        time_, std = f.time, f.time_std
+        if not np.isfinite(tg):
+            choice.append("localization")
+        else:
+            both = combined_time(float(tg), float(sg), f.time, f.time_std) if loc.converged else None
+            time_, std = both if both is not None else (float(tg), float(sg))
+            choice.append("combined" if both is not None else "geometric")
         features.append(dataclasses.replace(
-            f, time=float(tg) if use else f.time, time_std=float(sg) if use else f.time_std,
+            f, time=float(time_), time_std=float(std),
             position=np.asarray(pg, float) if placed else f.position,
             position_std=np.asarray(psg, float) if placed else f.position_std))
     loc.features = features
