@@ -230,6 +230,26 @@ def test_shipped_surfaces_noisy(simulated, kind, robot):
         assert np.all(np.abs(res.tau - truth.tau) < 6e-3)
 
 
+def test_a_slow_start_that_wobbles_is_no_segment(simulated):
+    """A start from rest: the first 10 ms of the Section III ledge's motion stretched over 100 ms, with a
+    smooth 0.01 rad joint wobble (about 0.5 mm off the face, as a pressed tip's contact settles).  Counted
+    sample by sample the slow stretch paid for an extra slope segment on every seed; weighed by its arc length
+    it is part of the first face.  The corners stay where they were (shifted by the 90 ms inserted)."""
+    sc, trace, truth = simulated["ledge", "finger3r"]
+    t, q = np.asarray(trace.t), np.asarray(trace.q)
+    dt = float(t[1] - t[0])
+    n_slow, n_src = 100, 10
+    u = np.linspace(0.0, n_src, n_slow, endpoint=False)
+    q_slow = np.column_stack([np.interp(u, np.arange(q.shape[0]), q[:, j]) for j in range(q.shape[1])])
+    q_slow += 0.01 * (np.sin(np.pi * np.arange(n_slow) / n_slow) ** 2)[:, None] * np.array([1.0, -1.0, 1.0])
+    qq = np.vstack([q_slow, q[n_src:]])
+    slow = Trace(t=t[0] + dt * np.arange(qq.shape[0]), q=qq, joint_names=trace.joint_names, source="slow start")
+    for seed in (1, 2, 3):
+        res = fit_geometry(sc, add_noise(slow, 0.005, seed))
+        assert res.sequence == truth.sequence, (seed, res.sequence)
+        assert np.all(np.abs(res.tau - (truth.tau + (n_slow - n_src) * dt)) < 8e-3), (seed, res.tau)
+
+
 def test_automatic_segments_free_angles(simulated):
     sc, trace, truth = simulated["bump", "omni"]
     res = fit_geometry(sc, add_noise(trace, 0.005, 3), angles="free")

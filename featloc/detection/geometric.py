@@ -12,7 +12,11 @@ No dynamics, no initial guess.  The steps (issue 15):
    Angles are either the scenario's mode angles (``angles="scenario"``: each segment's direction is one of
    them, adjacent segments differ, free offset) or free (``angles="free"``: total least squares, with
    standard errors of angle and offset).  With no sequence, the number of segments is chosen by a BIC-type
-   penalty; with a sequence, exactly that sequence is fitted (labels fixed in order).
+   penalty, on the path with its slow stretches resampled by arc length (a sample slower than the median
+   counts as its share of a median step: a start from rest, creep or stick-slip puts many samples on a short
+   stretch whose contact-mechanics wobble would otherwise pay for a segment), and the cuts of the chosen
+   segments are then placed on the samples themselves; with a sequence, exactly that sequence is fitted
+   (labels fixed in order).
 3. **Corners.**  A corner is the intersection of adjacent *contact* lines (the centre lines moved by the tip
    radius ``r`` against their normals, i.e. onto the surface); its time ``tau`` is when the centre path
    crosses the corner's bisector (the line through the corner along ``n1 + n2``).  These are the definitions
@@ -522,6 +526,21 @@ def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise
     return False
 
 
+def _slow_resampled(path: np.ndarray) -> np.ndarray:
+    """``path`` with its slow stretches resampled by arc length: a sample counts as its step of arc length in
+    median steps, at most one, and the path is interpolated at whole counts.  Where the tip is slow (a start
+    from rest, creep, stick-slip) many samples lie on a short stretch of path; counted one by one, their
+    contact-mechanics deviations from a line of a few tenths of a millimetre pay for an extra segment (the
+    extra 1-2 mm stubs of the MuJoCo benchmark's starts).  Samples at the median speed or faster are kept."""
+    step = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    ds = float(np.median(step))
+    if not ds > 0:
+        return path
+    u = np.concatenate([[0.0], np.cumsum(np.minimum(1.0, step / ds))])
+    ui = np.arange(0.0, u[-1] + 1e-9, 1.0)
+    return np.column_stack([np.interp(ui, u, path[:, 0]), np.interp(ui, u, path[:, 1])])
+
+
 def _intersect(l1, l2) -> np.ndarray:
     """Intersection of lines given as (angle, offset): ``n(angle) · p = offset``."""
     a1, c1 = l1
@@ -813,7 +832,15 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     # the number of segments is chosen with misfit in units of the resolution; the cuts, given those segments,
     # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
     pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
-    n_eff = max(N * w2, 2.0)
+    path_sel, N_sel = path, N
+    if seq is None:
+        path_sel = _slow_resampled(path)
+        N_sel = path_sel.shape[0]
+        if N_sel >= 2 * min_seg:
+            pr_select = _Problem(_Moments(path_sel - centre), N_sel, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
+        else:
+            path_sel, N_sel = path, N
+    n_eff = max(N * w2, 2.0)  # the penalty counts the trace's samples; the resampling only weighs the misfit
     p_par = 2 if angles == "scenario" else 3
     if isinstance(penalty, str):
         if penalty != "bic":
@@ -838,7 +865,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         else:
             cuts, cls, cost = _dp_classes(pr_select, [None], pen, adjacent_differ=False)
             # adjacent free lines closer than min_angle are not a corner: one segment fewer, until none is
-            while len(cuts) and _weak_turn(path, cuts, N, g, end_g, noise, w2, min_ang):
+            while len(cuts) and _weak_turn(path_sel, cuts, N_sel, g, end_g, noise, w2, min_ang):
                 cuts, cost = _dp_sequence(pr_select, [None] * len(cuts))
             fit_angles = [None] * (len(cuts) + 1)
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
