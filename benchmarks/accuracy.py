@@ -272,6 +272,7 @@ def run_task(trace_dir: str, method: str, with_sequence: bool) -> dict:
         scenario, trace, truth = load_case(d, with_sequence)
         modes = {k: (math.degrees(m.angle), m.friction) for k, m in scenario.modes.items()}
         rec.update({k: truth[k] for k in ("robot", "surface", "noise_rad", "rate_hz", "description")})
+        rec["lifted_ms"] = truth.get("diagnostics", {}).get("lifted_ms")  # the tip off the surface in MuJoCo
         start = time.perf_counter()
         est = METHODS[method].run(scenario, trace, with_sequence)
         rec["time_s"] = time.perf_counter() - start
@@ -378,7 +379,14 @@ def table(results: list[dict], method: str) -> str:
     def target(r):  # issue 15's first target: ledges, bumps and holes at noise <= 0.005 rad
         return r["surface"] != "friction" and r["noise_rad"] <= 0.005
 
+    def touched(r):  # corners the tip flew over are not in the tip path (MuJoCo's lift-off, > 1 ms)
+        return r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0
+
     line("ledges, bumps, holes", "≤ 0.005", [r for r in loc if target(r)], [r for r in det if target(r)])
+    line("ledges, bumps, holes, tip never lifted", "≤ 0.005", [r for r in loc if target(r) and touched(r)],
+         [r for r in det if target(r) and touched(r)])
+    line("ledges, bumps, holes, tip never lifted", "all", [r for r in loc if touched(r)],
+         [r for r in det if touched(r)])
     line("**all**", "all", loc, det)
     return "\n".join(rows)
 
@@ -417,6 +425,8 @@ def side_by_side(results: list[dict], methods: list[str]) -> str:
         line(sf, lambda r, sf=sf: r["surface"] == sf)
     line("ledges, bumps, holes, σ ≤ 0.005", lambda r: r["surface"] != "friction" and r["noise_rad"] <= 0.005)
     line("ledges, bumps, holes, σ ≥ 0.02", lambda r: r["surface"] != "friction" and r["noise_rad"] >= 0.02)
+    line("ledges, bumps, holes, tip never lifted (MuJoCo lift-off ≤ 1 ms)",
+         lambda r: r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0)
     line("**all**", lambda r: True)
     return "\n".join(rows)
 

@@ -51,9 +51,14 @@ def run(seeds: int) -> list[dict]:
                     rec["skipped"] = f"method {res.method}"
                 else:
                     loc = res.localization
-                    rec.update(geometric=np.asarray(res.geometry.tau, float).tolist(),
-                               model=np.asarray(loc.tau, float).tolist(),
-                               combined=[f.time for f in loc.features], converged=bool(loc.converged))
+                    K = len(rec["truth"])
+
+                    def times(x, K=K):  # a stage without an estimate of every feature has none (NaN)
+                        x = np.asarray(x, float).ravel()
+                        return x.tolist() if x.size == K else [float("nan")] * K
+
+                    rec.update(geometric=times(res.geometry.tau), model=times(loc.tau),
+                               combined=times([f.time for f in loc.features]), converged=bool(loc.converged))
                 rows.append(rec)
                 print(f"{path.name:22s} noise {noise:<6g} seed {seed}: {wall:5.2f} s  {rec.get('skipped', res.choice)}",
                       flush=True)
@@ -69,11 +74,14 @@ def table(rows: list[dict]) -> str:
             continue
         err = {k: np.concatenate([np.abs(np.asarray(r[k]) - r["truth"]) * 1e3 for r in sel])
                for k in ("geometric", "model", "combined")}
+        missing = {k: int(np.count_nonzero(~np.isfinite(v))) for k, v in err.items()}
         err = {k: v[np.isfinite(v)] for k, v in err.items()}
-        cell = {k: f"{np.median(v):.2f} / {np.percentile(v, 95):.1f}" for k, v in err.items()}
+        cell = {k: f"{np.median(v):.2f} / {np.percentile(v, 95):.1f}" + (f" ({missing[k]} none)" if missing[k] else "")
+                for k, v in err.items()}
         ratio = np.median(err["combined"]) / np.median(err["geometric"])
-        lines.append(f"| {noise:g} | {err['geometric'].size} | {cell['geometric']} | {cell['model']} | "
-                     f"{cell['combined']} | {ratio:.2f} |")
+        n_feat = err["geometric"].size + missing["geometric"]
+        lines.append(f"| {noise:g} | {n_feat} | {cell['geometric']} | {cell['model']} | {cell['combined']} | "
+                     f"{ratio:.2f} |")
     return "\n".join(lines)
 
 

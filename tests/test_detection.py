@@ -123,6 +123,26 @@ def test_with_geometry_combines_only_a_converged_fit():
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
 
 
+def test_a_model_fit_that_diverges_leaves_the_geometric_features():
+    """The 3R finger's hole at sigma = 0.05 rad (seed 101): the model's simulation diverges at the geometric
+    start, so the fit has no trajectory.  The user still gets the geometry's corners, and the result says the
+    fit did not converge."""
+    sc = featloc.load_scenario(LEDGE.parent / "surfaces" / "hole_finger3r.toml")
+    sc = sc.replace(measurement=MeasurementSpec(smoothing_sigma="auto"))
+    trace, truth = simulate_trace(sc, sc.simulation.tau, noise=0.05, seed=101)
+    res = detect(sc, trace)
+    loc = res.localization
+    assert not loc.converged and "diverged" in loc.reason and loc.trajectory is None
+    assert res.choice == "times: geometric, geometric, geometric, geometric; positions: reconstructed surface"
+    np.testing.assert_allclose([f.time for f in loc.features], res.geometry.tau)
+    np.testing.assert_allclose([f.position for f in loc.features], res.geometry.positions)
+    assert np.all(np.abs(np.array([f.time for f in loc.features]) - truth.tau) < 15e-3)
+    assert [(f.from_mode, f.to_mode) for f in loc.features] == list(zip(sc.sequence[:-1], sc.sequence[1:], strict=True))
+    for f in loc.features:  # the tip where the measured joints put it at that time
+        np.testing.assert_allclose(f.tip, sc.robot.tip_position(f.q))
+        assert np.linalg.norm(f.tip[[0, 2]] - f.position) < sc.robot.tip_radius + 3e-3
+
+
 def test_geometry_blind_cases_use_the_relaxation(ledge):
     """Partial kinematics and friction changes are what the geometric stage cannot see."""
     from featloc.detection.detector import geometry_blind

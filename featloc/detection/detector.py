@@ -45,7 +45,7 @@ from featloc.detection.relaxation import RelaxationResult, relax
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import DEFAULT_SUBSTEPS, initial_delta
-from featloc.estimation.results import LocalizationResult
+from featloc.estimation.results import Feature, LocalizationResult
 
 
 def detection_reference(scenario, trace):
@@ -230,9 +230,27 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
                            **dict(localize_options or {}))
         except ValueError as exc:  # e.g. a corner too close to the trace's ends for the model
             raise DetectionError(f"localization from the geometric stage's tau0 failed: {exc}") from None
+        if not loc.features and len(geo.tau):
+            # the model fit gave no trajectory (it diverged at the geometric start, seen at sigma = 0.05 rad):
+            # the features are the geometry's alone, and the result still says the fit did not converge
+            loc.features = _geometric_features(scenario.robot, reference, geo)
         result.localization, result.choice = with_geometry(loc, geo)
     result.elapsed_s = time.perf_counter() - start
     return result
+
+
+def _geometric_features(robot, reference, geo) -> list[Feature]:
+    """The geometric stage's corners as features: time and position with their standard errors from the
+    reconstruction, the joints and tip at that time from the measured (smoothed) reference."""
+    feats = []
+    for k, (tg, sg, pg, psg) in enumerate(zip(geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True)):
+        q = (np.asarray(reference.q(float(np.clip(tg, reference.t0, reference.tf))), float) if np.isfinite(tg)
+             else np.full(reference.n, np.nan))
+        tip = robot.tip_position(q) if np.all(np.isfinite(q)) else np.full(3, np.nan)
+        feats.append(Feature(index=k, time=float(tg), time_std=float(sg), position=np.asarray(pg, float),
+                             position_std=np.asarray(psg, float), tip=np.asarray(tip, float), q=q,
+                             from_mode=geo.sequence[k], to_mode=geo.sequence[k + 1]))
+    return feats
 
 
 CONSISTENCY = 3.0
