@@ -58,6 +58,7 @@ def run(seeds: int) -> list[dict]:
                         return x.tolist() if x.size == K else [float("nan")] * K
 
                     rec.update(geometric=times(res.geometry.tau), model=times(loc.tau),
+                               geometric_std=times(res.geometry.tau_std), model_std=times(loc.tau_std),
                                combined=times([f.time for f in loc.features]), converged=bool(loc.converged))
                 rows.append(rec)
                 print(f"{path.name:22s} noise {noise:<6g} seed {seed}: {wall:5.2f} s  {rec.get('skipped', res.choice)}",
