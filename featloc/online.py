@@ -202,8 +202,8 @@ class OnlineDetector:
     Args:
         scenario: the robot (kinematics, tip radius) and the modes (angles) of the geometric fit.
         options: :class:`OnlineOptions`; keyword arguments override its fields (``window=0.2``, ...).
-        fit: the window fitter, called as ``fit(scenario, trace, smoothing_sigma=..., min_segment=...)``; it
-            must return what :func:`fit_geometry` returns (``tau``, ``tau_std``, ``positions``,
+        fit: the window fitter, called as ``fit(scenario, trace, smoothing_sigma=..., min_segment=...,
+            count="samples")``; it must return what :func:`fit_geometry` returns (``tau``, ``tau_std``, ``positions``,
             ``position_std``, ``lines`` labels) and raise :class:`GeometricError` for a window it cannot fit.
             Default :func:`fit_geometry`; another fitter (or a scripted one, in the tests) can be plugged in.
 
@@ -382,7 +382,10 @@ class OnlineDetector:
         trace = Trace(t, q, self.joint_names, source="online window")
         start = time.perf_counter()
         try:
-            res = self._fitter(self.scenario, trace, smoothing_sigma=sigma, min_segment=self.options.min_segment)
+            # each sample counts once: in a short window a steep flank climbed slowly must still make a segment
+            # (counted by arc length, 14 more of 244 corners were lost in benchmarks/online.py)
+            res = self._fitter(self.scenario, trace, smoothing_sigma=sigma, min_segment=self.options.min_segment,
+                               count="samples")
         except GeometricError:
             # a window the fit cannot segment (e.g. shorter than its minimum segment): no information
             self.stats.failed_fits += 1

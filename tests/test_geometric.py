@@ -245,9 +245,14 @@ def test_a_slow_start_that_wobbles_is_no_segment(simulated):
     qq = np.vstack([q_slow, q[n_src:]])
     slow = Trace(t=t[0] + dt * np.arange(qq.shape[0]), q=qq, joint_names=trace.joint_names, source="slow start")
     for seed in (1, 2, 3):
-        res = fit_geometry(sc, add_noise(slow, 0.005, seed))
+        noisy = add_noise(slow, 0.005, seed)
+        res = fit_geometry(sc, noisy)
         assert res.sequence == truth.sequence, (seed, res.sequence)
         assert np.all(np.abs(res.tau - (truth.tau + (n_slow - n_src) * dt)) < 8e-3), (seed, res.tau)
+        # each sample counted once (count="samples", the online windows' choice): the stub comes back
+        assert len(fit_geometry(sc, noisy, count="samples").sequence) > len(truth.sequence)
+    with pytest.raises(GeometricError, match="count must be 'arc' or 'samples'"):
+        fit_geometry(sc, slow, count="time")
 
 
 def test_automatic_segments_free_angles(simulated):

@@ -707,7 +707,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  angles: str = "scenario", smoothing_sigma: str | float = "auto",
                  penalty: str | float = "bic", min_segment: float | None = None,
                  guard: int | None = None, min_angle: float = 2.0,
-                 resolution: float = RESOLUTION) -> GeometricResult:
+                 resolution: float = RESOLUTION, count: str = "arc") -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -732,6 +732,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             smaller turn is no corner that can be localized.
         resolution: m; the segmentation's misfit is counted in units of ``max(noise, resolution)``
             (:data:`RESOLUTION`: a traced face is straight only to tens of micrometres).  0: the noise alone.
+        count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
+            sample slower than the median counts as its share of a median step of arc length, so that a slow
+            stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
+            a real face traced slowly then needs the path length of ``min_segment`` at the median speed.
+            ``"samples"``: each sample once (what :class:`featloc.online.OnlineDetector` uses: in its short
+            windows a steep flank climbed at a quarter of the median speed fell below a segment; measured in
+            docs/online.md).  The cuts are always placed on the samples themselves.
 
     Returns:
         :class:`GeometricResult`.  Speed: 60-150 ms for a 0.5 s trace at 1 kHz, O(n²) in the samples
@@ -833,7 +840,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
     pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
     path_sel, N_sel = path, N
-    if seq is None:
+    if count not in ("arc", "samples"):
+        raise GeometricError(f"count must be 'arc' or 'samples', got {count!r}")
+    if seq is None and count == "arc":
         path_sel = _slow_resampled(path)
         N_sel = path_sel.shape[0]
         if N_sel >= 2 * min_seg:
