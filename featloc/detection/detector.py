@@ -280,12 +280,13 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     errors, else the geometric one alone; where that is not finite the model fit's.  ``loc.tau`` stays the
     model fit's own times.  Returns ``(result, choice)``.
 
-    Why, decided by measurement (``benchmarks/accuracy.py``; docs/detection.md has the tables): on the 60
-    MuJoCo traces drawn away from featloc's model, the model fit's times alone are worse than the geometric
-    ones at every noise level (ledges, bumps and holes at sigma <= 0.005 rad: median 2.7 against 1.1 ms), so
-    the geometry leads; where the model is right (featloc's own traces) the model fit is 2-3 times better
-    than the geometry at sigma = 0.02-0.05 rad, and the combination keeps most of that gain there while a
-    disagreement beyond the consistency test falls back to the geometry."""
+    Why, decided by measurement (``benchmarks/accuracy.py`` and ``benchmarks/combination.py``; the numbers are
+    in docs/detection.md): on the MuJoCo traces drawn away from featloc's model the model fit's times alone
+    lose to the geometric ones up to sigma = 0.02 rad (ledges, bumps and holes at sigma <= 0.005: median 2.7
+    against 1.1 ms), so the geometry leads and the combination is about even with it there; where the model is
+    right (featloc's own traces) the model fit is 2-3 times better than the geometry at sigma = 0.02-0.05 rad,
+    and the combination keeps that gain (0.42x the geometric median) with smaller 95th percentiles than the
+    fit alone."""
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
