@@ -143,6 +143,30 @@ def test_a_model_fit_that_diverges_leaves_the_geometric_features():
         assert np.linalg.norm(f.tip[[0, 2]] - f.position) < sc.robot.tip_radius + 3e-3
 
 
+def test_a_failed_relaxation_with_a_given_sequence_falls_back_to_scored_starts(monkeypatch):
+    """Where the relaxation cannot run (seen: its own start diverged on a MuJoCo friction trace), a given
+    sequence is still localized from the first guesses that need no relaxation; with no sequence the error
+    stands, since nothing else proposes one where geometry is blind."""
+    import featloc.detection.detector as detector
+    from featloc.detection.relaxation import RelaxationError
+
+    sc = featloc.load_scenario(LEDGE.parent / "surfaces" / "friction_finger3r.toml")
+    trace, truth = simulate_trace(sc, [0.29], noise=0.005, seed=3)  # far from the evenly spaced guess, 0.19 s
+
+    def diverging(*args, **kwargs):
+        raise RelaxationError("the relaxed trajectory diverges at u = u_d, v = 0")
+
+    monkeypatch.setattr(detector, "relax", diverging)
+    res = detect(sc, trace)
+    assert res.method == "starts" and res.relaxation is None and "the relaxation failed" in res.start
+    assert res.sequence == tuple(sc.sequence)
+    assert np.all(np.abs(res.localization.tau - truth.tau) < 5e-3), (res.localization.tau, truth.tau)
+    # the even grid of candidate times is what finds it: the guesses alone start (and end) far off
+    assert abs(detect(sc, trace, refine=False).localization.tau[0] - 0.29) > 0.05
+    with pytest.raises(RelaxationError):
+        detect(sc.replace(sequence=None), trace)
+
+
 def test_geometry_blind_cases_use_the_relaxation(ledge):
     """Partial kinematics and friction changes are what the geometric stage cannot see."""
     from featloc.detection.detector import geometry_blind

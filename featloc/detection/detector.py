@@ -14,7 +14,9 @@
    ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
 4. :func:`featloc.estimation.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
    hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
-   acceleration peaks, refined per feature among those candidate times by the same cost (:func:`refine_start`).
+   acceleration peaks, refined per feature among those candidate times and an even 5 ms grid by the same cost
+   (:func:`refine_start`).  Where the relaxation cannot run and a sequence is given, the guesses that need none
+   (acceleration peaks, evenly spaced times) take its place (``result.method == "starts"``).
 
 :func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
 fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
@@ -30,6 +32,8 @@ import numpy as np
 
 from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
+    EDGE,
+    acceleration_peaks,
     best_start,
     equivalent_modes,
     fit_schedule,
@@ -39,9 +43,10 @@ from featloc.detection.hypotheses import (
     mode_segments,
     refine_start,
     scored_start,
+    spread_guess,
     start_hypotheses,
 )
-from featloc.detection.relaxation import RelaxationResult, relax
+from featloc.detection.relaxation import RelaxationError, RelaxationResult, relax
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import DEFAULT_SUBSTEPS, initial_delta
@@ -109,7 +114,13 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         raise DetectionError(f"unknown detection option(s) {sorted(unknown)}")
     if reference is None:
         reference = detection_reference(scenario, trace)
-    rel = relax(scenario, reference=reference, **options) if relaxation is None else relaxation
+    try:
+        rel = relax(scenario, reference=reference, **options) if relaxation is None else relaxation
+    except RelaxationError as exc:
+        if given is None:  # no sequence: nothing else proposes one where geometry is blind
+            raise
+        return _unrelaxed_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
+                                    localize_options, refine, start, str(exc))
     t = rel.t_controls
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
@@ -141,8 +152,11 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     starts = {}
     try:
         starts = start_hypotheses(result, reference, len(seq) - 1)
+        # the per-feature refinement's candidates: the hypotheses, the switches and spikes, and an even grid (the
+        # relaxation's times can all be far off where the model is only approximate: 185 ms on a MuJoCo friction
+        # change, 6.5 ms from the grid)
         pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
-                              + [switches, spikes] + ([] if schedule is None else [schedule]))
+                              + [switches, spikes, _time_grid(reference)] + ([] if schedule is None else [schedule]))
         result.start_tau0, result.start_delta0, result.start = _refined_start(
             scenario, reference, seq, starts, pool if refine else None)
     except (DetectionError, ValueError):
@@ -178,6 +192,42 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                     break
     result.elapsed_s = time.perf_counter() - start
     return result
+
+
+def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, localize_result: bool, substeps: int,
+                         localize_options, refine: bool, start: float, why: str) -> DetectionResult:
+    """:func:`detect` with a given sequence when the relaxation cannot run (seen: its own start diverged on a
+    MuJoCo friction trace): the first guesses that need no relaxation (the reference's acceleration peaks,
+    evenly spaced times), the cheapest by the plastic-impact cost, refined per feature over a grid of
+    ``_GRID_STEP``, then the localization."""
+    K = len(seq) - 1
+    starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K)}
+    try:
+        starts["acceleration peaks"] = acceleration_peaks(reference, K)
+    except DetectionError:
+        pass
+    try:
+        tau0, delta0, label = _refined_start(scenario, reference, seq, starts,
+                                             _time_grid(reference) if refine else None)
+    except DetectionError as exc:
+        raise DetectionError(f"the relaxation failed ({why}) and {exc}") from None
+    n, empty = reference.n, np.zeros(0)
+    result = DetectionResult(seq, tau0, delta0, empty, np.zeros((0, len(scenario.modes))), np.zeros((0, n)),
+                             tuple(scenario.modes), empty, empty, None, sequence_given=True,
+                             start=f"{label} (the relaxation failed: {why})", start_tau0=tau0,
+                             start_delta0=delta0, method="starts")
+    if localize_result:
+        result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
+                                       substeps=substeps, **dict(localize_options or {}))
+    result.elapsed_s = time.perf_counter() - start
+    return result
+
+
+_GRID_STEP = 0.005  # s: the even grid of candidate first-guess times beside the relaxation's (or instead of them)
+
+
+def _time_grid(reference) -> np.ndarray:
+    return np.arange(reference.t0 + EDGE, reference.tf - EDGE, _GRID_STEP)
 
 
 def geometry_blind(scenario, sequence) -> bool:

@@ -37,7 +37,9 @@ class DetectionResult:
     start_tau0: np.ndarray | None = None
     start_delta0: np.ndarray | None = None
     schedule_times: np.ndarray | None = None  # switch times of the given sequence's nearest schedule (fit_schedule)
-    method: str = "relaxation"  # "geometric" or "relaxation": what proposed the sequence and tau0
+    # what proposed the sequence and tau0: "geometric", "relaxation", or "starts" (a given sequence whose
+    # relaxation failed: the cost-scored first guesses that need none)
+    method: str = "relaxation"
     geometry: object | None = field(repr=False, default=None)  # the featloc.detection.geometric.GeometricResult
     choice: str = ""  # how the final features were chosen from the geometry and the localization
 
