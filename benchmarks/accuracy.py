@@ -26,6 +26,7 @@ for _var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
     os.environ.setdefault(_var, "1")  # before numpy: one BLAS thread per worker process
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import math  # noqa: E402
 import multiprocessing as mp  # noqa: E402
@@ -155,6 +156,14 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
                     extra=extra)
 
 
+def _partial(scenario, trace, with_sequence: bool) -> Estimate:
+    """Partial kinematics: only the base joint measured, so the tip path is unknown and geometry is blind;
+    ``detect`` then takes the relaxation and the model fit (positions from the model's forward kinematics)."""
+    base = scenario.robot.joint_names[0]
+    blind = scenario.replace(measurement=dataclasses.replace(scenario.measurement, measured_joints=(base,)))
+    return _pipeline(blind, trace, with_sequence)
+
+
 def _windows(scenario, trace, with_sequence: bool) -> Estimate:
     """The geometric stage's sequence and times, then one model fit per feature on its own window
     (featloc.estimation.windows): times and positions from the window fits."""
@@ -226,6 +235,7 @@ METHODS: dict[str, Method] = {
     "geometric": Method("geometric", _geometric, _check_geometric),
     "geometric-standin": Method("geometric-standin", _geometric_standin, lambda: None),
     "windows": Method("windows", _windows, _check_pipeline, detects=False),
+    "partial": Method("partial", _partial, _check_pipeline),
     "model-order": Method("model-order", _model_order, _check_pipeline, localizes=False),
 }
 
@@ -341,8 +351,8 @@ def table(results: list[dict], method: str) -> str:
     groups = sorted({(r["surface"], r["noise_rad"]) for r in loc + det})
     rows = ["| surface | noise [rad] | traces | localized | \\|τ err\\| median / p95 [ms] | "
             "position median / p95 [mm] | not converged | detection (no sequence) | "
-            "time median: localize / detect [s] |",
-            "|---|---|---|---|---|---|---|---|---|"]
+            "time median: localize / detect [s] | \\|τ err\\| ≤ 2 SE |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
 
     def line(label_s, label_n, sel_loc, sel_det):
         ok = [r for r in sel_loc if r.get("matched")]
@@ -364,7 +374,12 @@ def table(results: list[dict], method: str) -> str:
         det_s = f"{det_ok}/{len(sel_det)}" if sel_det else "–"
         t_s = " / ".join(f"{np.median(x):.1f}" if x else "–" for x in (t_loc, t_det))
         conv_s = str(noconv) if any(r.get("converged") is not None for r in ok) else "–"
-        rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} |")
+        z = np.concatenate([np.abs(r["tau_err_ms"]) / (1e3 * np.asarray(r["tau_std"], float))
+                            for r in ok if "tau_std" in r]) if any("tau_std" in r for r in ok) else np.zeros(0)
+        z = z[np.isfinite(z)]
+        cov_s = f"{np.mean(z <= 2.0):.0%}" if z.size else "–"
+        rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} | "
+                    f"{cov_s} |")
 
     for s, nz in groups:
         line(s, f"{nz:g}", [r for r in loc if (r["surface"], r["noise_rad"]) == (s, nz)],

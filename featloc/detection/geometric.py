@@ -529,9 +529,9 @@ def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise
 def _slow_resampled(path: np.ndarray) -> np.ndarray:
     """``path`` with its slow stretches resampled by arc length: a sample counts as its step of arc length in
     median steps, at most one, and the path is interpolated at whole counts.  Where the tip is slow (a start
-    from rest, creep, stick-slip) many samples lie on a short stretch of path; counted one by one, their
-    contact-mechanics deviations from a line of a few tenths of a millimetre pay for an extra segment (the
-    extra 1-2 mm stubs of the MuJoCo benchmark's starts).  Samples at the median speed or faster are kept."""
+    from rest, creep, stick-slip, a flank climbed slowly) many samples lie on a short stretch of path; counted
+    one by one, their contact-mechanics deviations from a line of a few tenths of a millimetre pay for an extra
+    segment (the MuJoCo benchmark's extra 1-2 mm stubs).  Samples at the median speed or faster are kept."""
     step = np.linalg.norm(np.diff(path, axis=0), axis=1)
     ds = float(np.median(step))
     if not ds > 0:
@@ -753,6 +753,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     min_ang = math.radians(_non_negative(min_angle, f"min_angle must be a number of degrees >= 0, got {min_angle!r}"))
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
+    if count not in ("arc", "samples"):
+        raise GeometricError(f"count must be 'arc' or 'samples', got {count!r}")
     robot = scenario.robot
     q_meas = _aligned_q(trace, robot)
     t = np.array(trace.t)
@@ -840,8 +842,6 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
     pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
     path_sel, N_sel = path, N
-    if count not in ("arc", "samples"):
-        raise GeometricError(f"count must be 'arc' or 'samples', got {count!r}")
     if seq is None and count == "arc":
         path_sel = _slow_resampled(path)
         N_sel = path_sel.shape[0]
