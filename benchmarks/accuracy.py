@@ -344,6 +344,12 @@ def _pct(values, p) -> float:
     return float(np.percentile(values, p)) if len(values) else float("nan")
 
 
+def _touched(r: dict) -> bool:
+    """A trace with corners whose tip never left the surface (MuJoCo's lift-off at most 1 ms): the corners
+    the tip flew over are not in its path."""
+    return r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0
+
+
 def table(results: list[dict], method: str) -> str:
     """Markdown table of one method: rows by surface type and noise level, then totals."""
     loc = [r for r in results if r["method"] == method and r["with_sequence"]]
@@ -394,14 +400,11 @@ def table(results: list[dict], method: str) -> str:
     def target(r):  # issue 15's first target: ledges, bumps and holes at noise <= 0.005 rad
         return r["surface"] != "friction" and r["noise_rad"] <= 0.005
 
-    def touched(r):  # corners the tip flew over are not in the tip path (MuJoCo's lift-off, > 1 ms)
-        return r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0
-
     line("ledges, bumps, holes", "≤ 0.005", [r for r in loc if target(r)], [r for r in det if target(r)])
-    line("ledges, bumps, holes, tip never lifted", "≤ 0.005", [r for r in loc if target(r) and touched(r)],
-         [r for r in det if target(r) and touched(r)])
-    line("ledges, bumps, holes, tip never lifted", "all", [r for r in loc if touched(r)],
-         [r for r in det if touched(r)])
+    line("ledges, bumps, holes, tip never lifted", "≤ 0.005", [r for r in loc if target(r) and _touched(r)],
+         [r for r in det if target(r) and _touched(r)])
+    line("ledges, bumps, holes, tip never lifted", "all", [r for r in loc if _touched(r)],
+         [r for r in det if _touched(r)])
     line("**all**", "all", loc, det)
     return "\n".join(rows)
 
@@ -440,8 +443,7 @@ def side_by_side(results: list[dict], methods: list[str]) -> str:
         line(sf, lambda r, sf=sf: r["surface"] == sf)
     line("ledges, bumps, holes, σ ≤ 0.005", lambda r: r["surface"] != "friction" and r["noise_rad"] <= 0.005)
     line("ledges, bumps, holes, σ ≥ 0.02", lambda r: r["surface"] != "friction" and r["noise_rad"] >= 0.02)
-    line("ledges, bumps, holes, tip never lifted (MuJoCo lift-off ≤ 1 ms)",
-         lambda r: r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0)
+    line("ledges, bumps, holes, tip never lifted (MuJoCo lift-off ≤ 1 ms)", _touched)
     line("**all**", lambda r: True)
     return "\n".join(rows)
 
