@@ -409,6 +409,31 @@ def table(results: list[dict], method: str) -> str:
     return "\n".join(rows)
 
 
+def stage_table(results: list[dict], method: str = "pipeline") -> str:
+    """The pipeline's stages per feature on the same features (ledges, bumps and holes, the sequence given):
+    the geometric stage's times (the model fit's where a corner is untimed, as ``detect`` falls back), the
+    model fit's own, and the times ``detect`` reports (their combination); median / p95 |τ error| in ms."""
+    rows = ["| noise [rad] | features | geometric stage | model fit | reported (combined) | reported / geometric |",
+            "|---|---|---|---|---|---|"]
+    sel = [r for r in results if r["method"] == method and r["with_sequence"] and r.get("matched")
+           and r["surface"] != "friction" and "geo_tau" in r and len(r["geo_tau"]) == len(r["true_tau"])]
+    for nz in sorted({r["noise_rad"] for r in sel}):
+        err: dict[str, list] = {"geometric": [], "model": [], "reported": []}
+        for r in (r for r in sel if r["noise_rad"] == nz):
+            truth, model = np.asarray(r["true_tau"]), np.asarray(r["model_tau"], float)
+            geo = np.asarray(r["geo_tau"], float)
+            err["geometric"] += list(np.abs(np.where(np.isfinite(geo), geo, model) - truth) * 1e3)
+            err["model"] += list(np.abs(model - truth) * 1e3)
+            err["reported"] += list(np.abs(np.asarray(r["tau_err_ms"], float)))
+        e = {k: np.asarray(v)[np.isfinite(v)] for k, v in err.items()}
+        if not e["geometric"].size:
+            continue
+        cells = [f"{np.median(v):.2f} / {_pct(v, 95):.1f}" if v.size else "–" for v in e.values()]
+        ratio = np.median(e["reported"]) / np.median(e["geometric"]) if np.median(e["geometric"]) > 0 else np.nan
+        rows.append(f"| {nz:g} | {e['geometric'].size} | " + " | ".join(cells) + f" | {ratio:.2f} |")
+    return "\n".join(rows)
+
+
 def side_by_side(results: list[dict], methods: list[str]) -> str:
     """Compact markdown table, methods side by side: per noise level, per surface type and the sigma <= 0.005
     target rows; per method: localized, |tau err| median / p95 (ms), position median / p95 (mm), detection."""
@@ -476,6 +501,8 @@ def main(argv=None) -> None:
         for name in methods:
             print(f"### {name}\n\n{table(results, name)}\n")
         print(f"### side by side\n\n{side_by_side(results, methods)}\n")
+        if "pipeline" in methods:
+            print(f"### the pipeline's stages, per feature\n\n{stage_table(results)}\n")
         return
     n = min(args.n, QUICK) if args.quick else args.n
     ids = args.only or [f"mm{i:03d}" for i in range(n)]
@@ -544,6 +571,8 @@ def main(argv=None) -> None:
         print(f"### {name}\n\n{table(results, name)}\n")
     if len(methods) > 1:
         print(f"### side by side\n\n{side_by_side(results, methods)}\n")
+    if "pipeline" in methods:
+        print(f"### the pipeline's stages, per feature\n\n{stage_table(results)}\n")
 
 
 if __name__ == "__main__":
