@@ -59,7 +59,8 @@ def run(seeds: int) -> list[dict]:
 
                     rec.update(geometric=times(res.geometry.tau), model=times(loc.tau),
                                geometric_std=times(res.geometry.tau_std), model_std=times(loc.tau_std),
-                               combined=times([f.time for f in loc.features]), converged=bool(loc.converged))
+                               combined=times([f.time for f in loc.features]),
+                               combined_std=times([f.time_std for f in loc.features]), converged=bool(loc.converged))
                 rows.append(rec)
                 print(f"{path.name:22s} noise {noise:<6g} seed {seed}: {wall:5.2f} s  {rec.get('skipped', res.choice)}",
                       flush=True)
@@ -68,7 +69,8 @@ def run(seeds: int) -> list[dict]:
 
 def table(rows: list[dict]) -> str:
     lines = ["| noise [rad] | features | geometric median / p95 [ms] | model fit | combined (`detect`) | "
-             "combined / geometric (medians) |", "|---|---|---|---|---|---|"]
+             "combined / geometric (medians) | \\|err\\| ≤ 2 SE: geometric / model fit / combined |",
+             "|---|---|---|---|---|---|---|"]
     for noise in NOISES:
         sel = [r for r in rows if r["noise"] == noise and "skipped" not in r]
         if not sel:
@@ -81,8 +83,13 @@ def table(rows: list[dict]) -> str:
                 for k, v in err.items()}
         ratio = np.median(err["combined"]) / np.median(err["geometric"])
         n_feat = err["geometric"].size + missing["geometric"]
+        cover = []
+        for k in ("geometric", "model", "combined"):  # the standard errors' coverage of the true errors
+            z = np.concatenate([np.abs(np.asarray(r[k]) - r["truth"]) / np.asarray(r[f"{k}_std"]) for r in sel])
+            z = z[np.isfinite(z)]
+            cover.append(f"{np.mean(z <= 2.0):.0%}" if z.size else "–")
         lines.append(f"| {noise:g} | {n_feat} | {cell['geometric']} | {cell['model']} | {cell['combined']} | "
-                     f"{ratio:.2f} |")
+                     f"{ratio:.2f} | {' / '.join(cover)} |")
     return "\n".join(lines)
 
 
