@@ -14,9 +14,10 @@
    ``delta0`` is the integral of v over +-``impulse_window`` seconds around each impulse time.
 4. :func:`featloc.estimation.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
    hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
-   acceleration peaks, refined per feature among those candidate times and an even 5 ms grid by the same cost
-   (:func:`refine_start`).  Where the relaxation cannot run and a sequence is given, the guesses that need none
-   (acceleration peaks, evenly spaced times) take its place (``result.method == "starts"``).
+   acceleration peaks, refined per feature among those candidate times (and, for a given sequence, an even 5 ms
+   grid) by the same cost (:func:`refine_start`).  Where the relaxation cannot run and a sequence is given,
+   the guesses that need none (acceleration peaks, evenly spaced times) take its place
+   (``result.method == "starts"``).
 
 :func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
 fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
@@ -152,11 +153,13 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     starts = {}
     try:
         starts = start_hypotheses(result, reference, len(seq) - 1)
-        # the per-feature refinement's candidates: the hypotheses, the switches and spikes, and an even grid (the
-        # relaxation's times can all be far off where the model is only approximate: 185 ms on a MuJoCo friction
-        # change, 6.5 ms from the grid)
+        # the per-feature refinement's candidates: the hypotheses, the switches and spikes, and, for a given
+        # sequence, an even grid (the relaxation's times can all be far off where the model is only approximate:
+        # 185 ms on a MuJoCo friction change, 6.5 ms from the grid).  A detected sequence gets no grid: on the
+        # MuJoCo friction traces it was wrong on all 24 and the grid doubled the detection time
+        grid = [_time_grid(reference)] if given is not None else []
         pool = np.concatenate([np.asarray(v, float).ravel() for v in starts.values()]
-                              + [switches, spikes, _time_grid(reference)] + ([] if schedule is None else [schedule]))
+                              + [switches, spikes] + grid + ([] if schedule is None else [schedule]))
         result.start_tau0, result.start_delta0, result.start = _refined_start(
             scenario, reference, seq, starts, pool if refine else None)
     except (DetectionError, ValueError):
