@@ -214,16 +214,22 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
                                              _time_grid(reference) if refine else None)
     except DetectionError as exc:
         raise DetectionError(f"the relaxation failed ({why}) and {exc}") from None
-    n, empty = reference.n, np.zeros(0)
-    result = DetectionResult(seq, tau0, delta0, empty, np.zeros((0, len(scenario.modes))), np.zeros((0, n)),
-                             tuple(scenario.modes), empty, empty, None, sequence_given=True,
-                             start=f"{label} (the relaxation failed: {why})", start_tau0=tau0,
-                             start_delta0=delta0, method="starts")
+    result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, np.zeros(0), sequence_given=True,
+                               start=f"{label} (the relaxation failed: {why})", method="starts")
     if localize_result:
         result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
                                        substeps=substeps, **dict(localize_options or {}))
     result.elapsed_s = time.perf_counter() - start
     return result
+
+
+def _unrelaxed_result(scenario, reference, seq, tau0, delta0, switch_times, **fields) -> DetectionResult:
+    """A :class:`DetectionResult` whose first guess ``(tau0, delta0)`` came without a relaxation: no relaxed
+    signals (empty controls, weights and spikes), the start being that guess."""
+    empty = np.zeros(0)
+    return DetectionResult(seq, tau0, delta0, empty, np.zeros((0, len(scenario.modes))), np.zeros((0, reference.n)),
+                           tuple(scenario.modes), switch_times, empty, None, start_tau0=tau0, start_delta0=delta0,
+                           **fields)
 
 
 _GRID_STEP = 0.005  # s: the even grid of candidate first-guess times beside the relaxation's (or instead of them)
@@ -272,11 +278,8 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     n = reference.n
     dt = float(np.median(np.diff(reference.samples.t)))
     delta0 = initial_delta(reference, tau0, 5 * dt) if tau0.size else np.zeros((0, n))
-    empty = np.zeros(0)
-    result = DetectionResult(seq, tau0, delta0, empty, np.zeros((0, len(scenario.modes))), np.zeros((0, n)),
-                             tuple(scenario.modes), tau0.copy(), empty, None, sequence_given=given is not None,
-                             start="geometric", start_tau0=tau0, start_delta0=delta0, method="geometric",
-                             geometry=geo)
+    result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, tau0.copy(), sequence_given=given is not None,
+                               start="geometric", method="geometric", geometry=geo)
     if localize_result:
         try:
             loc = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
