@@ -842,13 +842,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
     pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
     path_sel, N_sel = path, N
-    if seq is None and count == "arc":
-        path_sel = _slow_resampled(path)
-        N_sel = path_sel.shape[0]
-        if N_sel >= 2 * min_seg:
-            pr_select = _Problem(_Moments(path_sel - centre), N_sel, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
-        else:
-            path_sel, N_sel = path, N
+    resampled = _slow_resampled(path) if seq is None and count == "arc" else path
+    if resampled is not path and resampled.shape[0] >= 2 * min_seg:
+        path_sel, N_sel = resampled, resampled.shape[0]
+        pr_select = _Problem(_Moments(path_sel - centre), N_sel, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
     n_eff = max(N * w2, 2.0)  # the penalty counts the trace's samples; the resampling only weighs the misfit
     p_par = 2 if angles == "scenario" else 3
     if isinstance(penalty, str):
