@@ -75,17 +75,18 @@ def table(rows: list[dict]) -> str:
         sel = [r for r in rows if r["noise"] == noise and "skipped" not in r]
         if not sel:
             continue
-        err = {k: np.concatenate([np.abs(np.asarray(r[k]) - r["truth"]) * 1e3 for r in sel])
-               for k in ("geometric", "model", "combined")}
-        missing = {k: int(np.count_nonzero(~np.isfinite(v))) for k, v in err.items()}
-        err = {k: v[np.isfinite(v)] for k, v in err.items()}
+        stages = ("geometric", "model", "combined")
+        raw = {k: np.concatenate([np.abs(np.asarray(r[k]) - r["truth"]) * 1e3 for r in sel]) for k in stages}
+        std = {k: np.concatenate([np.asarray(r[f"{k}_std"]) * 1e3 for r in sel]) for k in stages}
+        missing = {k: int(np.count_nonzero(~np.isfinite(v))) for k, v in raw.items()}
+        err = {k: v[np.isfinite(v)] for k, v in raw.items()}
         cell = {k: f"{np.median(v):.2f} / {np.percentile(v, 95):.1f}" + (f" ({missing[k]} none)" if missing[k] else "")
                 for k, v in err.items()}
         ratio = np.median(err["combined"]) / np.median(err["geometric"])
         n_feat = err["geometric"].size + missing["geometric"]
         cover = []
-        for k in ("geometric", "model", "combined"):  # the standard errors' coverage of the true errors
-            z = np.concatenate([np.abs(np.asarray(r[k]) - r["truth"]) / np.asarray(r[f"{k}_std"]) for r in sel])
+        for k in stages:  # the standard errors' coverage of the true errors
+            z = raw[k] / std[k]
             z = z[np.isfinite(z)]
             cover.append(f"{np.mean(z <= 2.0):.0%}" if z.size else "–")
         lines.append(f"| {noise:g} | {n_feat} | {cell['geometric']} | {cell['model']} | {cell['combined']} | "
