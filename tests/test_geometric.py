@@ -381,3 +381,24 @@ def test_path_towards_minus_x(finger_ledge, ledge_path):
         res = fit_geometry(finger_ledge, trace, **kw)
         np.testing.assert_allclose(res.positions, corners[::-1], rtol=0, atol=1e-6)
         np.testing.assert_allclose(res.tau, (t[0] + t[-1] - tau)[::-1], rtol=0, atol=1e-6)
+
+
+def test_standard_errors_cover_a_wobbling_contact(finger_ledge, ledge_path):
+    """A noise-free path that wobbles about its faces (0.1 mm, wavelengths of 3-8 mm, as a pressed tip's contact
+    does on a real face): the residuals are correlated over tens of samples, which standard errors that count
+    the samples as independent ignore.  Over 8 wobbles the corners' errors must be consistent with the reported
+    standard errors: RMS z-score 0.56 (position) and 0.68 (time); 1.96 and 1.78 before the residuals'
+    correlation time was counted, which fails the bound."""
+    t, centre, tau, corners = ledge_path
+    z_pos, z_tau = [], []
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        x = centre[:, 0] - centre[0, 0]
+        wobble = sum(1e-4 * np.sin(2 * np.pi * x / lam + rng.uniform(0, 2 * np.pi))
+                     for lam in rng.uniform(0.003, 0.008, 2))
+        res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre + np.column_stack(
+            [np.zeros_like(x), wobble])), sequence="scenario")
+        z_pos.extend(((res.positions - corners) / res.position_std).ravel())
+        z_tau.extend((res.tau - tau) / res.tau_std)
+    assert 0.25 < np.sqrt(np.mean(np.square(z_pos))) < 1.4
+    assert 0.25 < np.sqrt(np.mean(np.square(z_tau))) < 1.4
