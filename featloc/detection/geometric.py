@@ -67,6 +67,7 @@ import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
 from featloc.estimation.reference import joint_noise
+from featloc.estimation.statistics import correlation_time
 from featloc.io.trace import Trace
 from featloc.model.robot import Robot
 from featloc.model.scenario import Mode, Scenario
@@ -496,34 +497,16 @@ def _fit_line(p: np.ndarray, angle: float | None):
     return angle, float(nrm @ cen), cen, d, float(s @ s)
 
 
-def _correlation_time(r: np.ndarray) -> float:
-    """Integrated autocorrelation time (samples) of the residual series ``r``: ``1 + 2 Σ ρ_k`` over the lags up to
-    the first non-positive autocorrelation (the initial positive sequence), at most ``m / 4`` of them.  It is the
-    number of samples per independent one: ``1/w2`` for smoothed white noise, far more where the path wobbles
-    about its line (contact mechanics, a bowed or rounded face), which white-noise standard errors ignore."""
-    m = r.size
-    if m < 8:
-        return 1.0
-    x = r - r.mean()
-    f = np.fft.rfft(x, 2 * m)
-    ac = np.fft.irfft(f * np.conj(f))[:m]
-    if not ac[0] > 0:
-        return 1.0
-    rho = ac[1:m // 4 + 1] / ac[0]
-    stop = np.flatnonzero(rho <= 0)
-    k = int(stop[0]) if stop.size else rho.size
-    return max(1.0, 1.0 + 2.0 * float(rho[:k].sum()))
-
-
 def _line_variances(d: np.ndarray, ss: float, free: bool, noise: float, w2: float) -> tuple[float, float]:
     """(variance of the normal shift at the centroid, variance of the angle) of a line fitted to ``m``
     smoothed samples with residuals ``d`` (in path order) and tangential spread ``ss = Σ s²``.  The smoothed
     residual variance is at least the smoothed noise ``noise² w2``.  The residuals count as ``m / c``
-    independent samples, ``c`` their correlation time (:func:`_correlation_time`), at least the smoothing's
-    ``1/w2``: on the MuJoCo benchmark only 63-70 % of the corners' time errors were within 2 standard errors
-    with the smoothing's correlation alone (docs/geometric.md)."""
+    independent samples, ``c`` their correlation time (:func:`featloc.estimation.statistics.correlation_time`,
+    at most ``m / 4`` lags), at least the smoothing's ``1/w2``: on the MuJoCo benchmark only 63-70 % of the
+    corners' time errors were within 2 standard errors with the smoothing's correlation alone
+    (docs/geometric.md)."""
     m = d.size
-    c = max(1.0 / w2, _correlation_time(d))
+    c = max(1.0 / w2, correlation_time(d, max_lag=m // 4) if m >= 8 else 1.0)
     # the fit absorbs ~c samples' worth of residual per parameter
     dof = max(m - (2 if free else 1) * c, 0.25 * m, 1.0)
     var_s = max(float(d @ d) / dof, noise**2 * w2)

@@ -30,18 +30,28 @@ def bic(cost: float, n_params: int, reference, smoothing_sigma: float) -> float:
     return n_eff * math.log(max(rss, 1e-300) / n_obs) + n_params * math.log(n_eff)
 
 
+def correlation_time(r: np.ndarray, max_lag: int | None = None) -> float:
+    """Integrated autocorrelation time ``1 + 2 sum_k rho_k`` (samples) of the series ``r``, summed up to the first
+    non-positive autocorrelation (a standard truncation for positive correlation) and at most ``max_lag`` lags:
+    the number of samples per independent one.  1 for a constant series."""
+    col = np.asarray(r, float).ravel()
+    col = col - col.mean()
+    var = float(col @ col)
+    if not var > 0:
+        return 1.0
+    m = col.size
+    f = np.fft.rfft(col, 2 * m)
+    acf = np.fft.irfft(f * np.conj(f), 2 * m)[1:m] / var  # lags 1 .. m-1
+    if max_lag is not None:
+        acf = acf[:max(int(max_lag), 0)]
+    stop = np.flatnonzero(acf <= 0)
+    cut = int(stop[0]) if stop.size else acf.size
+    return max(1.0, 1.0 + 2.0 * float(acf[:cut].sum()))
+
+
 def integrated_autocorrelation(traj: HybridTrajectory, problem: LocalizationProblem, t: np.ndarray) -> float:
-    """Mean integrated autocorrelation time ``1 + 2 sum_k rho_k`` of the weighted residuals at the samples,
-    summed up to the first non-positive autocorrelation (a standard truncation for positive correlation)."""
+    """Mean :func:`correlation_time` of the weighted residuals at the samples, over the weighted components."""
     r = (traj.states(t) - np.asarray(problem.reference(t))) * np.sqrt(problem.weights)
     r = r[:, problem.weights > 0]
-    r = r - r.mean(axis=0)
-    times = []
-    for col in r.T:
-        var = col @ col
-        if var <= 0:
-            continue
-        acf = np.correlate(col, col, mode="full")[col.size - 1:] / var
-        cut = np.argmax(acf[1:] <= 0) + 1 if np.any(acf[1:] <= 0) else acf.size
-        times.append(1.0 + 2.0 * acf[1:cut].sum())
+    times = [correlation_time(col) for col in r.T if np.any(col != col.mean())]
     return float(np.mean(times)) if times else 1.0
