@@ -59,6 +59,10 @@ SETTINGS = {
     "window_options": {},  # keyword arguments of featloc.estimation.windows.localize_windows (its defaults)
     "geometric_options": {},  # keyword arguments of featloc.detection.geometric.fit_geometry (its defaults: its own
     #                           smoothing "auto", the scenario's mode angles, BIC penalty)
+    # what-ifs, off by default: MuJoCo's true values instead of what the user wrote ("friction": each mode's
+    # coefficient, "angles": each face's angle), and [contact] friction_smoothing (m/s; None: featloc's default)
+    "true_parameters": [],
+    "friction_smoothing": None,
 }
 QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
 
@@ -111,6 +115,13 @@ def load_case(trace_dir: Path, with_sequence: bool):
         doc.setdefault("measurement", {})["smoothing_sigma"] = smoothing
     if not with_sequence:
         doc["features"].pop("sequence", None)
+    for name, mu, angle in zip(truth["sequence"], truth["friction"], truth["angles_deg"], strict=True):
+        if "friction" in SETTINGS["true_parameters"]:
+            doc["modes"][name]["friction"] = float(mu)
+        if "angles" in SETTINGS["true_parameters"]:
+            doc["modes"][name]["angle_deg"] = float(angle)
+    if SETTINGS["friction_smoothing"] is not None:
+        doc.setdefault("contact", {})["friction_smoothing"] = float(SETTINGS["friction_smoothing"])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scenario.toml"
         path.write_text(_dump_toml(doc))
@@ -487,7 +498,13 @@ def main(argv=None) -> None:
     ap.add_argument("--timeout", type=float, default=600.0, help="s per trace and method")
     ap.add_argument("--json", type=Path, default=None, help="per-trace results (default: TRACES/accuracy.json)")
     ap.add_argument("--tables-from", type=Path, nargs="*", help="only print the tables of these result files")
+    ap.add_argument("--true-parameters", nargs="*", default=[], choices=["friction", "angles"],
+                    help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's")
+    ap.add_argument("--friction-smoothing", type=float, default=None,
+                    help="what-if: [contact] friction_smoothing (m/s) of every scenario")
     args = ap.parse_args(argv)
+    SETTINGS["true_parameters"] = list(args.true_parameters)
+    SETTINGS["friction_smoothing"] = args.friction_smoothing
 
     if args.tables_from:
         results, methods = [], []

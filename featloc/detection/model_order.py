@@ -3,7 +3,9 @@
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
+import math
 
 import numpy as np
 
@@ -82,9 +84,13 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
     ``BIC = n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` the residual sum of squares of the
     fit, ``n_obs`` the number of measured scalar residuals, ``p = K (1 + m)`` free parameters (times and
-    impulses) and ``n_eff = n_obs / (2 sqrt(pi) sigma_G)`` the effective number of independent residuals after a
-    Gaussian smoothing of ``sigma_G`` samples (1 when unsmoothed).  Gaussian residuals of unknown variance
-    (profiled out by its maximum-likelihood estimate RSS/n): Schwarz (1978).
+    impulses) and ``n_eff = n_obs / c`` the effective number of independent residuals: ``c`` is the residuals'
+    own correlation time (:func:`featloc.estimation.statistics.correlation_time`, that of the best fit so far,
+    the same for every candidate), at least the ``2 sqrt(pi) sigma_G`` of a Gaussian smoothing of ``sigma_G``
+    samples.  Gaussian residuals of unknown variance (profiled out by its maximum-likelihood estimate RSS/n):
+    Schwarz (1978).  With the smoothing alone, the unexplained contact mechanics of an independent trace (MuJoCo,
+    residuals correlated over 27-57 samples) counted as independent residuals, and noise-free friction traces
+    got three changes instead of one (docs/detection.md).
 
     ``candidates``: sequences to compare (default: :func:`candidate_sequences` starting with the mode that
     the relaxation finds at t0, up to ``max_impulses`` changes), fitted in order of K.  Each starts from the
@@ -108,7 +114,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         candidates = candidate_sequences(list(scenario.modes), detection.sequence[0], max_impulses)
     t_grid = np.asarray(reference.samples.t, float)
     sigma = float(reference.smoothing_sigma)
-    _, n_eff, dt = bic_terms(reference, sigma)
+    _, _, dt = bic_terms(reference, sigma)
     m = reference.n
     seqs = sorted((tuple(c) for c in candidates), key=len)
     rows: dict[tuple[str, ...], Candidate] = {}
@@ -125,10 +131,22 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         rss = 2.0 * res.cost / dt
         p = K * (1 + m)
         # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
-        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, bic(res.cost, p, reference, sigma),
-                              bool(res.converged), np.asarray(res.tau))
+        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, math.inf, bool(res.converged),
+                              np.asarray(res.tau))  # its BIC: table()
         if np.isfinite(res.cost) and res.trajectory is not None:
             fits[seq] = res
+
+    def correlation() -> float:
+        # samples per independent residual, from the best fit so far: on a real trace what the model does not
+        # explain (contact mechanics) is correlated far beyond the smoothing, and counting those residuals as
+        # independent made every extra impulse pay (docs/detection.md)
+        best = min(fits.values(), key=lambda f: f.cost, default=None)
+        return 1.0 if best is None else float(best.residual_correlation_time)
+
+    def table(seqs) -> list[Candidate]:
+        c = correlation()
+        return [dataclasses.replace(rows[s], bic=bic(rows[s].cost, rows[s].n_params, reference, sigma, c))
+                for s in seqs]
 
     def best_fit(K: int) -> LocalizationResult | None:
         same = [f for s, f in fits.items() if len(s) - 1 == K]
@@ -139,7 +157,7 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     for seq in seqs:
         K = len(seq) - 1
         if patience is not None and fitted and K > len(fitted[-1]) - 1:
-            if stop_growing([rows[s] for s in fitted], patience):
+            if stop_growing(table(fitted), patience):
                 break
         fitted.append(seq)
         starts = {"spread": spread_guess(t_grid[0], t_grid[-1], K), **start_hypotheses(detection, reference, K)}
@@ -166,6 +184,6 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
             continue
         if seq not in fits or score < fits[seq].cost:
             fit(seq, tau0, delta0)
-    table = [rows[s] for s in fitted]  # every fitted sequence has a row (its first fit always writes one)
-    choice = min(table, key=lambda c: c.bic)
-    return ModelOrderResult(table, choice, float(n_eff))
+    rows_out = table(fitted)  # every fitted sequence has a row (its first fit always writes one)
+    choice = min(rows_out, key=lambda c: c.bic)
+    return ModelOrderResult(rows_out, choice, float(bic_terms(reference, sigma, correlation())[1]))

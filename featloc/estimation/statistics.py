@@ -11,19 +11,21 @@ from featloc.estimation.problem import LocalizationProblem
 from featloc.model.hybrid import HybridTrajectory
 
 
-def bic_terms(reference, smoothing_sigma: float) -> tuple[int, float, float]:
+def bic_terms(reference, smoothing_sigma: float, correlation_time: float = 1.0) -> tuple[int, float, float]:
     """``(n_obs, n_eff, dt)`` of the BIC of fits to ``reference``: the measured scalar residuals, their effective
-    number after a Gaussian smoothing of ``smoothing_sigma`` samples (``n_obs / (2 sqrt(pi) sigma_G)``), and the
-    sample step."""
+    number ``n_obs / c`` and the sample step.  ``c`` is the samples per independent residual: at least the
+    Gaussian smoothing's ``2 sqrt(pi) sigma_G``, and ``correlation_time`` (the fit's residuals' own,
+    :func:`correlation_time`) where that is longer."""
     t = np.asarray(reference.samples.t, float)
     n_obs = int(np.count_nonzero(reference.weights)) * t.size
-    return n_obs, n_obs / max(1.0, 2.0 * math.sqrt(math.pi) * float(smoothing_sigma)), float(np.median(np.diff(t)))
+    c = max(1.0, 2.0 * math.sqrt(math.pi) * float(smoothing_sigma), float(correlation_time))
+    return n_obs, n_obs / c, float(np.median(np.diff(t)))
 
 
-def bic(cost: float, n_params: int, reference, smoothing_sigma: float) -> float:
+def bic(cost: float, n_params: int, reference, smoothing_sigma: float, correlation_time: float = 1.0) -> float:
     """``n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` (see :func:`bic_terms`); +inf for a fit
     without a finite cost.  The model-order selection's criterion (docs/detection.md)."""
-    n_obs, n_eff, dt = bic_terms(reference, smoothing_sigma)
+    n_obs, n_eff, dt = bic_terms(reference, smoothing_sigma, correlation_time)
     rss = 2.0 * cost / dt
     if not np.isfinite(rss):
         return math.inf
