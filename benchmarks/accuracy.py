@@ -502,9 +502,15 @@ def main(argv=None) -> None:
                     help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's")
     ap.add_argument("--friction-smoothing", type=float, default=None,
                     help="what-if: [contact] friction_smoothing (m/s) of every scenario")
+    ap.add_argument("--angle-std", type=float, default=None,
+                    help="fit_geometry's angle_std (degrees) in the geometric and pipeline methods")
     args = ap.parse_args(argv)
     SETTINGS["true_parameters"] = list(args.true_parameters)
     SETTINGS["friction_smoothing"] = args.friction_smoothing
+    if args.angle_std is not None:
+        SETTINGS["geometric_options"] = {**SETTINGS["geometric_options"], "angle_std": args.angle_std}
+        SETTINGS["detect_options"] = {**SETTINGS["detect_options"],
+                                      "geometry_options": {"angle_std": args.angle_std}}
 
     if args.tables_from:
         results, methods = [], []

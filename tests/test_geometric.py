@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 import featloc
-from featloc.detection.geometric import GeometricError, GeometricResult, fit_geometry
+from featloc.detection.geometric import ANGLE_STD, GeometricError, GeometricResult, fit_geometry
 from featloc.estimation.reference import joint_noise
 from featloc.io.trace import Trace
 from featloc.model.scenario import Mode
@@ -136,7 +136,7 @@ def test_noiseless_polyline_exact(finger_ledge, ledge_path, sequence):
     np.testing.assert_allclose(res.tau, tau, rtol=0, atol=1e-6)
     # the lines are the contact lines: the centre path is r above them
     for ln in res.lines:
-        assert ln.angle_std == 0.0
+        assert ln.angle_std == math.radians(ANGLE_STD) == 0.0  # the mode angle, taken as exact by default
         d = centre[ln.i_start + 20: ln.i_end - 20] @ ln.normal - ln.offset
         np.testing.assert_allclose(d, finger_ledge.robot.tip_radius, atol=1e-7)
     d = json.loads(json.dumps(res.to_dict()))
@@ -163,7 +163,8 @@ def test_noise_robustness_and_standard_errors(finger_ledge, ledge_path):
     clean = trace_of_path(finger_ledge, t, centre)
     z_pos, z_tau = [], []
     for seed in range(8):
-        res = fit_geometry(finger_ledge, add_noise(clean, 0.005, seed), sequence="scenario")
+        # the synthetic faces have the mode angles exactly (angle_std 0, the default, said explicitly)
+        res = fit_geometry(finger_ledge, add_noise(clean, 0.005, seed), sequence="scenario", angle_std=0.0)
         assert 3.0 < res.smoothing_sigma < 8.0
         assert 0.003 < res.joint_noise.max() < 0.007  # the robust estimate finds the noise
         err = res.positions - corners
@@ -397,8 +398,27 @@ def test_standard_errors_cover_a_wobbling_contact(finger_ledge, ledge_path):
         wobble = sum(1e-4 * np.sin(2 * np.pi * x / lam + rng.uniform(0, 2 * np.pi))
                      for lam in rng.uniform(0.003, 0.008, 2))
         res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre + np.column_stack(
-            [np.zeros_like(x), wobble])), sequence="scenario")
+            [np.zeros_like(x), wobble])), sequence="scenario", angle_std=0.0)  # exact angles: the wobble alone
         z_pos.extend(((res.positions - corners) / res.position_std).ravel())
         z_tau.extend((res.tau - tau) / res.tau_std)
     assert 0.25 < np.sqrt(np.mean(np.square(z_pos))) < 1.4
     assert 0.25 < np.sqrt(np.mean(np.square(z_tau))) < 1.4
+
+
+def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge, ledge_path):
+    """A face 1° off the mode angle the user wrote (noise-free): with angle_std = 0 (the default) the corners'
+    standard errors miss the errors by up to 9 of them; with angle_std = 1° they cover them (0.76), and the
+    estimates are the same."""
+    t, centre, tau, corners = ledge_path
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 31.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
+    trace = trace_of_path(finger_ledge, t, centre)
+    exact = fit_geometry(finger_ledge, trace, sequence="scenario")
+    known = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=1.0)
+    np.testing.assert_allclose(known.positions, exact.positions, rtol=0, atol=1e-12)
+    err = np.abs(exact.positions - corners)
+    assert err.max() > 5e-5  # the 1° error moves the corners
+    assert np.max(err / exact.position_std) > 5  # 9.4: the residuals' correlation time already counts the misfit
+    assert np.max(err / known.position_std) < 3
+    assert np.max(np.abs(known.tau - tau) / known.tau_std) < 3

@@ -72,7 +72,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
            match_window: float | None = None, impulse_window: float = 0.005, smoothing_window: float | None = None,
            min_segment: float | None = None, ambiguity: float | None = None, substeps: int = DEFAULT_SUBSTEPS,
            reference=None, localize_options: dict | None = None, refine: bool = True,
-           relaxation: RelaxationResult | None = None, method: str = "auto", **options) -> DetectionResult:
+           relaxation: RelaxationResult | None = None, method: str = "auto", geometry_options: dict | None = None,
+           **options) -> DetectionResult:
     """Detect the features of ``trace``: relaxation -> hypothesis (sequence, tau0, delta0) -> localization.
 
     ``sequence`` (or the scenario's ``[features] sequence``) fixes the mode sequence; otherwise it is detected.
@@ -91,6 +92,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
     geometric one, combined with the model fit's where the two agree (:func:`with_geometry`;
     ``result.choice`` says which, per feature); the model fit's own times are ``result.localization.tau``.
+    ``geometry_options`` go to :func:`~featloc.detection.geometric.fit_geometry` (e.g. ``angle_std``).
     """
     start = time.perf_counter()
     if method not in ("auto", "geometric", "relaxation"):
@@ -100,7 +102,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         method = "relaxation" if (relaxation is not None or geometry_blind(scenario, given)) else "geometric"
     if method == "geometric":
         return _geometric_detection(scenario, trace, given, reference, localize_result, substeps,
-                                    localize_options, start)
+                                    localize_options, start, geometry_options)
     # the scenario's [relaxation] table fills in what the call does not give
     cfg = dict(getattr(scenario, "relaxation", {}) or {})
     hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
@@ -258,10 +260,10 @@ def geometry_blind(scenario, sequence) -> bool:
 
 
 def _geometric_detection(scenario, trace, given, reference, localize_result: bool, substeps: int,
-                         localize_options, start: float) -> DetectionResult:
+                         localize_options, start: float, geometry_options: dict | None = None) -> DetectionResult:
     """:func:`detect` with the geometric stage proposing the sequence and tau0."""
     try:
-        geo = fit_geometry(scenario, trace, sequence=given)
+        geo = fit_geometry(scenario, trace, sequence=given, **dict(geometry_options or {}))
     except GeometricError as exc:
         raise DetectionError(str(exc)) from None
     seq = tuple(geo.sequence)

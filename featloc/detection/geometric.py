@@ -75,6 +75,7 @@ from featloc.model.scenario import Mode, Scenario
 __all__ = [
     "GeometricError",
     "GeometricResult",
+    "ANGLE_STD",
     "NOISE_FLOOR",
     "SegmentLine",
     "auto_smoothing_sigma",
@@ -90,6 +91,15 @@ RESOLUTION = 2e-4
 tens of micrometres; on a noise-free trace the penalty in units of the (tiny) noise would cut each face into
 extra segments (MuJoCo benchmark, 12 noise-free ledge/bump/hole traces: the right segments in 2 of 12 at
 1e-5 m, 3 at 5e-5, 6 at 1e-4, 9 at 2e-4; noisy traces unchanged).  It does not enter the standard errors."""
+
+ANGLE_STD = 0.0
+"""Default ``angle_std`` of :func:`fit_geometry` (degrees): how well a scenario's mode angles are taken to be
+known, for the standard errors; 0: exactly.  On the MuJoCo benchmark (angles written to 1°) ``angle_std=1``
+brings the geometric stage's time errors within 2 SE from 66-72 % to 86-89 %, but ``detect``'s combination with
+the model fit then leans on the model fit, whose own standard errors are too small on such data, and its
+low-noise medians get worse (docs/geometric.md); so it is not the default.  Estimating each face's direction as
+the inverse-variance mean of the mode's angle and its free line fit's was measured too and not kept: better
+noise-free, worse at 0.005-0.05 rad."""
 
 _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
@@ -109,7 +119,8 @@ class SegmentLine:
     """One fitted segment: the *contact* (surface) line ``n · p = offset`` with ``n = (-sin a, cos a)``.
 
     ``angle`` (rad, from +x towards +z, as :class:`featloc.model.scenario.Mode`) and ``offset`` (m) with their
-    standard errors (``angle_std`` is 0 for a scenario angle); the tip-centre line is ``n · p = offset + r``.
+    standard errors (``angle_std`` of a scenario angle is :func:`fit_geometry`'s ``angle_std``, 0 by default);
+    the tip-centre line is ``n · p = offset + r``.
     ``t_start``/``t_end`` (s) and ``i_start``/``i_end`` (sample indices, end exclusive) delimit the segment;
     ``n_fit`` samples (the segment without its guards) entered the fit, with residual RMS ``rms`` (m).
     ``centroid`` (x, z) is the mean of the fitted centre-path samples projected onto the contact line.
@@ -712,7 +723,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  angles: str = "scenario", smoothing_sigma: str | float = "auto",
                  penalty: str | float = "bic", min_segment: float | None = None,
                  guard: int | None = None, min_angle: float = 2.0,
-                 resolution: float = RESOLUTION, count: str = "arc") -> GeometricResult:
+                 resolution: float = RESOLUTION, count: str = "arc",
+                 angle_std: float = ANGLE_STD) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -737,6 +749,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             smaller turn is no corner that can be localized.
         resolution: m; the segmentation's misfit is counted in units of ``max(noise, resolution)``
             (:data:`RESOLUTION`: a traced face is straight only to tens of micrometres).  0: the noise alone.
+        angle_std: degrees; with ``angles="scenario"``, the SD of the mode angles as the user knows them
+            (:data:`ANGLE_STD`): the lines keep their mode's angle, and this SD enters the standard errors of
+            the corners and their times.  0: the mode angles are exact.
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -756,6 +771,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     if not isinstance(scenario, Scenario):
         raise GeometricError(f"fit_geometry expects a featloc Scenario, got {type(scenario).__name__}")
     min_ang = math.radians(_non_negative(min_angle, f"min_angle must be a number of degrees >= 0, got {min_angle!r}"))
+    var_prior = math.radians(_non_negative(angle_std, f"angle_std must be a number of degrees >= 0, got "
+                                                      f"{angle_std!r}")) ** 2
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
     if count not in ("arc", "samples"):
@@ -895,6 +912,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         ang, c_off, cen, d, ss = _fit_line(path[lo:hi], fit_angles[k])
         m = hi - lo
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
+        if fit_angles[k] is not None:
+            # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's
+            var_ang = var_prior
         nrm = np.array([-math.sin(ang), math.cos(ang)])
         cen_contact = cen - r * nrm
         offset = c_off - r
