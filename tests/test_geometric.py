@@ -405,11 +405,10 @@ def test_standard_errors_cover_a_wobbling_contact(finger_ledge, ledge_path):
     assert 0.25 < np.sqrt(np.mean(np.square(z_tau))) < 1.4
 
 
-def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge, ledge_path):
+def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge):
     """A face 1° off the mode angle the user wrote (noise-free): with angle_std = 0 (the default) the corners'
     standard errors miss the errors by up to 9 of them; with angle_std = 1° they cover them (0.76), and the
     estimates are the same."""
-    t, centre, tau, corners = ledge_path
     r = finger_ledge.robot.tip_radius
     start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
     t, centre, tau, corners = synthetic_path(start, [0.0, 31.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
