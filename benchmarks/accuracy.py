@@ -391,8 +391,8 @@ def table(results: list[dict], method: str) -> str:
         det_s = f"{det_ok}/{len(sel_det)}" if sel_det else "–"
         t_s = " / ".join(f"{np.median(x):.1f}" if x else "–" for x in (t_loc, t_det))
         conv_s = str(noconv) if any(r.get("converged") is not None for r in ok) else "–"
-        z = np.concatenate([np.abs(r["tau_err_ms"]) / (1e3 * np.asarray(r["tau_std"], float))
-                            for r in ok if "tau_std" in r]) if any("tau_std" in r for r in ok) else np.zeros(0)
+        zs = [np.abs(r["tau_err_ms"]) / (1e3 * np.asarray(r["tau_std"], float)) for r in ok if "tau_std" in r]
+        z = np.concatenate(zs) if zs else np.zeros(0)
         z = z[np.isfinite(z)]
         cov_s = f"{np.mean(z <= 2.0):.0%}" if z.size else "–"
         rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} | "

@@ -73,9 +73,9 @@ from featloc.model.robot import Robot
 from featloc.model.scenario import Mode, Scenario
 
 __all__ = [
+    "ANGLE_STD",
     "GeometricError",
     "GeometricResult",
-    "ANGLE_STD",
     "NOISE_FLOOR",
     "SegmentLine",
     "auto_smoothing_sigma",
