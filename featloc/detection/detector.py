@@ -34,7 +34,6 @@ import numpy as np
 from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     EDGE,
-    acceleration_peaks,
     best_start,
     equivalent_modes,
     fit_schedule,
@@ -42,6 +41,7 @@ from featloc.detection.hypotheses import (
     impulse_magnitudes,
     impulse_signal,
     mode_segments,
+    reference_starts,
     refine_start,
     scored_start,
     spread_guess,
@@ -206,11 +206,7 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
     evenly spaced times), the cheapest by the plastic-impact cost, refined per feature over a grid of
     ``_GRID_STEP``, then the localization."""
     K = len(seq) - 1
-    starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K)}
-    try:
-        starts["acceleration peaks"] = acceleration_peaks(reference, K)
-    except DetectionError:
-        pass
+    starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K), **reference_starts(reference, K)}
     try:
         tau0, delta0, label = _refined_start(scenario, reference, seq, starts,
                                              _time_grid(reference) if refine else None)

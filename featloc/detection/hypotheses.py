@@ -242,13 +242,21 @@ def start_hypotheses(detection: DetectionResult, reference, n_impulses: int) -> 
         starts["mode switches"] = np.asarray(detection.switch_times, float)
     if detection.schedule_times is not None and len(detection.schedule_times) == K:
         starts["mode schedule"] = np.asarray(detection.schedule_times, float)
-    for name, guess in (("largest spikes", lambda: impulse_guesses(detection.relaxation, None, n_impulses=K)[0]),
-                        ("acceleration peaks", lambda: acceleration_peaks(reference, K))):
-        try:
-            starts[name] = guess() if K else np.zeros(0)
-        except DetectionError:
-            pass
+    try:
+        starts["largest spikes"] = impulse_guesses(detection.relaxation, None, n_impulses=K)[0] if K else np.zeros(0)
+    except DetectionError:
+        pass
+    starts.update(reference_starts(reference, K))
     return starts
+
+
+def reference_starts(reference, n_impulses: int) -> dict[str, np.ndarray]:
+    """The first guesses that need no relaxation: the reference's :func:`acceleration_peaks`, when it has
+    ``n_impulses`` of them (an empty dict otherwise)."""
+    try:
+        return {"acceleration peaks": acceleration_peaks(reference, n_impulses) if n_impulses else np.zeros(0)}
+    except DetectionError:
+        return {}
 
 
 def refine_start(scenario, reference, sequence, tau, candidates, *, max_moves: int | None = None):

@@ -3,9 +3,7 @@
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
-import math
 
 import numpy as np
 
@@ -117,22 +115,17 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
     _, _, dt = bic_terms(reference, sigma)
     m = reference.n
     seqs = sorted((tuple(c) for c in candidates), key=len)
-    rows: dict[tuple[str, ...], Candidate] = {}
-    fits: dict[tuple[str, ...], LocalizationResult] = {}
+    rows: dict[tuple[str, ...], LocalizationResult] = {}  # each sequence's kept fit, converged or not
+    fits: dict[tuple[str, ...], LocalizationResult] = {}  # those with a finite cost and a trajectory
 
     def fit(seq, tau0, delta0) -> None:
-        K = len(seq) - 1
         # the order is chosen on the paper's kink model (one time per corner, as the starts it seeds); a convex
         # corner model ([features] convex) refines the chosen hypothesis afterwards
         res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
                        tol=tol, max_iter=max_iter, convex="kink")
         if seq in fits and not res.cost < fits[seq].cost:
             return  # a refit that found nothing better keeps the earlier fit
-        rss = 2.0 * res.cost / dt
-        p = K * (1 + m)
-        # a fit that diverged has no cost: it cannot be chosen (BIC +inf), and says so in its row
-        rows[seq] = Candidate(seq, K, float(res.cost), float(rss), p, math.inf, bool(res.converged),
-                              np.asarray(res.tau))  # its BIC: table()
+        rows[seq] = res
         if np.isfinite(res.cost) and res.trajectory is not None:
             fits[seq] = res
 
@@ -144,9 +137,15 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         return 1.0 if best is None else float(best.residual_correlation_time)
 
     def table(seqs) -> list[Candidate]:
+        # every row is scored with the same correlation time, the best fit's so far; a fit that diverged has no
+        # cost, so its BIC is +inf: it cannot be chosen, and its row says so
         c = correlation()
-        return [dataclasses.replace(rows[s], bic=bic(rows[s].cost, rows[s].n_params, reference, sigma, c))
-                for s in seqs]
+        out = []
+        for s in seqs:
+            res, p = rows[s], (len(s) - 1) * (1 + m)
+            out.append(Candidate(s, len(s) - 1, float(res.cost), float(2.0 * res.cost / dt), p,
+                                 bic(res.cost, p, reference, sigma, c), bool(res.converged), np.asarray(res.tau)))
+        return out
 
     def best_fit(K: int) -> LocalizationResult | None:
         same = [f for s, f in fits.items() if len(s) - 1 == K]
