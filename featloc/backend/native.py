@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 
 from featloc.backend.python import PYTHON
-from featloc.model.dynamics import desired_arrays
+from featloc.model.dynamics import desired_arrays, desired_positions
 
 SOURCE = Path(__file__).with_name("cpp")  # the C++ sources (package data: backend/cpp/*.cpp, *.hpp)
 # The translation units, longest first, each with its optimization: robot.cpp is mostly Boost.Serialization's model
@@ -89,7 +89,13 @@ def threads() -> int:
 
     if multiprocessing.parent_process() is not None:
         return 1
-    return max(1, min(2, os.cpu_count() or 1))
+    return max(1, min(2, _cpu_count()))
+
+
+@functools.cache
+def _cpu_count() -> int:
+    # asked at every linearization; os.cpu_count reads the system each time (about 50 us)
+    return os.cpu_count() or 1
 
 
 def _pinocchio_prefix() -> Path:
@@ -583,11 +589,11 @@ class NativeBackend:
         params = self._params(mode)
         if params is None or (xr_nodes is not None and not loss.quadratic):
             return PYTHON.segment(mode, i, nodes, x, ws, xr_nodes, xr_mid, loss, step_costs)
-        mids = nodes[:-1] + 0.5 * np.diff(nodes)
-        desired = mode.controller.desired
+        m = nodes.size
+        # q_d at the nodes and step midpoints in one spline call (RK4 reads no desired rates)
+        qd = desired_positions(mode.controller.desired, np.concatenate((nodes, nodes[:-1] + 0.5 * np.diff(nodes))))
         Q = loss.weights if xr_nodes is not None else None
-        X, F, J, finite = self.robot.simulate(params, nodes, desired_arrays(desired, nodes)[0],
-                                              desired_arrays(desired, mids)[0], x, xr_nodes, xr_mid, Q, step_costs)
+        X, F, J, finite = self.robot.simulate(params, nodes, qd[:m], qd[m:], x, xr_nodes, xr_mid, Q, step_costs)
         if not finite:
             raise FloatingPointError(f"the trajectory diverged in segment {i} ({mode.name or 'mode'})")
         return X, F, J

@@ -60,11 +60,12 @@ def _segment_linearizations(system: HybridSystem, traj: HybridTrajectory, ws: Hy
             continue
         xm = seg.x_mid()
         tm = seg.t[:-1] + 0.5 * seg.h
-        A_nodes, ft, T_nodes = backend.linearize(mode, seg.x, seg.t, ws.dynamics, second=second_order,
-                                                 central=accurate)
-        A_mid, _, T_mid = backend.linearize(mode, xm, tm, ws.dynamics, second=second_order, central=accurate,
-                                            want_ft=False)
-        out.append((A_nodes, A_mid, T_nodes, T_mid, xm, [ft[0], ft[-1]]))
+        m = seg.t.size
+        # nodes and midpoints in one call (one pass of the backend's threads)
+        A, ft, T = backend.linearize(mode, np.vstack((seg.x, xm)), np.concatenate((seg.t, tm)), ws.dynamics,
+                                     second=second_order, central=accurate)
+        out.append((A[:m], A[m:], None if T is None else T[:m], None if T is None else T[m:], xm,
+                    [ft[0], ft[m - 1]]))
     return out
 
 

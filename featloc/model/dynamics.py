@@ -310,12 +310,21 @@ _NATIVE_KINDS = {ModeDynamics: 1.0, FlightDynamics: 0.0}  # the native kernels' 
 
 def desired_arrays(desired, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(q_d, qdot_d) at the times ``t`` as (len(t), n) arrays (one vectorised spline call each)."""
-    q = np.asarray(desired.q(t), float)
-    qd = np.asarray(desired.qdot(t), float)
-    if q.ndim != 2 or q.shape[0] != t.size:  # a desired trajectory that only takes scalar times
-        q = np.array([np.asarray(desired.q(float(s)), float) for s in t])
-        qd = np.array([np.asarray(desired.qdot(float(s)), float) for s in t])
-    return np.ascontiguousarray(q), np.ascontiguousarray(qd)
+    return desired_positions(desired, t), _sampled(desired.qdot, t)
+
+
+def desired_positions(desired, t: np.ndarray) -> np.ndarray:
+    """q_d at the times ``t`` as a (len(t), n) array: what the forward simulation needs (no rates)."""
+    return _sampled(desired.q, t)
+
+
+def _sampled(fn, t: np.ndarray) -> np.ndarray:
+    """``fn`` at the times ``t`` as a C-contiguous (len(t), n) array: one vectorised call, or one per time for a
+    function that only takes scalar times."""
+    out = np.asarray(fn(t), float)
+    if out.ndim != 2 or out.shape[0] != t.size:
+        out = np.array([np.asarray(fn(float(s)), float) for s in t])
+    return np.ascontiguousarray(out)
 
 
 @dataclass(eq=False)

@@ -208,8 +208,7 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
             seg, J_seg = _head_segment(backend, mode, x, nodes, grid, reference, loss, ws)
         else:
             if reference is not None:
-                xr_nodes = np.asarray(reference(nodes))
-                xr_mid = np.asarray(reference(nodes[:-1] + 0.5 * np.diff(nodes)))
+                xr_nodes, xr_mid = _reference_at(reference, nodes)
                 X, F, J_seg = backend.segment(mode, i, nodes, x, ws.dynamics, xr_nodes, xr_mid, loss)
             else:
                 X, F, J_seg = backend.segment(mode, i, nodes, x, ws.dynamics)
@@ -219,6 +218,13 @@ def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minu
         x = seg.x[-1].copy()
         segments.append(seg)
     return J
+
+
+def _reference_at(reference, nodes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``x_r`` at a segment's nodes and at its RK4 steps' midpoints, from one call of the reference."""
+    m = nodes.size
+    both = np.asarray(reference(np.concatenate((nodes, nodes[:-1] + 0.5 * np.diff(nodes)))))
+    return both[:m], both[m:]
 
 
 @dataclass(eq=False)
@@ -267,7 +273,7 @@ def _head_segment(backend, mode, x0, nodes, grid, reference, loss, ws: HybridWor
     if head.n <= last:
         a = head.n - 1
         ext = grid[a:last + 1]
-        xr_n, xr_m = np.asarray(reference(ext)), np.asarray(reference(ext[:-1] + 0.5 * np.diff(ext)))
+        xr_n, xr_m = _reference_at(reference, ext)
         steps = np.empty(ext.size - 1)
         X, F, _ = backend.segment(mode, 0, ext, head.X[a], ws.dynamics, xr_n, xr_m, loss, steps)
         head.X[a:last + 1], head.F[a:last + 1], head.xr[a:last + 1] = X, F, xr_n
@@ -276,8 +282,8 @@ def _head_segment(backend, mode, x0, nodes, grid, reference, loss, ws: HybridWor
             head.Jcum[a + j + 1] = head.Jcum[a + j] + steps[j]
         head.n = last + 1
     end = nodes[-2:]
-    mid = end[:1] + 0.5 * np.diff(end)
-    xr_end, xr_mid_end = np.asarray(reference(end[1:])), np.asarray(reference(mid))
+    both = np.asarray(reference(np.array([end[1], end[0] + 0.5 * (end[1] - end[0])])))
+    xr_end, xr_mid_end = both[:1], both[1:]
     step = np.empty(1)
     X2, F2, _ = backend.segment(mode, 0, end, head.X[last], ws.dynamics, np.vstack((head.xr[last], xr_end[0])),
                                 xr_mid_end, loss, step)
