@@ -4,6 +4,7 @@ model-order selection by BIC; the ``featloc detect`` command."""
 from __future__ import annotations
 
 import json
+import math
 import shutil
 
 import numpy as np
@@ -111,6 +112,7 @@ def test_with_geometry_combines_only_a_converged_fit():
                        tip=np.zeros(3), q=np.zeros(3), from_mode="a", to_mode="b")
 
     geo = SimpleNamespace(tau=np.array([0.100, 0.200, np.nan]), tau_std=np.array([0.002, 0.002, np.nan]),
+                          tau_std_shared=np.array([0.0, 0.0, np.nan]),
                           positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
                           position_std=np.full((3, 2), 1e-4))
     fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
@@ -121,6 +123,31 @@ def test_with_geometry_combines_only_a_converged_fit():
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
     assert choice == "times: geometric, geometric, localization; positions: reconstructed surface"
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
+
+
+def test_with_geometry_weighs_by_what_the_model_fit_does_not_share():
+    """The part of a geometric time's SE that comes from the mode angles' own uncertainty (the user's
+    angle_std) moves the model fit's time too, which takes the same angles: the two are weighed by the rest,
+    and the shared part is added back to the combined SE."""
+    from types import SimpleNamespace
+
+    from featloc.estimation.results import Feature
+
+    fit = [Feature(index=0, time=0.103, time_std=0.001, position=np.zeros(2), position_std=np.zeros(2),
+                   tip=np.zeros(3), q=np.zeros(3), from_mode="a", to_mode="b")]
+    shared = 0.003
+    geo = SimpleNamespace(tau=np.array([0.100]), tau_std=np.array([math.hypot(0.002, shared)]),
+                          tau_std_shared=np.array([shared]), positions=np.array([[1.0, 2.0]]),
+                          position_std=np.full((1, 2), 1e-4))
+    loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
+    assert choice.startswith("times: combined")
+    f = loc.features[0]
+    np.testing.assert_allclose(f.time, 0.8 * 0.103 + 0.2 * 0.100)  # the weights of SEs 2 and 1 ms, as if exact
+    np.testing.assert_allclose(f.time_std, math.hypot(0.8 * 0.001 + 0.2 * 0.002, shared))
+    # counted as independent, the same SE would have moved the time almost onto the model fit's
+    geo.tau_std_shared = np.array([0.0])
+    loc, _ = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
+    assert abs(loc.features[0].time - 0.103) < abs(f.time - 0.103)
 
 
 def test_a_model_fit_that_diverges_leaves_the_geometric_features():

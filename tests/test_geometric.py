@@ -136,9 +136,10 @@ def test_noiseless_polyline_exact(finger_ledge, ledge_path, sequence):
     np.testing.assert_allclose(res.tau, tau, rtol=0, atol=1e-6)
     # the lines are the contact lines: the centre path is r above them
     for ln in res.lines:
-        assert ln.angle_std == math.radians(ANGLE_STD) == 0.0  # the mode angle, taken as exact by default
+        assert ANGLE_STD is None and ln.angle_std == 0.0  # the mode's own SD, none given: taken as exact
         d = centre[ln.i_start + 20: ln.i_end - 20] @ ln.normal - ln.offset
         np.testing.assert_allclose(d, finger_ledge.robot.tip_radius, atol=1e-7)
+    np.testing.assert_array_equal(res.tau_std_shared, 0.0)
     d = json.loads(json.dumps(res.to_dict()))
     assert d["sequence"] == ["flat", "slope", "flat"] and len(d["lines"]) == 3
     poly = res.surface_polyline()
@@ -421,3 +422,20 @@ def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge):
     assert np.max(err / exact.position_std) > 5  # 9.4: the residuals' correlation time already counts the misfit
     assert np.max(err / known.position_std) < 3
     assert np.max(np.abs(known.tau - tau) / known.tau_std) < 3
+    # that part of the time SE is the shared one, exactly: what is left is the exact-angle fit's SE
+    assert np.all(known.tau_std_shared > 0) and np.all(exact.tau_std_shared == 0)
+    np.testing.assert_allclose(known.tau_std**2 - known.tau_std_shared**2, exact.tau_std**2, rtol=1e-9)
+    # the same SD written in the scenario, per mode ([modes.X] angle_std_deg), gives the same fit; a number
+    # passed to fit_geometry overrides it
+    modes = {k: dataclasses.replace(m, angle_std_deg=1.0) for k, m in finger_ledge.modes.items()}
+    stated = dataclasses.replace(finger_ledge, modes=modes)
+    own = fit_geometry(stated, trace, sequence="scenario")
+    np.testing.assert_allclose(own.tau_std, known.tau_std, rtol=1e-12)
+    np.testing.assert_allclose(own.position_std, known.position_std, rtol=1e-12)
+    np.testing.assert_allclose(fit_geometry(stated, trace, sequence="scenario", angle_std=0).tau_std, exact.tau_std,
+                               rtol=1e-12)
+    # only the slope's SD: the flats stay exact, and the corners' SEs lie between
+    modes["flat"] = dataclasses.replace(modes["flat"], angle_std_deg=0.0)
+    slope_only = fit_geometry(dataclasses.replace(finger_ledge, modes=modes), trace, sequence="scenario")
+    assert [ln.angle_std > 0 for ln in slope_only.lines] == [False, True, False]
+    assert np.all(exact.tau_std < slope_only.tau_std) and np.all(slope_only.tau_std < known.tau_std)

@@ -547,6 +547,20 @@ def test_mode_negative_friction(folder):
         Mode("x", math.nan)
 
 
+def test_mode_angle_std(folder):
+    """[modes.X] angle_std_deg: how well the user knows the slope (0 unless given); a clear error when not a
+    number >= 0."""
+    d = base()
+    d["modes"]["slope"]["angle_std_deg"] = 1.5
+    sc = load_scenario(write_scenario(folder, d))
+    assert sc.modes["slope"].angle_std_deg == 1.5 and sc.modes["flat"].angle_std_deg == 0.0
+    for bad, words in ((-0.5, ">= 0"), ("one", "finite number"), (math.inf, "finite number")):
+        d["modes"]["slope"]["angle_std_deg"] = bad
+        assert_words(load_err(folder, d), "[modes.slope] angle_std_deg", words)
+    with pytest.raises(ScenarioError, match="angle_std_deg"):
+        Mode("x", 0.0, angle_std_deg=-1.0)
+
+
 def test_sequence_unknown_mode(folder):
     d = base()
     d["features"]["sequence"] = ["flat", "slop", "flat"]

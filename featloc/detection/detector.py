@@ -344,14 +344,20 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
     features, choice = [], []
-    for f, tg, sg, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.positions, geo.position_std, strict=True):
+    for f, tg, sg, sh, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.tau_std_shared, geo.positions,
+                                      geo.position_std, strict=True):
         placed = bool(np.all(np.isfinite(pg)))
         time_, std = f.time, f.time_std
         if not np.isfinite(tg):
             choice.append("localization")
         else:
-            both = combined_time(float(tg), float(sg), f.time, f.time_std) if loc.converged else None
-            time_, std = both if both is not None else (float(tg), float(sg))
+            # the mode angles' uncertainty (sh) moves both times alike: weigh by the rest, then add it back
+            indep = math.sqrt(max(float(sg) ** 2 - float(sh) ** 2, 0.0)) if np.isfinite(sh) else float(sg)
+            both = combined_time(float(tg), indep, f.time, f.time_std) if loc.converged else None
+            if both is not None:
+                time_, std = both[0], math.hypot(both[1], float(sh) if np.isfinite(sh) else 0.0)
+            else:
+                time_, std = float(tg), float(sg)
             choice.append("combined" if both is not None else "geometric")
         features.append(dataclasses.replace(
             f, time=float(time_), time_std=float(std),

@@ -92,14 +92,15 @@ tens of micrometres; on a noise-free trace the penalty in units of the (tiny) no
 extra segments (MuJoCo benchmark, 12 noise-free ledge/bump/hole traces: the right segments in 2 of 12 at
 1e-5 m, 3 at 5e-5, 6 at 1e-4, 9 at 2e-4; noisy traces unchanged).  It does not enter the standard errors."""
 
-ANGLE_STD = 0.0
-"""Default ``angle_std`` of :func:`fit_geometry` (degrees): how well a scenario's mode angles are taken to be
-known, for the standard errors; 0: exactly.  On the MuJoCo benchmark (angles written to 1°) ``angle_std=1``
-brings the geometric stage's time errors within 2 SE from 66-72 % to 86-89 %, but ``detect``'s combination with
-the model fit then leans on the model fit, whose own standard errors are too small on such data, and its
-low-noise medians get worse (docs/geometric.md); so it is not the default.  Estimating each face's direction as
-the inverse-variance mean of the mode's angle and its free line fit's was measured too and not kept: better
-noise-free, worse at 0.005-0.05 rad."""
+ANGLE_STD = None
+"""Default ``angle_std`` of :func:`fit_geometry`: ``None``, each mode's own ``[modes.X] angle_std_deg`` (how well
+the user knows that slope, 0 unless given), for the standard errors.  On the MuJoCo benchmark (angles written to
+1°) an SD of 1° brings the geometric stage's time errors within 2 SE from 66-72 % to 86-89 % (docs/geometric.md).
+That part of a corner's time SE is ``GeometricResult.tau_std_shared``: the model fit takes the same angles, so
+``detect``'s combination weighs the two times by the rest (otherwise it leaned on the model fit, whose own
+standard errors are too small on such data, and its low-noise medians got worse).  Estimating each face's
+direction as the inverse-variance mean of the mode's angle and its free line fit's was measured too and not
+kept: better noise-free, worse at 0.005-0.05 rad."""
 
 _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
@@ -119,7 +120,8 @@ class SegmentLine:
     """One fitted segment: the *contact* (surface) line ``n · p = offset`` with ``n = (-sin a, cos a)``.
 
     ``angle`` (rad, from +x towards +z, as :class:`featloc.model.scenario.Mode`) and ``offset`` (m) with their
-    standard errors (``angle_std`` of a scenario angle is :func:`fit_geometry`'s ``angle_std``, 0 by default);
+    standard errors (``angle_std`` of a scenario angle is how well the user knows it: :func:`fit_geometry`'s
+    ``angle_std``, by default the mode's ``angle_std_deg``, 0 unless given);
     the tip-centre line is ``n · p = offset + r``.
     ``t_start``/``t_end`` (s) and ``i_start``/``i_end`` (sample indices, end exclusive) delimit the segment;
     ``n_fit`` samples (the segment without its guards) entered the fit, with residual RMS ``rms`` (m).
@@ -165,6 +167,10 @@ class GeometricResult:
             smoothed path does not cross it between the middles of the two segments (a corner far off the
             path: nearly parallel free lines).
         tau_std: (k,) standard errors of ``tau`` (s); ``nan`` with ``tau``.
+        tau_std_shared: (k,) the part of ``tau_std`` that comes from the mode angles' own uncertainty
+            (``angle_std``; 0 when the angles are exact or fitted freely): ``tau_std² = independent² +
+            shared²``.  The model fit takes the same angles, so :func:`featloc.detection.detector.with_geometry`
+            combines the two times by the independent part.
         positions: (k, 2) corners (x, z) on the surface: intersections of adjacent contact lines (m).
         position_std: (k, 2) standard errors of ``positions`` (m).
         position_cov: (k, 2, 2) covariances of ``positions`` (m²).
@@ -193,6 +199,7 @@ class GeometricResult:
     sequence: tuple[str, ...]
     tau: np.ndarray
     tau_std: np.ndarray
+    tau_std_shared: np.ndarray
     positions: np.ndarray
     position_std: np.ndarray
     position_cov: np.ndarray
@@ -232,6 +239,7 @@ class GeometricResult:
         """JSON-ready summary."""
         return {
             "sequence": list(self.sequence), "tau": self.tau.tolist(), "tau_std": self.tau_std.tolist(),
+            "tau_std_shared": self.tau_std_shared.tolist(),
             "positions": self.positions.tolist(), "position_std": self.position_std.tolist(),
             "lines": [{"label": ln.label, "angle_deg": ln.angle_deg, "angle_std_deg": math.degrees(ln.angle_std),
                        "offset": ln.offset, "offset_std": ln.offset_std, "t_start": ln.t_start,
@@ -567,10 +575,11 @@ def _intersect(l1, l2) -> np.ndarray:
     return np.linalg.solve(N, np.array([c1, c2]))
 
 
-def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray]:
-    """Corner of two contact lines and its 2x2 covariance.  Each ``seg`` is (angle, offset, centroid,
-    var_angle, var_shift): the line through ``centroid`` (on the contact line) with normal shift ``var_shift``
-    and rotation ``var_angle`` about it, independent."""
+def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corner of two contact lines, its 2x2 covariance and the part of it from the mode angles' own uncertainty.
+    Each ``seg`` is (angle, offset, centroid, var_angle, var_shift, mode_angle): the line through ``centroid``
+    (on the contact line) with normal shift ``var_shift`` and rotation ``var_angle`` about it, independent;
+    ``mode_angle``: the angle is the scenario's, so ``var_angle`` is the user's uncertainty of it."""
 
     def line(angle, dshift, cen, dangle):
         a = angle + dangle
@@ -587,7 +596,8 @@ def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray]:
         e[i] = h
         J[:, i] = (corner(e) - corner(-e)) / (2 * h)
     C = np.diag([seg1[3], seg1[4], seg2[3], seg2[4]])
-    return P, J @ C @ J.T
+    shared = np.diag([seg1[3] if seg1[5] else 0.0, 0.0, seg2[3] if seg2[5] else 0.0, 0.0])
+    return P, J @ C @ J.T, J @ shared @ J.T
 
 
 def _crossing(t: np.ndarray, p: np.ndarray, P: np.ndarray, u: np.ndarray, i0: int, lo: int, hi: int):
@@ -724,7 +734,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  penalty: str | float = "bic", min_segment: float | None = None,
                  guard: int | None = None, min_angle: float = 2.0,
                  resolution: float = RESOLUTION, count: str = "arc",
-                 angle_std: float = ANGLE_STD) -> GeometricResult:
+                 angle_std: float | None = ANGLE_STD) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -749,9 +759,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             smaller turn is no corner that can be localized.
         resolution: m; the segmentation's misfit is counted in units of ``max(noise, resolution)``
             (:data:`RESOLUTION`: a traced face is straight only to tens of micrometres).  0: the noise alone.
-        angle_std: degrees; with ``angles="scenario"``, the SD of the mode angles as the user knows them
-            (:data:`ANGLE_STD`): the lines keep their mode's angle, and this SD enters the standard errors of
-            the corners and their times.  0: the mode angles are exact.
+        angle_std: degrees; with ``angles="scenario"``, the SD of the mode angles as the user knows them:
+            the lines keep their mode's angle, and this SD enters the standard errors of the corners and their
+            times (``tau_std_shared``).  ``None`` (:data:`ANGLE_STD`): each mode's ``angle_std_deg`` (for a
+            segment of several modes of one angle, the largest); a number: that SD for every mode; 0: exact.
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -771,8 +782,16 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     if not isinstance(scenario, Scenario):
         raise GeometricError(f"fit_geometry expects a featloc Scenario, got {type(scenario).__name__}")
     min_ang = math.radians(_non_negative(min_angle, f"min_angle must be a number of degrees >= 0, got {min_angle!r}"))
-    var_prior = math.radians(_non_negative(angle_std, f"angle_std must be a number of degrees >= 0, got "
-                                                      f"{angle_std!r}")) ** 2
+    if angle_std is not None:
+        angle_std = _non_negative(angle_std, f"angle_std must be a number of degrees >= 0 or None, got {angle_std!r}")
+
+    def var_prior(label: str) -> float:
+        # the user's SD of a segment's mode angle; a segment stands for every mode of that angle
+        if angle_std is not None:
+            return math.radians(angle_std) ** 2
+        a = scenario.modes[label].angle
+        return max(math.radians(md.angle_std_deg) ** 2 for md in scenario.modes.values()
+                   if md.contact and abs(md.angle - a) < _ANGLE_TOL)
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
     if count not in ("arc", "samples"):
@@ -914,7 +933,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
         if fit_angles[k] is not None:
             # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's
-            var_ang = var_prior
+            var_ang = var_prior(labels[k])
         nrm = np.array([-math.sin(ang), math.cos(ang)])
         cen_contact = cen - r * nrm
         offset = c_off - r
@@ -926,17 +945,18 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                                  t_end=float(t[b - 1]), i_start=int(a), i_end=int(b), n_fit=int(m),
                                  rms=math.sqrt(float(d @ d) / max(m, 1)),
                                  centroid=(float(cen_contact[0]), float(cen_contact[1]))))
-        seg_unc.append((ang, offset, cen_contact, var_ang, var_shift))
+        seg_unc.append((ang, offset, cen_contact, var_ang, var_shift, fit_angles[k] is not None))
 
     # corners and times
     K = len(lines) - 1
     hinge_window = int(round(6 * sigma)) + g  # samples each side, capped by the segments' middles
     tau = np.full(K, np.nan)
     tau_std = np.full(K, np.nan)
+    tau_shared = np.full(K, np.nan)
     pos = np.zeros((K, 2))
     cov = np.zeros((K, 2, 2))
     for k in range(K):
-        P, C = _corner_cov(seg_unc[k], seg_unc[k + 1])
+        P, C, C_shared = _corner_cov(seg_unc[k], seg_unc[k + 1])
         pos[k], cov[k] = P, C
         u = lines[k].tangent + lines[k + 1].tangent
         u /= np.linalg.norm(u)
@@ -959,10 +979,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             tk, var_t, sp = hinge
         tau[k] = tk
         tau_std[k] = math.sqrt(var_t + float(u @ C @ u) / sp**2) if sp > 0 else float("inf")
+        tau_shared[k] = math.sqrt(max(float(u @ C_shared @ u), 0.0)) / sp if sp > 0 else float("inf")
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)).reshape(K, 2)
     out_path = np.column_stack([t, path])
     return GeometricResult(
-        sequence=tuple(labels), tau=tau, tau_std=tau_std, positions=pos, position_std=std, position_cov=cov,
+        sequence=tuple(labels), tau=tau, tau_std=tau_std, tau_std_shared=tau_shared, positions=pos,
+        position_std=std, position_cov=cov,
         lines=tuple(lines), change_indices=np.asarray(cuts, dtype=int), bic=float(bic), cost=float(cost),
         penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
         min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,

@@ -256,7 +256,11 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
         friction = r.number(md, sec, "friction", 0.0)
         if friction < 0:
             raise r.error(sec, "friction", f"must be >= 0 (Coulomb coefficient), got {friction:g}")
-        modes[mode_name] = Mode(mode_name, angle, friction)
+        angle_std = r.number(md, sec, "angle_std_deg", 0.0, unit=" (degrees)")
+        if angle_std < 0:
+            raise r.error(sec, "angle_std_deg", f"must be >= 0 (degrees: how well angle_deg is known), got "
+                                                f"{angle_std:g}")
+        modes[mode_name] = Mode(mode_name, angle, friction, angle_std_deg=angle_std)
     if not modes:
         raise r.error("modes", None, "at least one mode is required, e.g. [modes.flat] angle_deg = 0.0")
 

@@ -99,12 +99,16 @@ class Mode:
     (the tangent rotated by +90° in the x–z plane, pointing away from the surface for a finger above it).
     ``friction`` is the Coulomb coefficient.  ``contact = False`` is a *flight* off the surface (no constraint;
     :mod:`featloc.model.rolling` inserts one after a convex corner), the angle then being the face it left.
+    ``angle_std_deg`` is how well the user knows ``angle_deg`` (SD, degrees; 0: exactly): the geometric stage
+    keeps the mode's angle and carries this SD into the standard errors of the corners and their times
+    (:func:`featloc.detection.geometric.fit_geometry`); no estimate depends on it.
     """
 
     name: str
     angle_deg: float
     friction: float = 0.0
     contact: bool = True
+    angle_std_deg: float = 0.0
 
     def __post_init__(self):
         sec = f"modes.{self.name}"
@@ -116,8 +120,12 @@ class Mode:
         if not is_number(self.friction) or not math.isfinite(self.friction) or self.friction < 0:
             raise ScenarioError(f"{key_label(sec, 'friction')}: expected a finite number >= 0 (Coulomb "
                                 f"coefficient), got {self.friction!r}")
+        if not is_number(self.angle_std_deg) or not math.isfinite(self.angle_std_deg) or self.angle_std_deg < 0:
+            raise ScenarioError(f"{key_label(sec, 'angle_std_deg')}: expected a finite number >= 0 (degrees: how "
+                                f"well angle_deg is known), got {self.angle_std_deg!r}")
         object.__setattr__(self, "angle_deg", float(self.angle_deg))
         object.__setattr__(self, "friction", float(self.friction))
+        object.__setattr__(self, "angle_std_deg", float(self.angle_std_deg))
 
     @property
     def angle(self) -> float:
@@ -532,7 +540,7 @@ ALLOWED_KEYS: dict[str | None, tuple[str, ...]] = {
                    "smoothing_window", "ambiguity"),
     "robot": ("urdf", "tip_frame", "tip_radius", "locked_joints", "damping", "measured_relative_to"),
     "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
-    "mode": ("angle_deg", "friction"),
+    "mode": ("angle_deg", "friction", "angle_std_deg"),
     "features": ("sequence", "default", "convex"),
     "contact": ("friction_smoothing", "baumgarte"),
     "measurement": ("smoothing_sigma", "measured_joints", "velocity_weight"),
