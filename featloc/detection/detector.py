@@ -351,13 +351,11 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
         if not np.isfinite(tg):
             choice.append("localization")
         else:
-            # the mode angles' uncertainty (sh) moves both times alike: weigh by the rest, then add it back
-            indep = math.sqrt(max(float(sg) ** 2 - float(sh) ** 2, 0.0)) if np.isfinite(sh) else float(sg)
+            # the mode angles' uncertainty moves both times alike: weigh by the rest, then add it back
+            shared = float(sh) if np.isfinite(sh) else 0.0
+            indep = math.sqrt(max(float(sg) ** 2 - shared**2, 0.0))
             both = combined_time(float(tg), indep, f.time, f.time_std) if loc.converged else None
-            if both is not None:
-                time_, std = both[0], math.hypot(both[1], float(sh) if np.isfinite(sh) else 0.0)
-            else:
-                time_, std = float(tg), float(sg)
+            time_, std = (both[0], math.hypot(both[1], shared)) if both is not None else (float(tg), float(sg))
             choice.append("combined" if both is not None else "geometric")
         features.append(dataclasses.replace(
             f, time=float(time_), time_std=float(std),

@@ -789,9 +789,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         # the user's SD of a segment's mode angle; a segment stands for every mode of that angle
         if angle_std is not None:
             return math.radians(angle_std) ** 2
-        a = scenario.modes[label].angle
-        return max(math.radians(md.angle_std_deg) ** 2 for md in scenario.modes.values()
-                   if md.contact and abs(md.angle - a) < _ANGLE_TOL)
+        own = scenario.modes[label]
+        return max([math.radians(own.angle_std_deg) ** 2] + [
+            math.radians(md.angle_std_deg) ** 2 for md in scenario.modes.values()
+            if md.contact and abs(md.angle - own.angle) < _ANGLE_TOL])
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
     if count not in ("arc", "samples"):
