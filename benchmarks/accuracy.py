@@ -142,6 +142,7 @@ class Estimate:
     positions: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
     tau_std: np.ndarray | None = None
     converged: bool | None = None
+    position_std: np.ndarray | None = None  # (K, 2) m, x and z
     note: str = ""
     extra: dict = field(default_factory=dict)  # recorded as is: what a method's stages gave on their own
 
@@ -163,8 +164,9 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
                      geo_tau_std=np.asarray(res.geometry.tau_std, float).tolist())
     return Estimate(tuple(res.sequence), np.array([f.time for f in feats]),
                     np.array([np.asarray(f.position, float)[:2] for f in feats]).reshape(-1, 2),
-                    np.array([f.time_std for f in feats]), bool(loc.converged), note=f"start {res.start}",
-                    extra=extra)
+                    np.array([f.time_std for f in feats]), bool(loc.converged),
+                    np.array([np.asarray(f.position_std, float)[:2] for f in feats]).reshape(-1, 2),
+                    note=f"start {res.start}", extra=extra)
 
 
 def _partial(scenario, trace, with_sequence: bool) -> Estimate:
@@ -187,11 +189,11 @@ def _windows(scenario, trace, with_sequence: bool) -> Estimate:
     loc_opts = {} if SETTINGS["convex"] is None else {"convex": SETTINGS["convex"]}
     res = localize_windows(scenario, trace, det.tau0, sequence=det.sequence, **loc_opts,
                            **SETTINGS["window_options"])
-    pos = np.full((res.tau.size, 2), np.nan)
+    pos, pos_std = np.full((res.tau.size, 2), np.nan), np.full((res.tau.size, 2), np.nan)
     for f in res.features:
-        pos[f.index] = np.asarray(f.position, float)[:2]
+        pos[f.index], pos_std[f.index] = np.asarray(f.position, float)[:2], np.asarray(f.position_std, float)[:2]
     return Estimate(tuple(res.sequence), np.asarray(res.tau, float), pos, np.asarray(res.tau_std, float),
-                    res.converged, note=res.reason[:200])
+                    res.converged, pos_std, note=res.reason[:200])
 
 
 def _model_order(scenario, trace, with_sequence: bool) -> Estimate:
@@ -205,9 +207,13 @@ def _model_order(scenario, trace, with_sequence: bool) -> Estimate:
 
 
 def _from_geometric(g) -> Estimate:
+    def std(name, shape):
+        v = getattr(g, name, None)
+        return None if v is None else np.asarray(v, float).reshape(shape)
+
     return Estimate(tuple(g.sequence), np.asarray(g.tau, float).ravel(),
-                    np.asarray(g.positions, float).reshape(-1, 2),
-                    None if getattr(g, "tau_std", None) is None else np.asarray(g.tau_std, float).ravel())
+                    np.asarray(g.positions, float).reshape(-1, 2), std("tau_std", -1),
+                    position_std=std("position_std", (-1, 2)))
 
 
 def _geometric(scenario, trace, with_sequence: bool) -> Estimate:
@@ -276,13 +282,16 @@ def score(est: Estimate, truth: dict, modes: dict, with_sequence: bool) -> dict:
     out["positions"] = np.asarray(est.positions, float).tolist()
     if est.tau_std is not None:
         out["tau_std"] = np.asarray(est.tau_std, float).tolist()
+    if est.position_std is not None:
+        out["position_std"] = np.asarray(est.position_std, float).tolist()
     if tau.size != K or np.asarray(est.positions).shape[0] != K:
         out["matched"] = False
         return out
     out["matched"] = True
     out["tau_err_ms"] = ((tau - np.asarray(truth["tau"])) * 1e3).tolist()
-    out["pos_err_mm"] = (np.linalg.norm(np.asarray(est.positions) - np.asarray(truth["positions"]), axis=1)
-                         * 1e3).tolist()
+    err = (np.asarray(est.positions, float) - np.asarray(truth["positions"], float)) * 1e3
+    out["pos_err_mm"] = np.linalg.norm(err, axis=1).tolist()
+    out["pos_err_xz_mm"] = err.tolist()
     return out
 
 
@@ -368,8 +377,8 @@ def table(results: list[dict], method: str) -> str:
     groups = sorted({(r["surface"], r["noise_rad"]) for r in loc + det})
     rows = ["| surface | noise [rad] | traces | localized | \\|τ err\\| median / p95 [ms] | "
             "position median / p95 [mm] | not converged | detection (no sequence) | "
-            "time median: localize / detect [s] | \\|τ err\\| ≤ 2 SE |",
-            "|---|---|---|---|---|---|---|---|---|---|"]
+            "time median: localize / detect [s] | \\|τ err\\| ≤ 2 SE | position in its 95 % ellipse |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def line(label_s, label_n, sel_loc, sel_det):
         ok = [r for r in sel_loc if r.get("matched")]
@@ -395,8 +404,15 @@ def table(results: list[dict], method: str) -> str:
         z = np.concatenate(zs) if zs else np.zeros(0)
         z = z[np.isfinite(z)]
         cov_s = f"{np.mean(z <= 2.0):.0%}" if z.size else "–"
+        # the position's error over its SE per axis, as a squared Mahalanobis distance with the axes independent:
+        # within chi2(2 dof, 0.95) = 5.99 for 95 % of Gaussian errors
+        m2 = [np.sum((np.asarray(r["pos_err_xz_mm"]) / (1e3 * np.asarray(r["position_std"], float))) ** 2, axis=1)
+              for r in ok if "position_std" in r and "pos_err_xz_mm" in r]
+        m2 = np.concatenate(m2) if m2 else np.zeros(0)
+        m2 = m2[np.isfinite(m2)]
+        pcov_s = f"{np.mean(m2 <= 5.991):.0%}" if m2.size else "–"
         rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} | "
-                    f"{cov_s} |")
+                    f"{cov_s} | {pcov_s} |")
 
     for s, nz in groups:
         line(s, f"{nz:g}", [r for r in loc if (r["surface"], r["noise_rad"]) == (s, nz)],
