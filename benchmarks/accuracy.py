@@ -401,15 +401,16 @@ def table(results: list[dict], method: str) -> str:
         t_s = " / ".join(f"{np.median(x):.1f}" if x else "–" for x in (t_loc, t_det))
         conv_s = str(noconv) if any(r.get("converged") is not None for r in ok) else "–"
         zs = [np.abs(r["tau_err_ms"]) / (1e3 * np.asarray(r["tau_std"], float)) for r in ok if "tau_std" in r]
+        # a feature with no estimate (NaN) is left out; a zero SE under a nonzero error (inf) is not covered
         z = np.concatenate(zs) if zs else np.zeros(0)
-        z = z[np.isfinite(z)]
+        z = z[~np.isnan(z)]
         cov_s = f"{np.mean(z <= 2.0):.0%}" if z.size else "–"
         # the position's error over its SE per axis, as a squared Mahalanobis distance with the axes independent:
         # within chi2(2 dof, 0.95) = 5.99 for 95 % of Gaussian errors
         m2 = [np.sum((np.asarray(r["pos_err_xz_mm"]) / (1e3 * np.asarray(r["position_std"], float))) ** 2, axis=1)
               for r in ok if "position_std" in r and "pos_err_xz_mm" in r]
         m2 = np.concatenate(m2) if m2 else np.zeros(0)
-        m2 = m2[np.isfinite(m2)]
+        m2 = m2[~np.isnan(m2)]
         pcov_s = f"{np.mean(m2 <= 5.991):.0%}" if m2.size else "–"
         rows.append(f"| {label_s} | {label_n} | {n} | {loc_s} | {tau_s} | {pos_s} | {conv_s} | {det_s} | {t_s} | "
                     f"{cov_s} | {pcov_s} |")
