@@ -282,8 +282,8 @@ def _head_segment(backend, mode, x0, nodes, grid, reference, loss, ws: HybridWor
             head.Jcum[a + j + 1] = head.Jcum[a + j] + steps[j]
         head.n = last + 1
     end = nodes[-2:]
-    both = np.asarray(reference(np.array([end[1], end[0] + 0.5 * (end[1] - end[0])])))
-    xr_end, xr_mid_end = both[:1], both[1:]
+    xr_pair, xr_mid_end = _reference_at(reference, end)  # its first node is the head's own (head.xr[last])
+    xr_end = xr_pair[1:]
     step = np.empty(1)
     X2, F2, _ = backend.segment(mode, 0, end, head.X[last], ws.dynamics, np.vstack((head.xr[last], xr_end[0])),
                                 xr_mid_end, loss, step)
