@@ -303,6 +303,7 @@ def run_task(trace_dir: str, method: str, with_sequence: bool) -> dict:
         modes = {k: (math.degrees(m.angle), m.friction) for k, m in scenario.modes.items()}
         rec.update({k: truth[k] for k in ("robot", "surface", "noise_rad", "rate_hz", "description")})
         rec["lifted_ms"] = truth.get("diagnostics", {}).get("lifted_ms")  # the tip off the surface in MuJoCo
+        rec["friction_ratio"] = truth.get("diagnostics", {}).get("friction_ratio")  # MuJoCo's |F_t| / F_n
         start = time.perf_counter()
         est = METHODS[method].run(scenario, trace, with_sequence)
         rec["time_s"] = time.perf_counter() - start
@@ -370,6 +371,21 @@ def _touched(r: dict) -> bool:
     return r["surface"] != "friction" and r.get("lifted_ms") is not None and r["lifted_ms"] <= 1.0
 
 
+FRICTION_SEEN = 0.1
+"""Change of MuJoCo's own friction force ratio |F_t| / F_n across a friction boundary (medians over 5-50 ms
+each side, ``truth.json``'s ``diagnostics.friction_ratio``) below which the change is not in the dynamics: a
+soft friction law (``solreffriction``) can creep below the cone on both sides, and then no kinematic method
+can see the boundary."""
+
+
+def _friction_seen(r: dict) -> bool:
+    """A friction trace whose change is in the dynamics: MuJoCo's force ratio changes by FRICTION_SEEN or more
+    (traces generated before the diagnostic existed have none and count as not)."""
+    fr = r.get("friction_ratio")
+    return (r["surface"] == "friction" and fr is not None and None not in fr
+            and abs(fr[1] - fr[0]) >= FRICTION_SEEN)
+
+
 def table(results: list[dict], method: str) -> str:
     """Markdown table of one method: rows by surface type and noise level, then totals."""
     loc = [r for r in results if r["method"] == method and r["with_sequence"]]
@@ -433,6 +449,11 @@ def table(results: list[dict], method: str) -> str:
          [r for r in det if target(r) and _touched(r)])
     line("ledges, bumps, holes, tip never lifted", "all", [r for r in loc if _touched(r)],
          [r for r in det if _touched(r)])
+    line(f"friction, ratio change ≥ {FRICTION_SEEN:g} in MuJoCo", "≤ 0.005",
+         [r for r in loc if _friction_seen(r) and r["noise_rad"] <= 0.005],
+         [r for r in det if _friction_seen(r) and r["noise_rad"] <= 0.005])
+    line(f"friction, ratio change ≥ {FRICTION_SEEN:g} in MuJoCo", "all", [r for r in loc if _friction_seen(r)],
+         [r for r in det if _friction_seen(r)])
     line("**all**", "all", loc, det)
     return "\n".join(rows)
 
@@ -497,6 +518,7 @@ def side_by_side(results: list[dict], methods: list[str]) -> str:
     line("ledges, bumps, holes, σ ≤ 0.005", lambda r: r["surface"] != "friction" and r["noise_rad"] <= 0.005)
     line("ledges, bumps, holes, σ ≥ 0.02", lambda r: r["surface"] != "friction" and r["noise_rad"] >= 0.02)
     line("ledges, bumps, holes, tip never lifted (MuJoCo lift-off ≤ 1 ms)", _touched)
+    line(f"friction changes in the dynamics (MuJoCo's force ratio changes by ≥ {FRICTION_SEEN:g})", _friction_seen)
     line("**all**", lambda r: True)
     return "\n".join(rows)
 

@@ -447,6 +447,7 @@ def simulate_one(seed: int, i: int, attempt: int) -> dict:
     boundary = surf.corners[0] if surf_kind == "friction" else None
     pen, fn_sum, fn_n = 0.0, 0.0, 0
     force6 = np.zeros(6)
+    forces = []  # (t, normal, x) of the summed contact force every 10 steps (a friction surface is flat)
     for step in range(n_pre + n_run + 1):
         tips[step] = data.site_xpos[site][[0, 2]]
         k = step - n_pre
@@ -466,10 +467,14 @@ def simulate_one(seed: int, i: int, attempt: int) -> dict:
             for j in range(data.ncon):
                 pen = max(pen, -float(data.contact[j].dist))
             if k % 10 == 0 and data.ncon:
+                f_world, f_normal = np.zeros(3), 0.0
                 for j in range(data.ncon):
                     mujoco.mj_contactForce(model, data, j, force6)
                     fn_sum += force6[0]
+                    f_normal += force6[0]
+                    f_world += data.contact[j].frame.reshape(3, 3).T @ force6[:3]
                 fn_n += 1
+                forces.append((k * TIMESTEP, f_normal, f_world[0]))
         if not np.all(np.isfinite(data.qpos)):
             raise RejectedDrawError("MuJoCo diverged")
 
@@ -502,6 +507,16 @@ def simulate_one(seed: int, i: int, attempt: int) -> dict:
     speed = np.linalg.norm(np.gradient(samples, dt, axis=0), axis=1)
     moving = np.arange(samples.shape[0]) * dt > hold + ramp
     stuck = float(np.mean(speed[moving] < 0.1 * v)) if np.any(moving) else 0.0
+    friction_ratio = None
+    if surf_kind == "friction" and forces:
+        # MuJoCo's own |tangential| / normal force either side of the boundary: a soft friction law
+        # (solreffriction) can creep below the cone on both sides, and then the change is not in the dynamics
+        ft = np.array(forces)
+        ok = ft[:, 1] > 0.1 * np.median(ft[:, 1])
+        ratio = np.abs(ft[:, 2]) / np.where(ok, ft[:, 1], 1.0)
+        sides = [(ft[:, 0] > tau[0] - 0.05) & (ft[:, 0] < tau[0] - 0.005),
+                 (ft[:, 0] > tau[0] + 0.005) & (ft[:, 0] < tau[0] + 0.05)]
+        friction_ratio = [float(np.median(ratio[m & ok])) if np.any(m & ok) else None for m in sides]
     t = np.arange(Q.shape[0]) * dt
     measured = Q.copy()
     if rb.relative:  # the Omni's absolute elbow encoder
@@ -521,7 +536,8 @@ def simulate_one(seed: int, i: int, attempt: int) -> dict:
         "k_cart": rb.k_cart, "mujoco": mujoco.__version__, "timestep": TIMESTEP,
         "diagnostics": {"max_penetration_mm": pen * 1e3, "max_gap_mm": float(gap[t > 0.01].max() * 1e3),
                         "lifted_ms": float(np.count_nonzero(gap > 1e-4) * dt * 1e3),
-                        "mean_normal_force_N": fn_sum / max(fn_n, 1), "stuck_fraction": stuck},
+                        "mean_normal_force_N": fn_sum / max(fn_n, 1), "stuck_fraction": stuck,
+                        "friction_ratio": friction_ratio},
     }
     locked = "{" + ", ".join(f"{k} = {v:g}" for k, v in rb.locked.items()) + "}"
     relative = "{" + ", ".join(f'{k} = "{v}"' for k, v in rb.relative.items()) + "}"
