@@ -154,7 +154,10 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
     loc_opts = {} if SETTINGS["convex"] is None else {"convex": SETTINGS["convex"]}
     if not with_sequence:
         res = detect(scenario, trace, localize_result=False, **opts)
-        return Estimate(tuple(res.sequence), note=f"start {res.start}")
+        # the detection's own times (scored when the sequence is right): the geometric corners, the friction
+        # selection's fit, or the relaxation's first guess
+        tau = res.start_tau0 if res.start_tau0 is not None else res.tau0
+        return Estimate(tuple(res.sequence), np.asarray(tau, float), note=f"{res.method}: start {res.start}")
     res = detect(scenario, trace, localize_options=loc_opts, **opts)
     loc = res.localization
     feats = list(loc.features)
@@ -276,6 +279,9 @@ def score(est: Estimate, truth: dict, modes: dict, with_sequence: bool) -> dict:
     out["count_ok"] = len(est.sequence) - 1 == K
     out["types_ok"] = types == true_types
     if not with_sequence:
+        tau = np.asarray(est.tau, float).ravel()
+        if out["types_ok"] and tau.size == K:  # detection's own times, where its sequence is right
+            out["det_tau_err_ms"] = ((tau - np.asarray(truth["tau"])) * 1e3).tolist()
         return out
     tau = np.asarray(est.tau, float)
     out["tau"] = tau.tolist()
@@ -458,6 +464,35 @@ def table(results: list[dict], method: str) -> str:
     return "\n".join(rows)
 
 
+FRICTION_WINDOW_MS = 10.0
+"""Issue 15's friction target: a change found with no sequence given within this many ms of MuJoCo's boundary."""
+
+
+def friction_detection_table(results: list[dict], method: str = "pipeline") -> str:
+    """Friction changes detected with no sequence given: per noise level, the traces whose change is in the
+    dynamics (:func:`_friction_seen`) and all of them: the right sequence (both frictions, in order), the right
+    sequence within FRICTION_WINDOW_MS, and the median / p95 |τ error| of the right ones."""
+    rows = ["| noise [rad] | changes | in the dynamics: right sequence | … and within 10 ms | "
+            "\\|τ err\\| median / p95 [ms] | all: right sequence | … and within 10 ms |",
+            "|---|---|---|---|---|---|---|"]
+    det = [r for r in results if r["method"] == method and not r["with_sequence"] and r["surface"] == "friction"]
+
+    def counts(sel):
+        right = [r for r in sel if r.get("count_ok") and r.get("types_ok") and "det_tau_err_ms" in r]
+        err = np.abs([r["det_tau_err_ms"][0] for r in right])
+        return right, err, int(np.count_nonzero(err <= FRICTION_WINDOW_MS))
+
+    for nz in [*sorted({r["noise_rad"] for r in det}), None]:
+        sel = [r for r in det if nz is None or r["noise_rad"] == nz]
+        seen = [r for r in sel if _friction_seen(r)]
+        right_s, err_s, win_s = counts(seen)
+        right_a, _, win_a = counts(sel)
+        err_txt = f"{np.median(err_s):.1f} / {_pct(err_s, 95):.1f}" if err_s.size else "–"
+        rows.append(f"| {'all' if nz is None else f'{nz:g}'} | {len(sel)} | {len(right_s)}/{len(seen)} | "
+                    f"{win_s}/{len(seen)} | {err_txt} | {len(right_a)}/{len(sel)} | {win_a}/{len(sel)} |")
+    return "\n".join(rows)
+
+
 def stage_table(results: list[dict], method: str = "pipeline") -> str:
     """The pipeline's stages per feature on the same features (ledges, bumps and holes, the sequence given):
     the geometric stage's times (the model fit's where a corner is untimed, as ``detect`` falls back), the
@@ -565,6 +600,7 @@ def main(argv=None) -> None:
         print(f"### side by side\n\n{side_by_side(results, methods)}\n")
         if "pipeline" in methods:
             print(f"### the pipeline's stages, per feature\n\n{stage_table(results)}\n")
+            print(f"### friction changes, no sequence given\n\n{friction_detection_table(results)}\n")
         return
     n = min(args.n, QUICK) if args.quick else args.n
     ids = args.only or [f"mm{i:03d}" for i in range(n)]
@@ -605,7 +641,8 @@ def main(argv=None) -> None:
             msg = (f"tau err {np.round(rec.get('tau_err_ms', []), 2).tolist()} ms, pos err "
                    f"{np.round(rec.get('pos_err_mm', []), 2).tolist()} mm, converged {rec.get('converged')}")
         else:
-            msg = f"sequence {rec['sequence']}, right: {bool(rec['count_ok'] and rec['types_ok'])}"
+            msg = (f"sequence {rec['sequence']}, right: {bool(rec['count_ok'] and rec['types_ok'])}"
+                   + (f", tau err {np.round(rec['det_tau_err_ms'], 2).tolist()} ms" if "det_tau_err_ms" in rec else ""))
         print(f"{rec['id']} {rec.get('robot', '?'):8s} {rec.get('surface', '?'):10s} noise {rec.get('noise_rad', '?')}"
               f" {rec['method']:>17s} {what:8s} {rec.get('time_s', float('nan')):6.1f} s: {msg}", flush=True)
 
@@ -635,6 +672,7 @@ def main(argv=None) -> None:
         print(f"### side by side\n\n{side_by_side(results, methods)}\n")
     if "pipeline" in methods:
         print(f"### the pipeline's stages, per feature\n\n{stage_table(results)}\n")
+        print(f"### friction changes, no sequence given\n\n{friction_detection_table(results)}\n")
 
 
 if __name__ == "__main__":

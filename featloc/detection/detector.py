@@ -31,6 +31,7 @@ import time
 
 import numpy as np
 
+from featloc.detection.friction import has_friction_variants, select_friction
 from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     EDGE,
@@ -87,19 +88,33 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     ``method``: what proposes the sequence and tau0.  ``"geometric"``: the model-free fit of the measured tip
     path (:func:`featloc.detection.geometric.fit_geometry`: corners where the contact lines meet, no initial
     guess, well under a second); ``"relaxation"``: the paper's relaxed hybrid problem (Sec. II-A);
-    ``"auto"`` (default): geometric unless geometry cannot see the features (only some joints measured, or a
-    given sequence with a change between modes of one angle: a friction change), then the relaxation.  With
+    ``"friction"``: with no sequence, the geometric stage's segments, each segment's friction and at most one
+    friction change chosen by model fits and BIC (:func:`featloc.detection.friction.select_friction`);
+    ``"auto"`` (default): geometric unless geometry cannot see the features: ``"friction"`` for a scenario with
+    modes of one angle and another friction and no sequence, the relaxation where only some joints are measured
+    or a given sequence changes between such modes.  With
     the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
     geometric one, combined with the model fit's where the two agree (:func:`with_geometry`;
     ``result.choice`` says which, per feature); the model fit's own times are ``result.localization.tau``.
     ``geometry_options`` go to :func:`~featloc.detection.geometric.fit_geometry` (e.g. ``angle_std``).
     """
     start = time.perf_counter()
-    if method not in ("auto", "geometric", "relaxation"):
-        raise DetectionError(f"method must be 'auto', 'geometric' or 'relaxation', got {method!r}")
+    if method not in ("auto", "geometric", "relaxation", "friction"):
+        raise DetectionError(f"method must be 'auto', 'geometric', 'relaxation' or 'friction', got {method!r}")
     given = tuple(sequence) if sequence is not None else scenario.sequence
     if method == "auto":
-        method = "relaxation" if (relaxation is not None or geometry_blind(scenario, given)) else "geometric"
+        if relaxation is not None or partial_kinematics(scenario):
+            method = "relaxation"
+        elif given is None and has_friction_variants(scenario):
+            method = "friction"
+        else:
+            method = "relaxation" if geometry_blind(scenario, given) else "geometric"
+    if method == "friction":
+        if given is not None:
+            raise DetectionError("method 'friction' chooses the sequence: give no sequence (the scenario's "
+                                 "[features] sequence is set), or use 'relaxation' or 'geometric'")
+        return _friction_detection(scenario, trace, reference, localize_result, substeps, localize_options, start,
+                                   geometry_options)
     if method == "geometric":
         return _geometric_detection(scenario, trace, given, reference, localize_result, substeps,
                                     localize_options, start, geometry_options)
@@ -237,12 +252,17 @@ def _time_grid(reference) -> np.ndarray:
     return np.arange(reference.t0 + EDGE, reference.tf - EDGE, _GRID_STEP)
 
 
+def partial_kinematics(scenario) -> bool:
+    """Whether only some of the robot's joints are measured (then the tip path is unknown)."""
+    measured = scenario.measurement.measured_joints
+    return bool(measured) and set(measured) != set(scenario.robot.joint_names)
+
+
 def geometry_blind(scenario, sequence) -> bool:
     """Whether the geometric stage cannot see this scenario's features: only some joints measured (the tip
     path is unknown), or a sequence that changes between modes of the same angle and another friction (a
     friction change), or, with no sequence, a scenario with such modes."""
-    measured = scenario.measurement.measured_joints
-    if measured and set(measured) != set(scenario.robot.joint_names):
+    if partial_kinematics(scenario):
         return True
     if sequence is not None:
         angles = [scenario.modes[name].angle for name in sequence]
@@ -263,16 +283,9 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
     except GeometricError as exc:
         raise DetectionError(str(exc)) from None
     seq = tuple(geo.sequence)
-    tau0 = np.asarray(geo.tau, float)
     if reference is None:
         reference = detection_reference(scenario, trace)
-    if not np.all(np.isfinite(tau0)):
-        # a corner the fit placed but could not time (too few samples on a side) starts the localization evenly
-        # between its timed neighbours (or the horizon's ends); its position stays the corner's
-        bounds = np.concatenate(([reference.t0], tau0, [reference.tf]))
-        idx = np.arange(bounds.size)
-        ok = np.isfinite(bounds)
-        tau0 = np.interp(idx, idx[ok], bounds[ok])[1:-1]  # evenly between the timed neighbours
+    tau0 = _timed(geo.tau, reference)
     n = reference.n
     dt = float(np.median(np.diff(reference.samples.t)))
     delta0 = initial_delta(reference, tau0, 5 * dt) if tau0.size else np.zeros((0, n))
@@ -289,6 +302,55 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
             # the features are the geometry's alone, and the result still says the fit did not converge
             loc.features = _geometric_features(scenario.robot, reference, geo)
         result.localization, result.choice = with_geometry(loc, geo)
+    result.elapsed_s = time.perf_counter() - start
+    return result
+
+
+def _timed(tau, reference) -> np.ndarray:
+    """The geometric corner times with each untimed one (the fit placed the corner but had too few samples on a
+    side to time it) evenly between its timed neighbours (or the horizon's ends): a start for the model fit;
+    the corner's position stays the reconstruction's."""
+    tau = np.asarray(tau, float)
+    if np.all(np.isfinite(tau)):
+        return tau
+    bounds = np.concatenate(([reference.t0], tau, [reference.tf]))
+    idx = np.arange(bounds.size)
+    ok = np.isfinite(bounds)
+    return np.interp(idx, idx[ok], bounds[ok])[1:-1]
+
+
+def _friction_detection(scenario, trace, reference, localize_result: bool, substeps: int, localize_options,
+                        start: float, geometry_options: dict | None = None) -> DetectionResult:
+    """:func:`detect` with no sequence for a scenario whose modes include friction variants of one angle: the
+    geometric stage's segments, then each segment's friction and at most one friction change by
+    :func:`~featloc.detection.friction.select_friction`.  The corners' positions (and times, where the model
+    fit agrees) come from the reconstruction as in the geometric path; a friction change's from the model fit."""
+    try:
+        geo = fit_geometry(scenario, trace, sequence=None, **dict(geometry_options or {}))
+    except GeometricError as exc:
+        raise DetectionError(str(exc)) from None
+    if reference is None:
+        reference = detection_reference(scenario, trace)
+    selection = select_friction(scenario, trace, geo.sequence, _timed(geo.tau, reference), reference)
+    chosen = selection.choice
+    seq, tau0, delta0 = chosen.sequence, chosen.tau.copy(), np.asarray(chosen.fit.delta, float).copy()
+    result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, tau0.copy(), sequence_given=False,
+                               start=f"friction selection: {chosen.note}", method="friction", geometry=geo)
+    result.friction = selection
+    if localize_result:
+        loc = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
+                       **dict(localize_options or {}))
+        corners = [k for k in range(len(seq) - 1) if k != chosen.inserted]
+        if len(loc.features) == len(seq) - 1:
+            sub, result.choice = with_geometry(dataclasses.replace(loc, features=[loc.features[k] for k in corners]),
+                                               geo)
+            merged = list(loc.features)
+            for k, f in zip(corners, sub.features, strict=True):
+                merged[k] = f
+            loc.features = merged
+            if chosen.inserted is not None:
+                result.choice += f"; feature {chosen.inserted + 1} (friction change): localization"
+        result.localization = loc
     result.elapsed_s = time.perf_counter() - start
     return result
 

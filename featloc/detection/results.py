@@ -37,11 +37,13 @@ class DetectionResult:
     start_tau0: np.ndarray | None = None
     start_delta0: np.ndarray | None = None
     schedule_times: np.ndarray | None = None  # switch times of the given sequence's nearest schedule (fit_schedule)
-    # what proposed the sequence and tau0: "geometric", "relaxation", or "starts" (a given sequence whose
-    # relaxation failed: the cost-scored first guesses that need none)
+    # what proposed the sequence and tau0: "geometric", "relaxation", "friction" (the geometric segments' friction
+    # chosen by model fits, featloc.detection.friction), or "starts" (a given sequence whose relaxation failed: the
+    # cost-scored first guesses that need none)
     method: str = "relaxation"
     geometry: object | None = field(repr=False, default=None)  # the featloc.detection.geometric.GeometricResult
     choice: str = ""  # how the final features were chosen from the geometry and the localization
+    friction: object | None = field(repr=False, default=None)  # featloc.detection.friction.FrictionSelection
 
     @property
     def converged(self) -> bool:
@@ -56,7 +58,8 @@ class DetectionResult:
                "method": self.method, "choice": self.choice,
                "relaxation": None if self.relaxation is None else
                {k: v for k, v in self.relaxation.to_dict().items() if k not in ("t", "weights", "v")},
-               "geometry": None if self.geometry is None else self.geometry.to_dict()}
+               "geometry": None if self.geometry is None else self.geometry.to_dict(),
+               "friction": None if self.friction is None else self.friction.to_dict()}
         if self.localization is not None:
             loc = self.localization.to_dict()
             loc.pop("sequence")

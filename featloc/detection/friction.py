@@ -1,0 +1,177 @@
+"""Friction with no sequence given: which friction each geometric segment has, and one friction change inside a
+segment, chosen by model fits and BIC.
+
+Geometry sees the corners but not the friction: modes of one angle and another friction coefficient are one
+geometric class.  Here every candidate is a full hypothesis (mode sequence and first guesses), fitted by the
+localization (Sec. II-B) and scored by the BIC of :func:`featloc.estimation.statistics.bic`, as in
+:func:`featloc.detection.model_order.select_model_order`:
+
+1. the geometric segmentation with each segment's mode among its class's friction variants (every assignment
+   when there are at most ``max_assignments``, else the stage's own labels and every single-segment
+   substitution);
+2. from the best of those, one friction change inserted in one segment, in either direction, for every other
+   variant of its class.  Its first guess is the cheapest, by the plastic-impact cost (:func:`best_start`), of an
+   even grid of times inside the segment (``grid_step``), the corners at their geometric times.
+
+A fitted change closer to the segment's ends (the trace's ends or a neighbouring impulse) than one correlation
+time of the residuals has less than one independent residual on that side: the data cannot tell it from the
+unexplained mechanics at that end (seen on MuJoCo traces cut before or after their friction change: 5 of 21
+such windows got a spurious change within 8-25 ms of an end, docs/detection.md).  Such a candidate is not
+identifiable and gets BIC = +inf.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from featloc.detection.hypotheses import best_start
+from featloc.detection.results import DetectionError
+from featloc.estimation.localization import localize
+from featloc.estimation.problem import initial_delta
+from featloc.estimation.results import LocalizationResult
+from featloc.estimation.statistics import bic
+
+
+@dataclass(frozen=True)
+class FrictionCandidate:
+    """One fitted hypothesis of :func:`select_friction`.  ``inserted``: the index (in ``sequence``'s
+    transitions) of the friction change it adds to the geometric corners, ``None`` for none."""
+
+    sequence: tuple[str, ...]
+    inserted: int | None
+    cost: float
+    bic: float
+    converged: bool
+    tau: np.ndarray
+    note: str = ""
+    fit: LocalizationResult | None = field(default=None, repr=False, compare=False)
+
+    def to_dict(self) -> dict:
+        return {"sequence": list(self.sequence), "inserted": self.inserted, "cost": self.cost, "bic": self.bic,
+                "converged": self.converged, "tau": self.tau.tolist(), "note": self.note}
+
+
+@dataclass
+class FrictionSelection:
+    """Outcome of :func:`select_friction`: every fitted candidate and the choice (least BIC)."""
+
+    candidates: list[FrictionCandidate]
+    choice: FrictionCandidate
+    correlation_time: float  # samples per independent residual used for every BIC (the best fit's)
+    elapsed_s: float
+
+    def to_dict(self) -> dict:
+        return {"candidates": [c.to_dict() for c in self.candidates], "choice": self.choice.to_dict(),
+                "correlation_time": self.correlation_time, "elapsed_s": self.elapsed_s}
+
+
+def friction_variants(scenario, name: str) -> list[str]:
+    """The contact modes of ``name``'s angle (``name`` first): the modes geometry cannot tell from it."""
+    mode = scenario.modes[name]
+    same = [m.name for m in scenario.modes.values()
+            if m.contact and m.name != name and abs(m.angle - mode.angle) < 1e-9 and m.friction != mode.friction]
+    return [name, *same]
+
+
+def has_friction_variants(scenario) -> bool:
+    """Whether some contact modes of the scenario share an angle and differ in friction."""
+    return any(len(friction_variants(scenario, m.name)) > 1 for m in scenario.modes.values() if m.contact)
+
+
+def assignments(scenario, labels, max_assignments: int = 8) -> list[tuple[str, ...]]:
+    """Sequences with each geometric segment's mode (``labels``) replaced by one of its friction variants: all
+    of them when there are at most ``max_assignments``, else ``labels`` and every single-segment substitution.
+    Adjacent segments are of different angles, so every sequence keeps consecutive modes distinct."""
+    variants = [friction_variants(scenario, name) for name in labels]
+    if math.prod(len(v) for v in variants) <= max_assignments:
+        return [tuple(s) for s in itertools.product(*variants)]
+    out = [tuple(labels)]
+    for j, v in enumerate(variants):
+        out += [tuple(labels[:j]) + (alt,) + tuple(labels[j + 1:]) for alt in v[1:]]
+    return out
+
+
+def insertions(scenario, sequence) -> list[tuple[tuple[str, ...], int]]:
+    """``(sequence with one friction change, index of the inserted transition)`` for every segment and every
+    other friction variant of its class, in either direction (``a -> b`` and ``b -> a`` for a segment of ``a``)."""
+    out = []
+    for j, a in enumerate(sequence):
+        for b in friction_variants(scenario, a)[1:]:
+            for pair in ((a, b), (b, a)):
+                seq = tuple(sequence[:j]) + pair + tuple(sequence[j + 1:])
+                if all(x != y for x, y in itertools.pairwise(seq)):
+                    out.append((seq, j))
+    return out
+
+
+def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step: float = 0.005,
+                    edge: float = 0.02, tol: float = 1e-4, max_iter: int = 25,
+                    max_assignments: int = 8) -> FrictionSelection:
+    """Choose each geometric segment's friction and at most one friction change, by BIC over localized fits.
+
+    ``labels``: the geometric stage's mode per segment; ``corner_tau``: its corner times (finite).  Each
+    candidate is fitted by :func:`~featloc.estimation.localization.localize` (``tol``, ``max_iter``, the kink
+    corner model, as the model-order selection) and scored by ``bic(cost, K (1 + n), ...)`` with one correlation
+    time for all, the best fit's.  See the module docstring for the candidates and the identifiability rule.
+    Raises :class:`DetectionError` when no candidate could be fitted."""
+    start = time.perf_counter()
+    labels = tuple(labels)
+    corner_tau = np.asarray(corner_tau, float).ravel()
+    if corner_tau.size != len(labels) - 1 or not np.all(np.isfinite(corner_tau)):
+        raise DetectionError(f"select_friction needs {len(labels) - 1} finite corner times, got {corner_tau}")
+    t = np.asarray(reference.samples.t, float)
+    dt = float(np.median(np.diff(t)))
+    m = reference.n
+    sigma = float(reference.smoothing_sigma)
+    fits: list[tuple[tuple[str, ...], int | None, LocalizationResult, str]] = []
+
+    def fit(seq, inserted, tau0, delta0, note) -> None:
+        try:
+            res = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=1, tol=tol,
+                           max_iter=max_iter, convex="kink")
+        except ValueError:
+            return
+        if np.isfinite(res.cost) and res.trajectory is not None:
+            fits.append((seq, inserted, res, note))
+
+    delta_c = initial_delta(reference, corner_tau, 5 * dt) if corner_tau.size else np.zeros((0, m))
+    for seq in assignments(scenario, labels, max_assignments):
+        fit(seq, None, corner_tau, delta_c, "geometric corners")
+    if not fits:
+        raise DetectionError("no friction assignment of the geometric segments could be fitted")
+    base = min(fits, key=lambda f: f[2].cost)
+    bounds = np.concatenate(([t[0]], np.asarray(base[2].tau, float), [t[-1]]))
+    for seq, j in insertions(scenario, base[0]):
+        lo, hi = bounds[j] + edge, bounds[j + 1] - edge
+        grid = np.arange(lo, hi, grid_step)
+        starts = {f"{g:.3f} s": np.insert(base[2].tau, j, g) for g in grid}
+        if not starts:
+            continue
+        try:
+            tau0, delta0, label = best_start(scenario, reference, seq, starts)
+        except DetectionError:
+            continue
+        fit(seq, j, tau0, delta0, f"friction change from the grid time {label}")
+    c = float(min(fits, key=lambda f: f[2].cost)[2].residual_correlation_time)
+    candidates = []
+    for seq, inserted, res, note in fits:
+        score = bic(res.cost, (len(seq) - 1) * (1 + m), reference, sigma, c)
+        if inserted is not None:
+            tau = np.asarray(res.tau, float)
+            edges = np.concatenate(([t[0]], tau, [t[-1]]))
+            gap = min(tau[inserted] - edges[inserted], edges[inserted + 2] - tau[inserted])
+            if gap < c * dt:  # less than one independent residual on a side: not identifiable
+                score = math.inf
+                note += (f"; {gap * 1e3:.1f} ms from the segment's end, under one correlation time "
+                         f"({c * dt * 1e3:.1f} ms)")
+        candidates.append(FrictionCandidate(seq, inserted, float(res.cost), float(score), bool(res.converged),
+                                            np.asarray(res.tau, float), note, res))
+    choice = min(candidates, key=lambda cand: cand.bic)
+    if not math.isfinite(choice.bic):
+        choice = min((cand for cand in candidates if cand.inserted is None), key=lambda cand: cand.cost)
+    return FrictionSelection(candidates, choice, c, time.perf_counter() - start)
