@@ -190,8 +190,8 @@ def test_a_failed_relaxation_with_a_given_sequence_falls_back_to_scored_starts(m
     assert np.all(np.abs(res.localization.tau - truth.tau) < 5e-3), (res.localization.tau, truth.tau)
     # the even grid of candidate times is what finds it: the guesses alone start (and end) far off
     assert abs(detect(sc, trace, refine=False).localization.tau[0] - 0.29) > 0.05
-    with pytest.raises(RelaxationError):
-        detect(sc.replace(sequence=None), trace)
+    with pytest.raises(RelaxationError):  # with no sequence nothing else proposes one to the relaxation
+        detect(sc.replace(sequence=None), trace, method="relaxation")
 
 
 def test_geometry_blind_cases_use_the_relaxation(ledge):

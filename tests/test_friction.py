@@ -1,0 +1,91 @@
+"""Friction with no sequence given (featloc.detection.friction): the candidates, and the selection by localized
+fits and BIC on featloc's own friction-change traces, with and without a change."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from conftest import LEDGE
+
+import featloc
+from featloc.detection import DetectionError, detect
+from featloc.detection.detector import detection_reference
+from featloc.detection.friction import (
+    assignments,
+    friction_variants,
+    has_friction_variants,
+    insertions,
+    select_friction,
+)
+from featloc.simulation.simulate import simulate_trace
+
+FRICTION = LEDGE.parent / "surfaces" / "friction_finger3r.toml"
+
+
+@pytest.fixture(scope="module")
+def friction():
+    """flat, smooth (mu 0.1) -> rough (mu 0.4), the sequence not given."""
+    return featloc.load_scenario(FRICTION).with_sequence(None)
+
+
+def test_candidates(friction, ledge):
+    assert friction_variants(friction, "smooth") == ["smooth", "rough"]
+    assert friction_variants(friction, "rough") == ["rough", "smooth"]
+    assert has_friction_variants(friction) and not has_friction_variants(ledge)
+    assert friction_variants(ledge, "slope") == ["slope"]  # another angle is no variant
+    assert sorted(assignments(friction, ("smooth",))) == [("rough",), ("smooth",)]
+    assert assignments(ledge, ("flat", "slope", "flat")) == [("flat", "slope", "flat")]
+    assert sorted(insertions(friction, ("rough",))) == [(("rough", "smooth"), 0), (("smooth", "rough"), 0)]
+    assert insertions(ledge, ("flat", "slope", "flat")) == []
+    # past max_assignments: the labels and each single-segment substitution only
+    assert assignments(friction, ("smooth",), max_assignments=1) == [("smooth",), ("rough",)]
+
+
+@pytest.mark.parametrize("tau", [0.19, 0.25])
+def test_a_friction_change_is_found_and_timed(friction, tau):
+    """No sequence: detection goes to the friction selection (no relaxation), finds smooth -> rough and times it."""
+    trace, truth = simulate_trace(featloc.load_scenario(FRICTION), [tau], noise=0.005, seed=3)
+    res = detect(friction, trace)
+    assert res.method == "friction" and res.relaxation is None and res.geometry is not None
+    assert res.sequence == ("smooth", "rough") and not res.sequence_given
+    assert abs(res.tau0[0] - tau) < 8e-3, res.tau0  # 0.9 and 4.4 ms here (benchmarks/friction_detection.py)
+    loc = res.localization
+    assert loc.converged, loc.reason
+    assert abs(loc.features[0].time - tau) < 8e-3 and loc.features[0].time_std > 0
+    sel = res.friction
+    assert sel.choice.inserted == 0 and len(sel.candidates) == 4
+    one = [c for c in sel.candidates if c.inserted is None]
+    assert sel.choice.bic < min(c.bic for c in one)  # the change pays for its parameters
+    assert res.to_dict()["friction"]["choice"]["sequence"] == ["smooth", "rough"]
+
+
+@pytest.mark.parametrize("mode", ["smooth", "rough"])
+def test_no_change_is_no_change(friction, mode):
+    """A trace on one friction all along: no change, and the right friction."""
+    trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [], sequence=(mode,), noise=0.005, seed=4)
+    res = detect(friction, trace, localize_result=False)
+    assert res.method == "friction" and res.sequence == (mode,), [c.to_dict() for c in res.friction.candidates]
+
+
+def test_a_change_at_the_end_is_not_identifiable(friction):
+    """A change fitted within one residual correlation time of the trace's end has too few independent samples
+    after it: BIC = +inf, and the choice is a candidate without it."""
+    trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [0.372], noise=0.005, seed=5)
+    sc = friction
+    ref = detection_reference(sc, trace)
+    sel = select_friction(sc, trace, ("smooth",), [], ref)
+    dt = float(np.median(np.diff(ref.samples.t)))
+    for c in sel.candidates:
+        if c.inserted is not None and min(c.tau[0] - ref.t0, ref.tf - c.tau[0]) < sel.correlation_time * dt:
+            assert c.bic == np.inf and "correlation time" in c.note
+    assert np.isfinite(sel.choice.bic) or sel.choice.inserted is None
+    assert sel.choice.inserted is None or min(sel.choice.tau[0] - ref.t0, ref.tf - sel.choice.tau[0]) \
+        >= sel.correlation_time * dt
+
+
+def test_bad_calls(friction):
+    trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [0.2])
+    with pytest.raises(DetectionError, match="chooses the sequence"):
+        detect(featloc.load_scenario(FRICTION), trace, method="friction")
+    with pytest.raises(DetectionError, match="finite corner times"):
+        select_friction(friction, trace, ("smooth", "rough"), [np.nan], detection_reference(friction, trace))
