@@ -89,3 +89,23 @@ def test_bad_calls(friction):
         detect(featloc.load_scenario(FRICTION), trace, method="friction")
     with pytest.raises(DetectionError, match="finite corner times"):
         select_friction(friction, trace, ("smooth", "rough"), [np.nan], detection_reference(friction, trace))
+
+
+def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys):
+    from featloc.cli.main import main
+    from featloc.io.files import write_trace
+
+    text = FRICTION.read_text().replace('sequence = ["smooth", "rough"]\n', "")
+    text = text.replace('desired = "', f'desired = "{FRICTION.parent}/')
+    (tmp_path / "open.toml").write_text(text)
+    trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [0.19], noise=0.005, seed=3)
+    write_trace(tmp_path / "trace.csv", trace)
+    out = tmp_path / "det.json"
+    assert main(["detect", str(tmp_path / "open.toml"), str(tmp_path / "trace.csv"), "--json", str(out)]) == 0
+    printed = capsys.readouterr().out
+    assert "friction: 4 hypotheses fitted" in printed and "(friction change): localization" in printed
+    import json
+
+    doc = json.loads(out.read_text())
+    assert doc["method"] == "friction" and doc["sequence"] == ["smooth", "rough"]
+    assert abs(doc["tau"][0] - 0.19) < 8e-3 and doc["friction"]["choice"]["inserted"] == 0

@@ -28,6 +28,11 @@ def cmd_detect(args) -> int:
     if geo is not None:
         print(f"geometric stage: {len(geo.lines)} segments, {len(geo.tau)} corners ({geo.elapsed:.2f} s), path noise "
               f"{geo.noise_sigma * 1e3:.3g} mm, smoothing {geo.smoothing_sigma:g} samples")
+    if res.friction is not None:
+        sel = res.friction
+        ranked = sorted(sel.candidates, key=lambda c: c.bic)
+        print(f"friction: {len(ranked)} hypotheses fitted ({sel.elapsed_s:.1f} s), by BIC: "
+              + "; ".join(f"{' -> '.join(c.sequence)} {c.bic:.1f}" for c in ranked))
     print(f"hypothesis: sequence {' -> '.join(res.sequence)}{' (given)' if res.sequence_given else ''}, "
           f"tau0 = {[round(float(x), 4) for x in res.tau0]}")
     loc = res.localization

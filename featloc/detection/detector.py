@@ -342,14 +342,17 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
                        **dict(localize_options or {}))
         corners = [k for k in range(len(seq) - 1) if k != chosen.inserted]
         if len(loc.features) == len(seq) - 1:
-            sub, result.choice = with_geometry(dataclasses.replace(loc, features=[loc.features[k] for k in corners]),
-                                               geo)
-            merged = list(loc.features)
-            for k, f in zip(corners, sub.features, strict=True):
-                merged[k] = f
-            loc.features = merged
+            parts = []
+            if corners:
+                sub, how = with_geometry(dataclasses.replace(loc, features=[loc.features[k] for k in corners]), geo)
+                merged = list(loc.features)
+                for k, f in zip(corners, sub.features, strict=True):
+                    merged[k] = f
+                loc.features = merged
+                parts.append(f"corners: {how}")
             if chosen.inserted is not None:
-                result.choice += f"; feature {chosen.inserted + 1} (friction change): localization"
+                parts.append(f"feature {chosen.inserted + 1} (friction change): localization")
+            result.choice = "; ".join(parts)
         result.localization = loc
     result.elapsed_s = time.perf_counter() - start
     return result
