@@ -78,6 +78,7 @@ def _types(scenario, seq):
 
 def main(argv=None) -> None:
     from featloc.detection import DetectionError, detect
+    from featloc.detection.relaxation import RelaxationError
 
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--traces", type=Path, default=DEFAULT_TRACES)
@@ -94,7 +95,7 @@ def main(argv=None) -> None:
                 res = detect(sc, trace, method=method, localize_result=False)
                 seq = tuple(res.sequence)
                 tau = np.asarray(res.start_tau0 if res.start_tau0 is not None else res.tau0, float)
-            except DetectionError as exc:
+            except (DetectionError, RelaxationError) as exc:  # counted as a wrong sequence
                 seq, tau = (), np.zeros(0)
                 print(f"  {label}: {method} failed: {exc}")
             el = time.perf_counter() - t1
