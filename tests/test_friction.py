@@ -109,3 +109,32 @@ def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys
     doc = json.loads(out.read_text())
     assert doc["method"] == "friction" and doc["sequence"] == ["smooth", "rough"]
     assert abs(doc["tau"][0] - 0.19) < 8e-3 and doc["friction"]["choice"]["inserted"] == 0
+
+
+def test_time_profile_and_widened_standard_errors(friction):
+    """The likelihood-ratio interval of a friction change's time: narrow and around the truth where the change
+    is in the data; wide where it is not (a change forced on a trace without one), and the reported standard
+    errors widened to it."""
+    from featloc.detection.friction import profile_friction_changes, time_profile
+    from featloc.estimation.localization import localize
+
+    given = featloc.load_scenario(FRICTION)
+    trace, _ = simulate_trace(given, [0.22], noise=0.005, seed=7)
+    res = detect(given, trace)
+    ref = detection_reference(given, trace)
+    lo, hi, times, lr = time_profile(given, ref, given.sequence, res.localization.tau, 0,
+                                     res.localization.residual_correlation_time)
+    assert lo <= 0.22 <= hi and hi - lo < 0.02, (lo, hi)
+    assert times.size == lr.size > 100 and lr.min() == 0.0 and lr.max() > 100
+    assert "cost profile" in res.choice
+
+    flat, _ = simulate_trace(given, [], sequence=("smooth",), noise=0.005, seed=8)
+    ref = detection_reference(given, flat)
+    loc = localize(given, flat, [0.2], sequence=("smooth", "rough"), reference=ref)
+    before = loc.features[0]
+    done = profile_friction_changes(given, ref, loc)
+    assert len(done) == 1 and done[0][2] - done[0][1] > 0.05, done
+    after = loc.features[0]
+    assert after.time_std >= (done[0][2] - done[0][1]) / 3.92 - 1e-12 and after.time_std > 2 * before.time_std
+    assert np.all(after.position_std >= before.position_std) and after.position_std[0] > 2 * before.position_std[0]
+    assert after.time == before.time and np.array_equal(after.position, before.position)

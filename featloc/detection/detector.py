@@ -31,7 +31,7 @@ import time
 
 import numpy as np
 
-from featloc.detection.friction import has_friction_variants, select_friction
+from featloc.detection.friction import has_friction_variants, profile_friction_changes, select_friction
 from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     EDGE,
@@ -210,6 +210,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                     result.start = f"{label} (the cheaper start's fit did not converge)"
                 if res.converged:
                     break
+        _profile(scenario, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -232,8 +233,21 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
     if localize_result:
         result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
                                        substeps=substeps, **dict(localize_options or {}))
+        _profile(scenario, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
+
+
+def _profile(scenario, reference, result: DetectionResult) -> None:
+    """Each friction change's standard errors widened to its cost profile's interval
+    (:func:`~featloc.detection.friction.profile_friction_changes`), said in ``result.choice``."""
+    if result.localization is None:
+        return
+    done = profile_friction_changes(scenario, reference, result.localization)
+    if done:
+        note = "; ".join(f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
+                         f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in done)
+        result.choice = f"{result.choice}; {note}" if result.choice else note
 
 
 def _unrelaxed_result(scenario, reference, seq, tau0, delta0, switch_times, **fields) -> DetectionResult:
@@ -354,6 +368,7 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
                 parts.append(f"feature {chosen.inserted + 1} (friction change): localization")
             result.choice = "; ".join(parts)
         result.localization = loc
+        _profile(scenario, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
 

@@ -22,6 +22,7 @@ identifiable and gets BIC = +inf.
 
 from __future__ import annotations
 
+import dataclasses
 import itertools
 import math
 import time
@@ -29,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from featloc.detection.hypotheses import best_start
+from featloc.detection.hypotheses import best_start, start_costs
 from featloc.detection.results import DetectionError
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import initial_delta
@@ -175,3 +176,73 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
     if not math.isfinite(choice.bic):
         choice = min((cand for cand in candidates if cand.inserted is None), key=lambda cand: cand.cost)
     return FrictionSelection(candidates, choice, c, time.perf_counter() - start)
+
+
+CHI2_95 = 3.841
+"""The 95 % quantile of chi-square with one degree of freedom: the likelihood-ratio interval's threshold."""
+
+
+def is_friction_change(scenario, a: str, b: str) -> bool:
+    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction."""
+    ma, mb = scenario.modes[a], scenario.modes[b]
+    return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
+
+
+def time_profile(scenario, reference, sequence, tau, index: int, correlation_time: float, *, step: float = 0.002,
+                 edge: float = 0.02) -> tuple[float, float, np.ndarray, np.ndarray]:
+    """Likelihood-ratio interval (95 %) of impulse ``index``'s time, the others held at ``tau``:
+    ``(lo, hi, times, n_eff ln(J / J_min))`` over a grid of ``step`` between its neighbours (``edge`` from the
+    trace's ends), ``J`` the plastic-impact cost (one simulation each, :func:`start_costs`) and ``n_eff`` the
+    effective number of residuals for ``correlation_time`` (:func:`~featloc.estimation.statistics.bic_terms`).
+
+    A friction change has no impulse, so the Hessian's curvature at the fit says little: where the change is
+    hardly in the data the cost is nearly flat over a wide span with a local minimum at the fit (seen: MuJoCo
+    traces at sigma >= 0.02, Hessian SEs of 3-6 ms under errors of 117-208 ms; the profile's interval was
+    160-386 ms wide there)."""
+    from featloc.estimation.statistics import bic_terms
+
+    tau = np.asarray(tau, float).ravel()
+    t = np.asarray(reference.samples.t, float)
+    lo_b = tau[index - 1] if index > 0 else t[0] + edge
+    hi_b = tau[index + 1] if index + 1 < tau.size else t[-1] - edge
+    grid = np.arange(lo_b + step, hi_b, step)
+    costs = start_costs(scenario, reference, sequence,
+                        {i: np.concatenate((tau[:index], [g], tau[index + 1:])) for i, g in enumerate(grid)})
+    if not costs:
+        return math.nan, math.nan, np.zeros(0), np.zeros(0)
+    times = np.array([grid[i] for i in costs])
+    J = np.array([c[0] for c in costs.values()])
+    _, n_eff, _ = bic_terms(reference, float(reference.smoothing_sigma), correlation_time)
+    lr = n_eff * np.log(np.maximum(J, 1e-300) / max(J.min(), 1e-300))
+    inside = times[lr <= CHI2_95]
+    return float(inside.min()), float(inside.max()), times, lr
+
+
+def profile_friction_changes(scenario, reference, result: LocalizationResult) -> list[tuple[int, float, float]]:
+    """Widen each friction change's time and position standard errors to at least its profile interval's
+    (:func:`time_profile`: half its width over 1.96; the position's from the measured tip path at the interval's
+    ends), in place.  Returns ``(feature index, lo, hi)`` for each friction change profiled."""
+    seq = tuple(result.sequence)
+    if len(result.features) != len(seq) - 1 or not np.all(np.isfinite(result.tau)):
+        return []
+    robot = scenario.robot
+    out = []
+    feats = list(result.features)
+    for k, f in enumerate(feats):
+        if not is_friction_change(scenario, seq[k], seq[k + 1]):
+            continue
+        lo, hi, _, _ = time_profile(scenario, reference, seq, result.tau, k,
+                                    float(result.residual_correlation_time))
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            continue
+        # the fit's own time may lie outside the grid's interval by up to a step: the interval covers it too
+        lo, hi = min(lo, f.time), max(hi, f.time)
+        sd = max(float(f.time_std) if math.isfinite(f.time_std) else 0.0, (hi - lo) / (2 * 1.96))
+        ends = [robot.tip_position(np.asarray(reference.q(float(np.clip(x, reference.t0, reference.tf))), float))
+                for x in (lo, hi)]
+        span = np.abs(ends[1] - ends[0])[[0, 2]] / (2 * 1.96)
+        pos_sd = np.fmax(np.where(np.isfinite(f.position_std), f.position_std, 0.0), span)
+        feats[k] = dataclasses.replace(f, time_std=float(sd), position_std=pos_sd)
+        out.append((k, lo, hi))
+    result.features = feats
+    return out

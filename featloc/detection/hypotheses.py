@@ -312,14 +312,16 @@ def best_start(scenario, reference, sequence, starts: dict) -> tuple[np.ndarray,
     return scored_start(scenario, reference, sequence, starts)[1:]
 
 
-def scored_start(scenario, reference, sequence, starts: dict) -> tuple[float, np.ndarray, np.ndarray, str]:
-    """:func:`best_start` with its plastic-impact cost first."""
+def start_costs(scenario, reference, sequence, starts: dict) -> dict[str, tuple[float, np.ndarray, np.ndarray]]:
+    """The plastic-impact cost of each feasible first guess of ``starts`` (name -> tau; one simulation each):
+    name -> ``(cost, tau, delta0)``.  Infeasible guesses (out of order, outside the horizon, diverging) are left
+    out."""
     from featloc.estimation.problem import build_problem
     from featloc.model.hybrid import simulate
 
     problem = build_problem(scenario, reference, tuple(sequence), substeps=1)
     K, (t0, tf) = problem.K, (problem.grid[0], problem.grid[-1])
-    best = None
+    out = {}
     for name, tau in starts.items():
         tau = np.asarray(tau, float).ravel()
         if tau.size != K or np.any(np.diff(tau) <= 0) or (K and (tau[0] <= t0 or tau[-1] >= tf)):
@@ -329,8 +331,15 @@ def scored_start(scenario, reference, sequence, starts: dict) -> tuple[float, np
                             problem.weights)
         except (ValueError, FloatingPointError):
             continue
-        if np.isfinite(traj.cost) and (best is None or traj.cost < best[0]):
-            best = (float(traj.cost), tau, np.asarray(traj.delta, float).reshape(K, problem.m), name)
-    if best is None:
+        if np.isfinite(traj.cost):
+            out[name] = (float(traj.cost), tau, np.asarray(traj.delta, float).reshape(K, problem.m))
+    return out
+
+
+def scored_start(scenario, reference, sequence, starts: dict) -> tuple[float, np.ndarray, np.ndarray, str]:
+    """:func:`best_start` with its plastic-impact cost first."""
+    costs = start_costs(scenario, reference, sequence, starts)
+    if not costs:
         raise DetectionError(f"no feasible first guess among {sorted(starts)} for {' -> '.join(sequence)}")
-    return best
+    name = min(costs, key=lambda k: costs[k][0])  # the first of equal costs, in the order of ``starts``
+    return (*costs[name], name)
