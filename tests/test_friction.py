@@ -52,6 +52,11 @@ def test_a_friction_change_is_found_and_timed(friction, tau):
     loc = res.localization
     assert loc.converged, loc.reason
     assert abs(loc.features[0].time - tau) < 8e-3 and loc.features[0].time_std > 0
+    # on the reconstructed surface: the measured tip centre projected onto the segment's contact line
+    assert "position on the reconstructed surface" in res.choice
+    assert np.linalg.norm(loc.features[0].position - truth.positions[0]) < 1e-3, loc.features[0].position
+    assert abs(loc.features[0].position[1] - truth.positions[0][1]) < 1e-4
+    assert loc.features[0].position_std[0] > 10 * loc.features[0].position_std[1]  # along the surface, not across
     sel = res.friction
     assert sel.choice.inserted == 0 and len(sel.candidates) == 4
     one = [c for c in sel.candidates if c.inserted is None]
@@ -103,7 +108,7 @@ def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys
     out = tmp_path / "det.json"
     assert main(["detect", str(tmp_path / "open.toml"), str(tmp_path / "trace.csv"), "--json", str(out)]) == 0
     printed = capsys.readouterr().out
-    assert "friction: 4 hypotheses fitted" in printed and "(friction change): localization" in printed
+    assert "friction: 4 hypotheses fitted" in printed and "(friction change): time from the localization" in printed
     import json
 
     doc = json.loads(out.read_text())

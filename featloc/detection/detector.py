@@ -31,7 +31,13 @@ import time
 
 import numpy as np
 
-from featloc.detection.friction import has_friction_variants, profile_friction_changes, select_friction
+from featloc.detection.friction import (
+    has_friction_variants,
+    is_friction_change,
+    profile_friction_changes,
+    reconstructed_friction_positions,
+    select_friction,
+)
 from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     EDGE,
@@ -210,7 +216,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                     result.start = f"{label} (the cheaper start's fit did not converge)"
                 if res.converged:
                     break
-        _profile(scenario, reference, result)
+        _friction_features(scenario, trace, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -233,21 +239,33 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
     if localize_result:
         result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
                                        substeps=substeps, **dict(localize_options or {}))
-        _profile(scenario, reference, result)
+        _friction_features(scenario, trace, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
 
 
-def _profile(scenario, reference, result: DetectionResult) -> None:
-    """Each friction change's standard errors widened to its cost profile's interval
-    (:func:`~featloc.detection.friction.profile_friction_changes`), said in ``result.choice``."""
-    if result.localization is None:
+def _friction_features(scenario, trace, reference, result: DetectionResult, geometry=None) -> None:
+    """The friction changes of ``result.localization``: positions on the reconstructed surface where the whole
+    tip path is measured (:func:`~featloc.detection.friction.reconstructed_friction_positions`; ``geometry``, or a
+    geometric fit of the result's sequence), standard errors widened to the cost profile's interval
+    (:func:`~featloc.detection.friction.profile_friction_changes`); both said in ``result.choice``."""
+    loc = result.localization
+    seq = tuple(result.sequence)
+    if loc is None or not any(is_friction_change(scenario, a, b) for a, b in zip(seq[:-1], seq[1:], strict=True)):
         return
-    done = profile_friction_changes(scenario, reference, result.localization)
-    if done:
-        note = "; ".join(f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
-                         f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in done)
-        result.choice = f"{result.choice}; {note}" if result.choice else note
+    notes = []
+    if geometry is None and not partial_kinematics(scenario):
+        try:
+            geometry = fit_geometry(scenario, trace, sequence=seq)
+        except GeometricError:
+            geometry = None
+    if not partial_kinematics(scenario):
+        placed = reconstructed_friction_positions(scenario, reference, loc, geometry)
+        notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
+    notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
+              f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc)]
+    if notes:
+        result.choice = "; ".join([result.choice, *notes] if result.choice else notes)
 
 
 def _unrelaxed_result(scenario, reference, seq, tau0, delta0, switch_times, **fields) -> DetectionResult:
@@ -365,10 +383,10 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
                 loc.features = merged
                 parts.append(f"corners: {how}")
             if chosen.inserted is not None:
-                parts.append(f"feature {chosen.inserted + 1} (friction change): localization")
+                parts.append(f"feature {chosen.inserted + 1} (friction change): time from the localization")
             result.choice = "; ".join(parts)
         result.localization = loc
-        _profile(scenario, reference, result)
+        _friction_features(scenario, trace, reference, result)
     result.elapsed_s = time.perf_counter() - start
     return result
 
