@@ -130,7 +130,11 @@ def test_time_profile_and_widened_standard_errors(friction):
     lo, hi, times, lr = time_profile(given, ref, given.sequence, res.localization.tau, 0,
                                      res.localization.residual_correlation_time)
     assert lo <= 0.22 <= hi and hi - lo < 0.02, (lo, hi)
-    assert times.size == lr.size > 100 and lr.min() == 0.0 and lr.max() > 100
+    assert times.size == lr.size > 60 and lr.min() == 0.0 and lr.max() > 100
+    # every 5 ms, and every 1 ms next to the minimum and the interval's ends
+    assert np.all(np.diff(times) > 0) and np.diff(times).max() < 0.0051 and np.diff(times).min() < 0.0011
+    t_min = times[np.argmin(lr)]
+    assert np.all(np.diff(times[(times > t_min - 0.004) & (times < t_min + 0.004)]) < 0.0011)
     assert "cost profile" in res.choice
 
     flat, _ = simulate_trace(given, [], sequence=("smooth",), noise=0.005, seed=8)

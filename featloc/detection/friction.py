@@ -188,12 +188,13 @@ def is_friction_change(scenario, a: str, b: str) -> bool:
     return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
 
 
-def time_profile(scenario, reference, sequence, tau, index: int, correlation_time: float, *, step: float = 0.002,
-                 edge: float = 0.02) -> tuple[float, float, np.ndarray, np.ndarray]:
+def time_profile(scenario, reference, sequence, tau, index: int, correlation_time: float, *, step: float = 0.005,
+                 fine: float = 0.001, edge: float = 0.02) -> tuple[float, float, np.ndarray, np.ndarray]:
     """Likelihood-ratio interval (95 %) of impulse ``index``'s time, the others held at ``tau``:
-    ``(lo, hi, times, n_eff ln(J / J_min))`` over a grid of ``step`` between its neighbours (``edge`` from the
-    trace's ends), ``J`` the plastic-impact cost (one simulation each, :func:`start_costs`) and ``n_eff`` the
-    effective number of residuals for ``correlation_time`` (:func:`~featloc.estimation.statistics.bic_terms`).
+    ``(lo, hi, times, n_eff ln(J / J_min))`` between its neighbours (``edge`` from the trace's ends), ``J`` the
+    plastic-impact cost (one simulation each, :func:`start_costs`) and ``n_eff`` the effective number of
+    residuals for ``correlation_time`` (:func:`~featloc.estimation.statistics.bic_terms`).  The cost is scanned
+    every ``step``, then every ``fine`` around the minimum and across each end of the interval.
 
     A friction change has no impulse, so the Hessian's curvature at the fit says little: where the change is
     hardly in the data the cost is nearly flat over a wide span with a local minimum at the fit (seen: MuJoCo
@@ -205,15 +206,34 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
     t = np.asarray(reference.samples.t, float)
     lo_b = tau[index - 1] if index > 0 else t[0] + edge
     hi_b = tau[index + 1] if index + 1 < tau.size else t[-1] - edge
-    grid = np.arange(lo_b + step, hi_b, step)
-    costs = start_costs(scenario, reference, sequence,
-                        {i: np.concatenate((tau[:index], [g], tau[index + 1:])) for i, g in enumerate(grid)})
-    if not costs:
-        return math.nan, math.nan, np.zeros(0), np.zeros(0)
-    times = np.array([grid[i] for i in costs])
-    J = np.array([c[0] for c in costs.values()])
     _, n_eff, _ = bic_terms(reference, float(reference.smoothing_sigma), correlation_time)
-    lr = n_eff * np.log(np.maximum(J, 1e-300) / max(J.min(), 1e-300))
+    scanned: dict[float, float] = {}
+
+    def scan(times) -> None:
+        new = [float(g) for g in times if lo_b < g < hi_b and float(g) not in scanned]
+        costs = start_costs(scenario, reference, sequence,
+                            {i: np.concatenate((tau[:index], [g], tau[index + 1:])) for i, g in enumerate(new)})
+        for i, g in enumerate(new):
+            scanned[g] = costs[i][0] if i in costs else math.inf
+
+    def profile():
+        times = np.array(sorted(scanned))
+        J = np.array([scanned[g] for g in times])
+        ok = np.isfinite(J)
+        lr = np.full(J.shape, math.inf)
+        if np.any(ok):
+            lr[ok] = n_eff * np.log(np.maximum(J[ok], 1e-300) / max(J[ok].min(), 1e-300))
+        return times, lr
+
+    scan(np.arange(lo_b + step, hi_b, step))
+    times, lr = profile()
+    if not np.any(np.isfinite(lr)):
+        return math.nan, math.nan, times, lr
+    inside = np.flatnonzero(lr <= CHI2_95)
+    i_min, i_lo, i_hi = int(np.argmin(lr)), int(inside.min()), int(inside.max())
+    for i in {i_min, i_lo, i_hi}:  # the coarse cells next to the minimum and to each end, finely
+        scan(np.arange(times[max(i - 1, 0)], times[min(i + 1, times.size - 1)] + 0.5 * fine, fine))
+    times, lr = profile()
     inside = times[lr <= CHI2_95]
     return float(inside.min()), float(inside.max()), times, lr
 
