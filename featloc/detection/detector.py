@@ -216,7 +216,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                     result.start = f"{label} (the cheaper start's fit did not converge)"
                 if res.converged:
                     break
-        _friction_features(scenario, trace, reference, result)
+        _friction_features(scenario, trace, reference, result, geometry_options=geometry_options)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -244,22 +244,24 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
     return result
 
 
-def _friction_features(scenario, trace, reference, result: DetectionResult, geometry=None) -> None:
+def _friction_features(scenario, trace, reference, result: DetectionResult, geometry=None,
+                       geometry_options: dict | None = None) -> None:
     """The friction changes of ``result.localization``: positions on the reconstructed surface where the whole
     tip path is measured (:func:`~featloc.detection.friction.reconstructed_friction_positions`; ``geometry``, or a
-    geometric fit of the result's sequence), standard errors widened to the cost profile's interval
-    (:func:`~featloc.detection.friction.profile_friction_changes`); both said in ``result.choice``."""
+    geometric fit of the result's sequence with ``geometry_options``), standard errors widened to the cost
+    profile's interval (:func:`~featloc.detection.friction.profile_friction_changes`); both said in
+    ``result.choice``."""
     loc = result.localization
     seq = tuple(result.sequence)
-    if loc is None or not any(is_friction_change(scenario, a, b) for a, b in zip(seq[:-1], seq[1:], strict=True)):
+    if loc is None or not _has_friction_change(scenario, seq):
         return
     notes = []
-    if geometry is None and not partial_kinematics(scenario):
-        try:
-            geometry = fit_geometry(scenario, trace, sequence=seq)
-        except GeometricError:
-            geometry = None
     if not partial_kinematics(scenario):
+        if geometry is None:
+            try:
+                geometry = fit_geometry(scenario, trace, sequence=seq, **dict(geometry_options or {}))
+            except GeometricError:
+                geometry = None
         placed = reconstructed_friction_positions(scenario, reference, loc, geometry)
         notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
     notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
@@ -297,14 +299,13 @@ def geometry_blind(scenario, sequence) -> bool:
     if partial_kinematics(scenario):
         return True
     if sequence is not None:
-        angles = [scenario.modes[name].angle for name in sequence]
-        frictions = [scenario.modes[name].friction for name in sequence]
-        return any(abs(a - b) < 1e-9 and fa != fb for a, b, fa, fb in
-                   zip(angles[:-1], angles[1:], frictions[:-1], frictions[1:], strict=False))
+        return _has_friction_change(scenario, sequence)
     # no sequence: modes of one angle told apart by their friction could follow each other unseen
-    modes = list(scenario.modes.values())
-    return any(abs(a.angle - b.angle) < 1e-9 and a.friction != b.friction
-               for i, a in enumerate(modes) for b in modes[i + 1:])
+    return has_friction_variants(scenario)
+
+
+def _has_friction_change(scenario, sequence) -> bool:
+    return any(is_friction_change(scenario, a, b) for a, b in zip(sequence[:-1], sequence[1:], strict=True))
 
 
 def _geometric_detection(scenario, trace, given, reference, localize_result: bool, substeps: int,
@@ -356,7 +357,8 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
     """:func:`detect` with no sequence for a scenario whose modes include friction variants of one angle: the
     geometric stage's segments, then each segment's friction and at most one friction change by
     :func:`~featloc.detection.friction.select_friction`.  The corners' positions (and times, where the model
-    fit agrees) come from the reconstruction as in the geometric path; a friction change's from the model fit."""
+    fit agrees) come from the reconstruction as in the geometric path; a friction change's time from the model
+    fit, its position from the reconstruction (:func:`_friction_features`)."""
     try:
         geo = fit_geometry(scenario, trace, sequence=None, **dict(geometry_options or {}))
     except GeometricError as exc:
@@ -386,7 +388,7 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
                 parts.append(f"feature {chosen.inserted + 1} (friction change): time from the localization")
             result.choice = "; ".join(parts)
         result.localization = loc
-        _friction_features(scenario, trace, reference, result)
+        _friction_features(scenario, trace, reference, result, geo)
     result.elapsed_s = time.perf_counter() - start
     return result
 

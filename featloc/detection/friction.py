@@ -71,12 +71,15 @@ class FrictionSelection:
                 "correlation_time": self.correlation_time, "elapsed_s": self.elapsed_s}
 
 
+def is_friction_change(scenario, a: str, b: str) -> bool:
+    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction."""
+    ma, mb = scenario.modes[a], scenario.modes[b]
+    return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
+
+
 def friction_variants(scenario, name: str) -> list[str]:
-    """The contact modes of ``name``'s angle (``name`` first): the modes geometry cannot tell from it."""
-    mode = scenario.modes[name]
-    same = [m.name for m in scenario.modes.values()
-            if m.contact and m.name != name and abs(m.angle - mode.angle) < 1e-9 and m.friction != mode.friction]
-    return [name, *same]
+    """``name`` and the contact modes of its angle and another friction: the modes geometry cannot tell from it."""
+    return [name, *(m for m in scenario.modes if m != name and is_friction_change(scenario, name, m))]
 
 
 def has_friction_variants(scenario) -> bool:
@@ -180,12 +183,6 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
 
 CHI2_95 = 3.841
 """The 95 % quantile of chi-square with one degree of freedom: the likelihood-ratio interval's threshold."""
-
-
-def is_friction_change(scenario, a: str, b: str) -> bool:
-    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction."""
-    ma, mb = scenario.modes[a], scenario.modes[b]
-    return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
 
 
 def time_profile(scenario, reference, sequence, tau, index: int, correlation_time: float, *, step: float = 0.005,
