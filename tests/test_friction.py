@@ -41,6 +41,7 @@ def test_candidates(friction, ledge):
     assert assignments(friction, ("smooth",), max_assignments=1) == [("smooth",), ("rough",)]
 
 
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
 @pytest.mark.parametrize("tau", [0.19, 0.25])
 def test_a_friction_change_is_found_and_timed(friction, tau):
     """No sequence: detection goes to the friction selection (no relaxation), finds smooth -> rough and times it."""
@@ -64,6 +65,7 @@ def test_a_friction_change_is_found_and_timed(friction, tau):
     assert res.to_dict()["friction"]["choice"]["sequence"] == ["smooth", "rough"]
 
 
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
 @pytest.mark.parametrize("mode", ["smooth", "rough"])
 def test_no_change_is_no_change(friction, mode):
     """A trace on one friction all along: no change, and the right friction."""
@@ -72,6 +74,7 @@ def test_no_change_is_no_change(friction, mode):
     assert res.method == "friction" and res.sequence == (mode,), [c.to_dict() for c in res.friction.candidates]
 
 
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
 def test_a_change_at_the_end_is_not_identifiable(friction):
     """A change fitted within one residual correlation time of the trace's end has too few independent samples
     after it: BIC = +inf, and the choice is a candidate without it."""
@@ -96,6 +99,7 @@ def test_bad_calls(friction):
         select_friction(friction, trace, ("smooth", "rough"), [np.nan], detection_reference(friction, trace))
 
 
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
 def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys):
     from featloc.cli.main import main
     from featloc.io.files import write_trace
@@ -116,6 +120,7 @@ def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys
     assert abs(doc["tau"][0] - 0.19) < 8e-3 and doc["friction"]["choice"]["inserted"] == 0
 
 
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
 def test_time_profile_and_widened_standard_errors(friction):
     """The likelihood-ratio interval of a friction change's time: narrow and around the truth where the change
     is in the data; wide where it is not (a change forced on a trace without one), and the reported standard
