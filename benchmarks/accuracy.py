@@ -63,6 +63,7 @@ SETTINGS = {
     # coefficient, "angles": each face's angle), and [contact] friction_smoothing (m/s; None: featloc's default)
     "true_parameters": [],
     "friction_smoothing": None,
+    "tip_radius_std": None,  # what-if: [robot] tip_radius_std (m) of every scenario; None: the scenario's (none)
 }
 QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
 
@@ -120,6 +121,8 @@ def load_case(trace_dir: Path, with_sequence: bool):
             doc["modes"][name]["friction"] = float(mu)
         if "angles" in SETTINGS["true_parameters"]:
             doc["modes"][name]["angle_deg"] = float(angle)
+    if SETTINGS["tip_radius_std"] is not None:
+        doc["robot"]["tip_radius_std"] = float(SETTINGS["tip_radius_std"])
     if SETTINGS["friction_smoothing"] is not None:
         doc.setdefault("contact", {})["friction_smoothing"] = float(SETTINGS["friction_smoothing"])
     with tempfile.TemporaryDirectory() as tmp:
@@ -576,11 +579,15 @@ def main(argv=None) -> None:
                     help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's")
     ap.add_argument("--friction-smoothing", type=float, default=None,
                     help="what-if: [contact] friction_smoothing (m/s) of every scenario")
+    ap.add_argument("--tip-radius-std", type=float, default=None,
+                    help="what-if: [robot] tip_radius_std in mm for every scenario (the generator's users know the "
+                         "radius to 0.5 mm, rounded: 0.5 / sqrt(12) = 0.144 mm)")
     ap.add_argument("--angle-std", type=float, default=None,
                     help="fit_geometry's angle_std (degrees) in the geometric and pipeline methods")
     args = ap.parse_args(argv)
     SETTINGS["true_parameters"] = list(args.true_parameters)
     SETTINGS["friction_smoothing"] = args.friction_smoothing
+    SETTINGS["tip_radius_std"] = None if args.tip_radius_std is None else args.tip_radius_std * 1e-3
     if args.angle_std is not None:
         SETTINGS["geometric_options"] = {**SETTINGS["geometric_options"], "angle_std": args.angle_std}
         SETTINGS["detect_options"] = {**SETTINGS["detect_options"],

@@ -148,6 +148,40 @@ def test_noiseless_polyline_exact(finger_ledge, ledge_path, sequence):
     np.testing.assert_allclose(poly[0], centre[0] - np.array([0.0, finger_ledge.robot.tip_radius]), atol=1e-6)
 
 
+def test_tip_radius_uncertainty_moves_the_corners_as_a_refit_with_another_radius(finger_ledge, ledge_path):
+    """``radius_std`` (default ``[robot] tip_radius_std``) adds J_r J_r^T radius_std^2 to each corner's covariance,
+    J_r the corners' derivative with respect to the tip radius (here by refits with r -/+ h), and radius_std^2 to
+    each line offset's variance; the times and their SEs stay (the corner moves along its bisector's normal)."""
+    t, centre, _, _ = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre, noise=0.002, seed=3)
+    s_r, h = 3e-4, 1e-5
+    base = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=0.0)
+    wide = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=0.0, radius_std=s_r)
+    r = finger_ledge.robot.tip_radius
+
+    def corners(radius):
+        sc = finger_ledge.replace(robot=dataclasses.replace(finger_ledge.robot, tip_radius=radius))
+        return fit_geometry(sc, trace, sequence="scenario", angle_std=0.0).positions
+
+    J = (corners(r + h) - corners(r - h)) / (2 * h)  # (K, 2)
+    for k in range(base.n_corners):
+        expected = np.outer(J[k], J[k]) * s_r**2
+        np.testing.assert_allclose(wide.position_cov[k] - base.position_cov[k], expected, rtol=1e-3,
+                                   atol=1e-6 * s_r**2)
+        assert np.linalg.norm(J[k]) > 0.5  # a corner moves about as much as the radius changes
+    np.testing.assert_array_equal(wide.positions, base.positions)
+    np.testing.assert_array_equal(wide.tau, base.tau)
+    np.testing.assert_allclose(wide.tau_std, base.tau_std, rtol=1e-6)
+    for a, b in zip(wide.lines, base.lines, strict=True):
+        assert a.offset_std**2 == pytest.approx(b.offset_std**2 + s_r**2, rel=1e-9)
+    # from the scenario: [robot] tip_radius_std is the default
+    sc = finger_ledge.replace(robot=dataclasses.replace(finger_ledge.robot, tip_radius_std=s_r))
+    np.testing.assert_allclose(fit_geometry(sc, trace, sequence="scenario", angle_std=0.0).position_cov,
+                               wide.position_cov)
+    with pytest.raises(GeometricError, match="radius_std"):
+        fit_geometry(finger_ledge, trace, sequence="scenario", radius_std=-1.0)
+
+
 def test_noiseless_free_angles_exact(finger_ledge, ledge_path):
     t, centre, tau, corners = ledge_path
     res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre), angles="free")

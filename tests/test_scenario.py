@@ -351,6 +351,8 @@ def test_empty_modes(folder):
         (("robot", "urdf"), 1, ("[robot] urdf", "expected a non-empty string")),
         (("robot", "tip_radius"), True, ("[robot] tip_radius", "expected a finite number")),
         (("robot", "tip_radius"), -0.1, ("[robot] tip_radius", ">= 0")),
+        (("robot", "tip_radius_std"), -1e-4, ("[robot] tip_radius_std", ">= 0", "how well tip_radius is known")),
+        (("robot", "tip_radius_std"), "a", ("[robot] tip_radius_std", "expected a finite number")),
         (("robot", "locked_joints"), {"joint3": "a"}, ("[robot] locked_joints", "joint3", "number")),
         (("robot", "locked_joints"), [1], ("[robot] locked_joints", "table")),
         (("robot", "measured_relative_to"), {"joint2": 1}, ("[robot] measured_relative_to", "joint name")),

@@ -575,11 +575,13 @@ def _intersect(l1, l2) -> np.ndarray:
     return np.linalg.solve(N, np.array([c1, c2]))
 
 
-def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Corner of two contact lines, its 2x2 covariance and the part of it from the mode angles' own uncertainty.
-    Each ``seg`` is (angle, offset, centroid, var_angle, var_shift, mode_angle): the line through ``centroid``
-    (on the contact line) with normal shift ``var_shift`` and rotation ``var_angle`` about it, independent;
-    ``mode_angle``: the angle is the scenario's, so ``var_angle`` is the user's uncertainty of it."""
+def _corner_cov(seg1, seg2, var_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Corner of two contact lines, its 2x2 covariance and the part of it from the user's own uncertainty of the
+    mode angles and the tip radius.  Each ``seg`` is (angle, offset, centroid, var_angle, var_shift, mode_angle):
+    the line through ``centroid`` (on the contact line) with normal shift ``var_shift`` and rotation ``var_angle``
+    about it, independent; ``mode_angle``: the angle is the scenario's, so ``var_angle`` is the user's
+    uncertainty of it.  ``var_radius``: the tip radius's variance, which moves both contact lines together (each
+    is its centre line moved by the radius)."""
 
     def line(angle, dshift, cen, dangle):
         a = angle + dangle
@@ -587,16 +589,16 @@ def _corner_cov(seg1, seg2) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         return a, float(n @ cen) + dshift
 
     def corner(x):
-        return _intersect(line(seg1[0], x[1], seg1[2], x[0]), line(seg2[0], x[3], seg2[2], x[2]))
+        return _intersect(line(seg1[0], x[1] - x[4], seg1[2], x[0]), line(seg2[0], x[3] - x[4], seg2[2], x[2]))
 
-    P = corner(np.zeros(4))
-    J = np.zeros((2, 4))
-    for i, h in enumerate((1e-6, 1e-9, 1e-6, 1e-9)):
-        e = np.zeros(4)
+    P = corner(np.zeros(5))
+    J = np.zeros((2, 5))
+    for i, h in enumerate((1e-6, 1e-9, 1e-6, 1e-9, 1e-9)):
+        e = np.zeros(5)
         e[i] = h
         J[:, i] = (corner(e) - corner(-e)) / (2 * h)
-    C = np.diag([seg1[3], seg1[4], seg2[3], seg2[4]])
-    shared = np.diag([seg1[3] if seg1[5] else 0.0, 0.0, seg2[3] if seg2[5] else 0.0, 0.0])
+    C = np.diag([seg1[3], seg1[4], seg2[3], seg2[4], var_radius])
+    shared = np.diag([seg1[3] if seg1[5] else 0.0, 0.0, seg2[3] if seg2[5] else 0.0, 0.0, var_radius])
     return P, J @ C @ J.T, J @ shared @ J.T
 
 
@@ -734,7 +736,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  penalty: str | float = "bic", min_segment: float | None = None,
                  guard: int | None = None, min_angle: float = 2.0,
                  resolution: float = RESOLUTION, count: str = "arc",
-                 angle_std: float | None = ANGLE_STD) -> GeometricResult:
+                 angle_std: float | None = ANGLE_STD, radius_std: float | None = None) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -763,6 +765,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             the lines keep their mode's angle, and this SD enters the standard errors of the corners and their
             times (``tau_std_shared``).  ``None`` (:data:`ANGLE_STD`): each mode's ``angle_std_deg`` (for a
             segment of several modes of one angle, the largest); a number: that SD for every mode; 0: exact.
+        radius_std: m; how well the tip radius is known (SD): it moves every contact line, and so the corners
+            and the lines' offsets, and enters their standard errors (a corner's time hardly: the corner moves
+            along its bisector's normal).  ``None``: the robot's ``[robot] tip_radius_std`` (default 0).
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -784,6 +789,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     min_ang = math.radians(_non_negative(min_angle, f"min_angle must be a number of degrees >= 0, got {min_angle!r}"))
     if angle_std is not None:
         angle_std = _non_negative(angle_std, f"angle_std must be a number of degrees >= 0 or None, got {angle_std!r}")
+    if radius_std is None:
+        radius_std = float(scenario.robot.tip_radius_std)
+    var_r = _non_negative(radius_std, f"radius_std must be a number of metres >= 0 or None, got {radius_std!r}") ** 2
 
     def var_prior(label: str) -> float:
         # the user's SD of a segment's mode angle; a segment stands for every mode of that angle
@@ -940,7 +948,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         offset = c_off - r
         # offset about the origin: c = n·cen, so var(c) = var_shift + (t·cen)² var_angle
         tan = np.array([math.cos(ang), math.sin(ang)])
-        off_std = math.sqrt(var_shift + (tan @ cen_contact) ** 2 * var_ang)
+        off_std = math.sqrt(var_shift + (tan @ cen_contact) ** 2 * var_ang + var_r)
         lines.append(SegmentLine(label=labels[k], angle=float(ang), angle_std=math.sqrt(var_ang),
                                  offset=float(offset), offset_std=off_std, t_start=float(t[a]),
                                  t_end=float(t[b - 1]), i_start=int(a), i_end=int(b), n_fit=int(m),
@@ -957,7 +965,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     pos = np.zeros((K, 2))
     cov = np.zeros((K, 2, 2))
     for k in range(K):
-        P, C, C_shared = _corner_cov(seg_unc[k], seg_unc[k + 1])
+        P, C, C_shared = _corner_cov(seg_unc[k], seg_unc[k + 1], var_r)
         pos[k], cov[k] = P, C
         u = lines[k].tangent + lines[k + 1].tangent
         u /= np.linalg.norm(u)

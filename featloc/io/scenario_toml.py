@@ -147,6 +147,7 @@ class _Reader:
 
 _ROBOT_ERROR_KEYS = (
     ("tip frame", "tip_frame"),
+    ("tip_radius_std", "tip_radius_std"),
     ("tip_radius", "tip_radius"),
     ("locked joint", "locked_joints"),
     ("after locking", "locked_joints"),
@@ -171,11 +172,15 @@ def _load_robot(r: _Reader, d: dict, base_dir: Path) -> Robot:
     kw = dict(
         tip_frame=r.string(d, sec, "tip_frame", "tip"),
         tip_radius=r.number(d, sec, "tip_radius", 0.0, " (m)"),
+        tip_radius_std=r.number(d, sec, "tip_radius_std", 0.0, " (m)"),
         locked_joints=r.mapping(d, sec, "locked_joints", "number"),
         measured_relative_to=r.mapping(d, sec, "measured_relative_to", "joint name"),
     )
     if kw["tip_radius"] < 0:
         raise r.error(sec, "tip_radius", f"must be >= 0 (m), got {kw['tip_radius']:g}")
+    if kw["tip_radius_std"] < 0:
+        raise r.error(sec, "tip_radius_std", f"must be >= 0 (m: how well tip_radius is known), got "
+                      f"{kw['tip_radius_std']:g}")
     damping = r.numbers(d, sec, "damping", None)
 
     def load(damp):

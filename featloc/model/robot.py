@@ -300,6 +300,8 @@ class Robot:
             sphere centre, the contact surface lies ``tip_radius`` further out).
         tip_frame_id: frame index of ``tip_frame`` in ``model``.
         tip_radius: tip sphere radius in metres (>= 0).
+        tip_radius_std: how well ``tip_radius`` is known (SD, metres; 0: exactly).  It enters the standard errors
+            of the reconstructed surface's positions (:func:`featloc.detection.geometric.fit_geometry`).
         joint_names: free joints, in the reduced model's configuration/velocity order
             (Pinocchio's depth-first order of the URDF tree, not necessarily file order).
         locked_joints: locked joint name -> value (model coordinates, rad or m).
@@ -318,6 +320,7 @@ class Robot:
     locked_joints: Mapping[str, float]
     damping: np.ndarray
     q_from_measured: np.ndarray
+    tip_radius_std: float = 0.0
     _measured_from_model: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -336,6 +339,11 @@ class Robot:
             )
         if not np.all(np.isfinite(qfm)) or np.linalg.matrix_rank(qfm) < nv:
             raise RobotError(f"{self.urdf_path}: q_from_measured must be a finite invertible matrix")
+        r_std = float(self.tip_radius_std)
+        if not math.isfinite(r_std) or r_std < 0:
+            raise RobotError(f"{self.urdf_path}: tip_radius_std must be a finite value >= 0 (metres: how well "
+                             f"tip_radius is known), got {self.tip_radius_std}")
+        object.__setattr__(self, "tip_radius_std", r_std)
         object.__setattr__(self, "damping", damping)
         object.__setattr__(self, "q_from_measured", qfm)
         object.__setattr__(self, "_measured_from_model", readonly(np.linalg.inv(qfm)))
@@ -438,6 +446,7 @@ def load_robot(
     tip_radius: float = 0.0,
     measured_relative_to: Mapping[str, str] | None = None,
     base_dir: Path | None = None,
+    tip_radius_std: float = 0.0,
 ) -> Robot:
     """Load, validate and reduce a robot model.
 
@@ -451,6 +460,7 @@ def load_robot(
             with ``pin.buildReducedModel`` at that value.
         damping: viscous damping per free joint, in :attr:`Robot.joint_names` order (default zeros).
         tip_radius: radius of the spherical tip, metres, >= 0.
+        tip_radius_std: how well ``tip_radius`` is known (SD, metres, >= 0; :attr:`Robot.tip_radius_std`).
         measured_relative_to: ``{joint: reference}`` declares that the recorded value of ``joint``
             already contains the recorded value of ``reference`` (e.g. an absolute angle measured
             from the base instead of from the joint's parent link), so the model (serial, relative)
@@ -585,6 +595,7 @@ def load_robot(
         tip_frame=tip_frame,
         tip_frame_id=int(tip_id),
         tip_radius=tip_radius,
+        tip_radius_std=tip_radius_std,
         joint_names=free,
         locked_joints=locked,
         damping=damp,
@@ -622,4 +633,4 @@ def scaled_robot(robot: Robot, *, inertia: float | Sequence[float] = 1.0,
     return Robot(name=robot.name, urdf_path=robot.urdf_path, model=model, tip_frame=robot.tip_frame,
                  tip_frame_id=robot.tip_frame_id, tip_radius=robot.tip_radius, joint_names=robot.joint_names,
                  locked_joints=dict(robot.locked_joints), damping=robot.damping * s_damping,
-                 q_from_measured=robot.q_from_measured)
+                 q_from_measured=robot.q_from_measured, tip_radius_std=robot.tip_radius_std)
