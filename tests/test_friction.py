@@ -109,8 +109,10 @@ def test_detect_command_on_a_friction_scenario_without_sequence(tmp_path, capsys
     (tmp_path / "open.toml").write_text(text)
     trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [0.19], noise=0.005, seed=3)
     write_trace(tmp_path / "trace.csv", trace)
-    out = tmp_path / "det.json"
-    assert main(["detect", str(tmp_path / "open.toml"), str(tmp_path / "trace.csv"), "--json", str(out)]) == 0
+    out, png = tmp_path / "det.json", tmp_path / "det.png"
+    assert main(["detect", str(tmp_path / "open.toml"), str(tmp_path / "trace.csv"), "--json", str(out),
+                 "--plot", str(png)]) == 0
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     printed = capsys.readouterr().out
     assert "friction: 4 hypotheses fitted" in printed and "(friction change): time from the localization" in printed
     import json

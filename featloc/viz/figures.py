@@ -363,10 +363,20 @@ def plot_detection(result, path):
         if len(geo.positions):
             ax.errorbar(1e3 * geo.positions[:, 0], 1e3 * geo.positions[:, 1], xerr=1e3 * geo.position_std[:, 0],
                         yerr=1e3 * geo.position_std[:, 1], fmt="o", color="r", ms=4, label="corners")
+        chosen = getattr(result.friction, "choice", None)
+        title = "geometric stage"
+        if chosen is not None:
+            title += " + friction selection"
+            loc = result.localization
+            if chosen.inserted is not None and loc is not None and len(loc.features) > chosen.inserted:
+                f = loc.features[chosen.inserted]
+                ax.errorbar([1e3 * f.position[0]], [1e3 * f.position[1]], xerr=[1e3 * f.position_std[0]],
+                            yerr=[1e3 * f.position_std[1]], fmt="D", color="tab:blue", ms=5,
+                            label=f"friction change {f.from_mode} -> {f.to_mode} (t = {f.time:.3f} s)")
         ax.set_xlabel("x [mm]")
         ax.set_ylabel("z [mm]")
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_title(f"geometric stage: {' -> '.join(result.sequence)}")
+        ax.set_title(f"{title}: {' -> '.join(result.sequence)}")
         ax.legend(fontsize=7)
         fig.tight_layout()
         return _finish(fig, path)
