@@ -154,3 +154,19 @@ def test_time_profile_and_widened_standard_errors(friction):
     assert after.time_std >= (done[0][2] - done[0][1]) / 3.92 - 1e-12 and after.time_std > 2 * before.time_std
     assert np.all(after.position_std >= before.position_std) and after.position_std[0] > 2 * before.position_std[0]
     assert after.time == before.time and np.array_equal(after.position, before.position)
+
+
+@pytest.mark.slow  # seconds each with the kernels, minutes on the Python backend
+def test_report_finishes_the_features_as_detect_does(friction, tmp_path):
+    """``featloc report`` localizes a detection itself: its friction change gets the same position on the
+    reconstructed surface and the same profile SE as ``detect``'s (finish_localization, one body)."""
+    from featloc.viz.report import run_report
+
+    trace, _ = simulate_trace(featloc.load_scenario(FRICTION), [0.19], noise=0.005, seed=3)
+    det = detect(friction, trace)
+    rep = run_report(friction, trace, tmp_path / "rep", quiet=True)
+    a, b = det.localization.features[0], rep.result.features[0]
+    assert (a.from_mode, a.to_mode) == (b.from_mode, b.to_mode) == ("smooth", "rough")
+    assert b.time == pytest.approx(a.time, abs=1e-4) and b.time_std == pytest.approx(a.time_std, rel=0.05)
+    np.testing.assert_allclose(b.position, a.position, atol=1e-4)
+    assert "position on the reconstructed surface" in rep.detection.choice

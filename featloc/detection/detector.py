@@ -216,7 +216,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
                     result.start = f"{label} (the cheaper start's fit did not converge)"
                 if res.converged:
                     break
-        _friction_features(scenario, trace, reference, result, geometry_options=geometry_options)
+        finish_localization(scenario, trace, result, result.localization, reference=reference,
+                            geometry_options=geometry_options)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -237,37 +238,54 @@ def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, local
     result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, np.zeros(0), sequence_given=True,
                                start=f"{label} (the relaxation failed: {why})", method="starts")
     if localize_result:
-        result.localization = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
-                                       substeps=substeps, **dict(localize_options or {}))
-        _friction_features(scenario, trace, reference, result)
+        finish_localization(scenario, trace, result,
+                            localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
+                                     substeps=substeps, **dict(localize_options or {})), reference=reference)
     result.elapsed_s = time.perf_counter() - start
     return result
 
 
-def _friction_features(scenario, trace, reference, result: DetectionResult, geometry=None,
-                       geometry_options: dict | None = None) -> None:
-    """The friction changes of ``result.localization``: positions on the reconstructed surface where the whole
-    tip path is measured (:func:`~featloc.detection.friction.reconstructed_friction_positions`; ``geometry``, or a
-    geometric fit of the result's sequence with ``geometry_options``), standard errors widened to the cost
-    profile's interval (:func:`~featloc.detection.friction.profile_friction_changes`); both said in
-    ``result.choice``."""
-    loc = result.localization
-    seq = tuple(result.sequence)
-    if loc is None or not _has_friction_change(scenario, seq):
-        return
+def finish_localization(scenario, trace, result: DetectionResult, loc: LocalizationResult, *, reference=None,
+                        geometry_options: dict | None = None) -> LocalizationResult:
+    """``loc``, a localization of ``result``'s hypothesis, with its features as :func:`detect` reports them; it
+    becomes ``result.localization``, and ``result.choice`` says how each feature was chosen.  The corners the
+    geometric stage saw (``result.geometry``) take its reconstructed positions and, where the two agree, the
+    combined time (:func:`with_geometry`).  A friction change keeps the model fit's time with a standard error at
+    least its cost profile's (:func:`~featloc.detection.friction.profile_friction_changes`) and, where the whole
+    tip path is measured, takes its position on the reconstructed surface
+    (:func:`~featloc.detection.friction.reconstructed_friction_positions`; the geometry of ``result``, or a fit of
+    its sequence with ``geometry_options``).  :func:`featloc.viz.report.run_report` localizes a detection itself
+    and finishes it here too."""
+    if reference is None:
+        reference = detection_reference(scenario, trace)
+    geo = result.geometry
+    seq = tuple(result.sequence)  # the hypothesis: one feature per transition (a rolled corner's two switches, one)
+    changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
     notes = []
-    if not partial_kinematics(scenario):
-        if geometry is None:
-            try:
-                geometry = fit_geometry(scenario, trace, sequence=seq, **dict(geometry_options or {}))
-            except GeometricError:
-                geometry = None
-        placed = reconstructed_friction_positions(scenario, reference, loc, geometry)
-        notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
-    notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
-              f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc)]
+    if geo is not None and (len(geo.tau) or not changes):
+        corners = [k for k in range(len(loc.features)) if k not in changes]
+        sub, how = with_geometry(dataclasses.replace(loc, features=[loc.features[k] for k in corners]), geo)
+        merged = list(loc.features)
+        for k, f in zip(corners, sub.features, strict=True):
+            merged[k] = f
+        loc.features = merged
+        notes.append(f"corners: {how}" if changes else how)
+    if changes and len(loc.features) == len(seq) - 1:
+        notes += [f"feature {k + 1} (friction change): time from the localization" for k in changes]
+        if not partial_kinematics(scenario):
+            if geo is None or geo.n_corners != len(seq) - 1 - len(changes):
+                try:
+                    geo = fit_geometry(scenario, trace, sequence=seq, **dict(geometry_options or {}))
+                except GeometricError:
+                    geo = None
+            placed = reconstructed_friction_positions(scenario, reference, loc, geo)
+            notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
+        notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
+                  f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc)]
+    result.localization = loc
     if notes:
-        result.choice = "; ".join([result.choice, *notes] if result.choice else notes)
+        result.choice = "; ".join(notes)
+    return loc
 
 
 def _unrelaxed_result(scenario, reference, seq, tau0, delta0, switch_times, **fields) -> DetectionResult:
@@ -334,7 +352,7 @@ def _geometric_detection(scenario, trace, given, reference, localize_result: boo
             # the model fit gave no trajectory (it diverged at the geometric start, seen at sigma = 0.05 rad):
             # the features are the geometry's alone, and the result still says the fit did not converge
             loc.features = _geometric_features(scenario.robot, reference, geo)
-        result.localization, result.choice = with_geometry(loc, geo)
+        finish_localization(scenario, trace, result, loc, reference=reference)
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -358,7 +376,7 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
     geometric stage's segments, then each segment's friction and at most one friction change by
     :func:`~featloc.detection.friction.select_friction`.  The corners' positions (and times, where the model
     fit agrees) come from the reconstruction as in the geometric path; a friction change's time from the model
-    fit, its position from the reconstruction (:func:`_friction_features`)."""
+    fit, its position from the reconstruction (:func:`finish_localization`)."""
     try:
         geo = fit_geometry(scenario, trace, sequence=None, **dict(geometry_options or {}))
     except GeometricError as exc:
@@ -372,23 +390,9 @@ def _friction_detection(scenario, trace, reference, localize_result: bool, subst
                                start=f"friction selection: {chosen.note}", method="friction", geometry=geo)
     result.friction = selection
     if localize_result:
-        loc = localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference, substeps=substeps,
-                       **dict(localize_options or {}))
-        corners = [k for k in range(len(seq) - 1) if k != chosen.inserted]
-        if len(loc.features) == len(seq) - 1:
-            parts = []
-            if corners:
-                sub, how = with_geometry(dataclasses.replace(loc, features=[loc.features[k] for k in corners]), geo)
-                merged = list(loc.features)
-                for k, f in zip(corners, sub.features, strict=True):
-                    merged[k] = f
-                loc.features = merged
-                parts.append(f"corners: {how}")
-            if chosen.inserted is not None:
-                parts.append(f"feature {chosen.inserted + 1} (friction change): time from the localization")
-            result.choice = "; ".join(parts)
-        result.localization = loc
-        _friction_features(scenario, trace, reference, result, geo)
+        finish_localization(scenario, trace, result,
+                            localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
+                                     substeps=substeps, **dict(localize_options or {})), reference=reference)
     result.elapsed_s = time.perf_counter() - start
     return result
 

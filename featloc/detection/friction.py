@@ -72,8 +72,11 @@ class FrictionSelection:
 
 
 def is_friction_change(scenario, a: str, b: str) -> bool:
-    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction."""
-    ma, mb = scenario.modes[a], scenario.modes[b]
+    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction
+    (a mode the scenario does not list, such as a convex corner's roll, is none)."""
+    ma, mb = scenario.modes.get(a), scenario.modes.get(b)
+    if ma is None or mb is None:
+        return False
     return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
 
 

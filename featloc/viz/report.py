@@ -147,10 +147,10 @@ def run_report(scenario, trace, out, *, tau0=None, delta0=None, truth=None, subs
 
                 res = localize(sc, tr, tau0, delta0, sequence=sequence, substeps=substeps, callback=callback,
                                **localize_options)
-            if getattr(det, "geometry", None) is not None:  # corners and times from the geometric stage
-                from featloc.detection import with_geometry
+            if hasattr(det, "geometry") and hasattr(det, "friction"):  # a featloc DetectionResult: the features
+                from featloc.detection import finish_localization  # as detect reports them (reconstruction, friction)
 
-                res, det.choice = with_geometry(res, det.geometry)
+                res = finish_localization(sc, tr, det, res)
         bar.update()
 
         bar.set_postfix_str("figures")
