@@ -256,8 +256,6 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
     (:func:`~featloc.detection.friction.reconstructed_friction_positions`; the geometry of ``result``, or a fit of
     its sequence with ``geometry_options``).  :func:`featloc.viz.report.run_report` localizes a detection itself
     and finishes it here too."""
-    if reference is None:
-        reference = detection_reference(scenario, trace)
     geo = result.geometry
     seq = tuple(result.sequence)  # the hypothesis: one feature per transition (a rolled corner's two switches, one)
     changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
@@ -271,6 +269,8 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
         loc.features = merged
         notes.append(f"corners: {how}" if changes else how)
     if changes and len(loc.features) == len(seq) - 1:
+        if reference is None:  # only friction changes need it (the report's call passes none)
+            reference = detection_reference(scenario, trace)
         notes += [f"feature {k + 1} (friction change): time from the localization" for k in changes]
         if not partial_kinematics(scenario):
             if geo is None or geo.n_corners != len(seq) - 1 - len(changes):

@@ -35,7 +35,7 @@ from featloc.detection.results import DetectionError
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import initial_delta
 from featloc.estimation.results import LocalizationResult
-from featloc.estimation.statistics import bic
+from featloc.estimation.statistics import bic, bic_terms
 
 
 @dataclass(frozen=True)
@@ -200,8 +200,6 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
     hardly in the data the cost is nearly flat over a wide span with a local minimum at the fit (seen: MuJoCo
     traces at sigma >= 0.02, Hessian SEs of 3-6 ms under errors of 117-208 ms; the profile's interval was
     160-386 ms wide there)."""
-    from featloc.estimation.statistics import bic_terms
-
     tau = np.asarray(tau, float).ravel()
     t = np.asarray(reference.samples.t, float)
     lo_b = tau[index - 1] if index > 0 else t[0] + edge
@@ -210,7 +208,7 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
     scanned: dict[float, float] = {}
 
     def scan(times) -> None:
-        new = [float(g) for g in times if lo_b < g < hi_b and float(g) not in scanned]
+        new = list(dict.fromkeys(float(g) for g in times if lo_b < g < hi_b and float(g) not in scanned))
         costs = start_costs(scenario, reference, sequence,
                             {i: np.concatenate((tau[:index], [g], tau[index + 1:])) for i, g in enumerate(new)})
         for i, g in enumerate(new):
@@ -231,8 +229,9 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
         return math.nan, math.nan, times, lr
     inside = np.flatnonzero(lr <= CHI2_95)
     i_min, i_lo, i_hi = int(np.argmin(lr)), int(inside.min()), int(inside.max())
-    for i in {i_min, i_lo, i_hi}:  # the coarse cells next to the minimum and to each end, finely
-        scan(np.arange(times[max(i - 1, 0)], times[min(i + 1, times.size - 1)] + 0.5 * fine, fine))
+    # the coarse cells next to the minimum and to each end, finely, in one batch (one problem built)
+    scan(np.concatenate([np.arange(times[max(i - 1, 0)], times[min(i + 1, times.size - 1)] + 0.5 * fine, fine)
+                         for i in sorted({i_min, i_lo, i_hi})]))
     times, lr = profile()
     inside = times[lr <= CHI2_95]
     return float(inside.min()), float(inside.max()), times, lr
