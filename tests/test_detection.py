@@ -14,7 +14,7 @@ from conftest import LEDGE
 import featloc
 from featloc.cli.main import main
 from featloc.detection import DetectionError
-from featloc.detection.detector import combined_time, detect, with_geometry
+from featloc.detection.detector import combined_time, detect, detection_reference, with_geometry
 from featloc.detection.hypotheses import mode_segments
 from featloc.detection.model_order import select_model_order
 from featloc.io.files import write_trace
@@ -184,17 +184,45 @@ def test_a_failed_relaxation_with_a_given_sequence_falls_back_to_scored_starts(m
         raise RelaxationError("the relaxed trajectory diverges at u = u_d, v = 0")
 
     monkeypatch.setattr(detector, "relax", diverging)
-    res = detect(sc, trace)
+    res = detect(sc, trace, method="relaxation")
     assert res.method == "starts" and res.relaxation is None and "the relaxation failed" in res.start
     assert res.sequence == tuple(sc.sequence)
     assert np.all(np.abs(res.localization.tau - truth.tau) < 5e-3), (res.localization.tau, truth.tau)
-    # the even grid of candidate times is what finds it: the guesses alone start (and end) far off
-    assert abs(detect(sc, trace, refine=False).localization.tau[0] - 0.29) > 0.05
+    # the global search over the switch times (dp_start) is what finds it: the other guesses that need no
+    # relaxation are far off, and so is their fit
+    from featloc.detection.hypotheses import reference_starts, spread_guess
+
+    assert res.start.startswith("dynamic programming"), res.start
+    ref = detection_reference(sc, trace)
+    others = {"evenly spaced": spread_guess(ref.t0, ref.tf, 1), **reference_starts(ref, 1)}
+    assert all(abs(t[0] - 0.29) > 0.05 for t in others.values()), others
+    monkeypatch.setattr(detector, "_dp_starts", lambda *args: {})
+    assert abs(detect(sc, trace, refine=False, method="relaxation").localization.tau[0] - 0.29) > 0.05
     with pytest.raises(RelaxationError):  # with no sequence nothing else proposes one to the relaxation
         detect(sc.replace(sequence=None), trace, method="relaxation")
 
 
-def test_geometry_blind_cases_use_the_relaxation(ledge):
+def test_a_given_sequence_geometry_cannot_see_is_localized_from_the_starts(monkeypatch):
+    """A friction change with its sequence given: "auto" takes the first guesses that need no relaxation (the
+    global search over the switch times among them) and never relaxes; "starts" without a sequence is an
+    error that says what to give."""
+    import featloc.detection.detector as detector
+
+    sc = featloc.load_scenario(LEDGE.parent / "surfaces" / "friction_finger3r.toml")
+    trace, truth = simulate_trace(sc, sc.simulation.tau, noise=0.005, seed=2)
+
+    def no_relaxation(*args, **kwargs):
+        raise AssertionError("relaxed")
+
+    monkeypatch.setattr(detector, "relax", no_relaxation)
+    res = detect(sc, trace)
+    assert res.method == "starts" and "relaxation failed" not in res.start
+    assert np.all(np.abs(res.localization.tau - truth.tau) < 5e-3), (res.localization.tau, truth.tau)
+    with pytest.raises(DetectionError, match="method 'starts' localizes a given sequence"):
+        detect(sc.replace(sequence=None), trace, method="starts")
+
+
+def test_geometry_blind_cases(ledge):
     """Partial kinematics and friction changes are what the geometric stage cannot see."""
     from featloc.detection.detector import geometry_blind
 

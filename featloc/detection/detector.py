@@ -15,9 +15,10 @@
 4. :func:`featloc.estimation.localization.localize` from the cheapest (plastic-impact cost, :func:`best_start`) of that
    hypothesis, its mode switches alone, the nearest schedule, its largest spikes and the reference's
    acceleration peaks, refined per feature among those candidate times (and, for a given sequence, an even 5 ms
-   grid) by the same cost (:func:`refine_start`).  Where the relaxation cannot run and a sequence is given,
-   the guesses that need none (acceleration peaks, evenly spaced times) take its place
-   (``result.method == "starts"``).
+   grid) by the same cost (:func:`refine_start`).  A given sequence that geometry cannot see (partial
+   kinematics, friction changes) is localized from the guesses that need no relaxation instead (the global
+   search over the switch times of :func:`dp_start`, acceleration peaks, evenly spaced times;
+   ``result.method == "starts"``), as is any given sequence where the relaxation cannot run.
 
 :func:`select_model_order` chooses the number of features without the relaxation's arbitrary parameters: it
 fits the candidate hypotheses with the localization and compares them by BIC (see docs/detection.md).
@@ -42,6 +43,7 @@ from featloc.detection.geometric import GeometricError, fit_geometry
 from featloc.detection.hypotheses import (
     EDGE,
     best_start,
+    dp_start,
     equivalent_modes,
     fit_schedule,
     impulse_guesses,
@@ -96,31 +98,51 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     guess, well under a second); ``"relaxation"``: the paper's relaxed hybrid problem (Sec. II-A);
     ``"friction"``: with no sequence, the geometric stage's segments, each segment's friction and at most one
     friction change chosen by model fits and BIC (:func:`featloc.detection.friction.select_friction`);
-    ``"auto"`` (default): geometric unless geometry cannot see the features: ``"friction"`` for a scenario with
-    modes of one angle and another friction and no sequence, the relaxation where only some joints are measured
-    or a given sequence changes between such modes.  With
+    ``"starts"``: a given sequence localized from the first guesses that need no relaxation, among them the
+    global search over the switch times (:func:`dp_start`);
+    ``"auto"`` (default): geometric unless geometry cannot see the features: with a given sequence that it cannot
+    see (only some joints measured, or a change between modes of one angle and another friction), ``"starts"``;
+    with no sequence, ``"friction"`` for a scenario with such modes and the relaxation where only some joints
+    are measured.  Why ``"starts"`` rather than the relaxation for a given sequence: on the MuJoCo benchmark with
+    only the base joint measured (ledges, bumps, holes and friction changes at sigma <= 0.005, 30 traces on each
+    of two seeds) the median / 95th percentile |tau error| went from 6.2 / 156 and 10.2 / 195 ms (the
+    relaxation's guesses) to 4.9 / 59 and 4.3 / 69 ms, at 4.8 and 5.8 s a trace in the median instead of 9 and
+    15 s (docs/detection.md).  With
     the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
     geometric one, combined with the model fit's where the two agree (:func:`with_geometry`;
     ``result.choice`` says which, per feature); the model fit's own times are ``result.localization.tau``.
     ``geometry_options`` go to :func:`~featloc.detection.geometric.fit_geometry` (e.g. ``angle_std``).
     """
     start = time.perf_counter()
-    if method not in ("auto", "geometric", "relaxation", "friction"):
-        raise DetectionError(f"method must be 'auto', 'geometric', 'relaxation' or 'friction', got {method!r}")
+    if method not in ("auto", "geometric", "relaxation", "friction", "starts"):
+        raise DetectionError(f"method must be 'auto', 'geometric', 'relaxation', 'friction' or 'starts', got "
+                             f"{method!r}")
     given = tuple(sequence) if sequence is not None else scenario.sequence
     if method == "auto":
-        if relaxation is not None or partial_kinematics(scenario):
+        if relaxation is not None:
+            method = "relaxation"
+        elif given is not None and geometry_blind(scenario, given):
+            method = "starts"
+        elif partial_kinematics(scenario):
             method = "relaxation"
         elif given is None and has_friction_variants(scenario):
             method = "friction"
         else:
-            method = "relaxation" if geometry_blind(scenario, given) else "geometric"
+            method = "geometric"
     if method == "friction":
         if given is not None:
             raise DetectionError("method 'friction' chooses the sequence: give no sequence (the scenario's "
                                  "[features] sequence is set), or use 'relaxation' or 'geometric'")
         return _friction_detection(scenario, trace, reference, localize_result, substeps, localize_options, start,
                                    geometry_options)
+    if method == "starts":
+        if given is None:
+            raise DetectionError("method 'starts' localizes a given sequence: give one (sequence=... or the "
+                                 "scenario's [features] sequence), or use 'relaxation' to detect it")
+        if reference is None:
+            reference = detection_reference(scenario, trace)
+        return _starts_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
+                                 localize_options, refine, start, None)
     if method == "geometric":
         return _geometric_detection(scenario, trace, given, reference, localize_result, substeps,
                                     localize_options, start, geometry_options)
@@ -143,8 +165,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     except RelaxationError as exc:
         if given is None:  # no sequence: nothing else proposes one where geometry is blind
             raise
-        return _unrelaxed_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
-                                    localize_options, refine, start, str(exc))
+        return _starts_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
+                                 localize_options, refine, start, str(exc))
     t = rel.t_controls
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
@@ -176,6 +198,8 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     starts = {}
     try:
         starts = start_hypotheses(result, reference, len(seq) - 1)
+        if given is not None:
+            starts.update(_dp_starts(scenario, reference, seq, min_segment))
         # the per-feature refinement's candidates: the hypotheses, the switches and spikes, and, for a given
         # sequence, an even grid (the relaxation's times can all be far off where the model is only approximate:
         # 185 ms on a MuJoCo friction change, 6.5 ms from the grid).  A detected sequence gets no grid: on the
@@ -188,59 +212,37 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     except (DetectionError, ValueError):
         result.start_tau0, result.start_delta0 = tau0, delta0
     if localize_result:
-        opts = dict(localize_options or {})
-
-        def fit(tau, delta):
-            return localize(scenario, trace, tau, delta, sequence=seq, reference=reference, substeps=substeps,
-                            **opts)
-
-        result.localization = fit(result.start_tau0, result.start_delta0)
-        if not result.localization.converged and len(starts) > 1:
-            # the cost-scored start is a heuristic: when its fit fails, the other hypotheses get their turn, in
-            # the order of their cost (seen: the Omni bump's cheapest start led to a stall, the next converged)
-            ranked = []
-            for name, tau in starts.items():
-                try:
-                    ranked.append((scored_start(scenario, reference, seq, {name: tau})[0], name))
-                except DetectionError:
-                    continue
-            for _, name in sorted(ranked):
-                if name == result.start.split(",")[0]:
-                    continue
-                tau_s, delta_s, label = _refined_start(scenario, reference, seq, {name: starts[name]},
-                                                       pool if refine else None)
-                res = fit(tau_s, delta_s)
-                if res.converged or res.cost < result.localization.cost:
-                    result.localization = res
-                    result.start_tau0, result.start_delta0 = tau_s, delta_s
-                    result.start = f"{label} (the cheaper start's fit did not converge)"
-                if res.converged:
-                    break
+        fit = _fitter(scenario, trace, seq, reference, substeps, localize_options)
+        _fit_starts(result, fit, scenario, reference, seq, starts, pool if refine else None)
         finish_localization(scenario, trace, result, result.localization, reference=reference,
                             geometry_options=geometry_options)
     result.elapsed_s = time.perf_counter() - start
     return result
 
 
-def _unrelaxed_detection(scenario, trace, seq: tuple[str, ...], reference, localize_result: bool, substeps: int,
-                         localize_options, refine: bool, start: float, why: str) -> DetectionResult:
-    """:func:`detect` with a given sequence when the relaxation cannot run (seen: its own start diverged on a
-    MuJoCo friction trace): the first guesses that need no relaxation (the reference's acceleration peaks,
-    evenly spaced times), the cheapest by the plastic-impact cost, refined per feature over a grid of
-    ``_GRID_STEP``, then the localization."""
+def _starts_detection(scenario, trace, seq: tuple[str, ...], reference, localize_result: bool, substeps: int,
+                      localize_options, refine: bool, start: float, why: str | None) -> DetectionResult:
+    """:func:`detect` of a given sequence from the first guesses that need no relaxation: the global search over
+    the switch times (:func:`dp_start`), the reference's acceleration peaks and evenly spaced times, the cheapest
+    by the plastic-impact cost refined per feature over a grid of ``_GRID_STEP``, then the localization
+    (:func:`_fit_starts`).  ``why``: the reason the relaxation did not run, when it failed (seen: its own start
+    diverged on a MuJoCo friction trace); None when chosen (``method="starts"``)."""
     K = len(seq) - 1
-    starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K), **reference_starts(reference, K)}
+    starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K), **reference_starts(reference, K),
+              **_dp_starts(scenario, reference, seq, _HYPOTHESIS_DEFAULTS["min_segment"])}
     try:
         tau0, delta0, label = _refined_start(scenario, reference, seq, starts,
                                              _time_grid(reference) if refine else None)
     except DetectionError as exc:
-        raise DetectionError(f"the relaxation failed ({why}) and {exc}") from None
+        raise DetectionError(f"the relaxation failed ({why}) and {exc}" if why else str(exc)) from None
     result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, np.zeros(0), sequence_given=True,
-                               start=f"{label} (the relaxation failed: {why})", method="starts")
+                               start=label, method="starts")
     if localize_result:
-        finish_localization(scenario, trace, result,
-                            localize(scenario, trace, tau0, delta0, sequence=seq, reference=reference,
-                                     substeps=substeps, **dict(localize_options or {})), reference=reference)
+        fit = _fitter(scenario, trace, seq, reference, substeps, localize_options)
+        _fit_starts(result, fit, scenario, reference, seq, starts, _time_grid(reference) if refine else None)
+        finish_localization(scenario, trace, result, result.localization, reference=reference)
+    if why:
+        result.start += f" (the relaxation failed: {why})"
     result.elapsed_s = time.perf_counter() - start
     return result
 
@@ -286,6 +288,69 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
     if notes:
         result.choice = "; ".join(notes)
     return loc
+
+
+def _fitter(scenario, trace, seq, reference, substeps: int, localize_options):
+    """``fit(tau0, delta0)``: the localization of ``trace`` along ``seq`` from that start."""
+    opts = dict(localize_options or {})
+
+    def fit(tau, delta) -> LocalizationResult:
+        return localize(scenario, trace, tau, delta, sequence=seq, reference=reference, substeps=substeps, **opts)
+
+    return fit
+
+
+def _fit_starts(result: DetectionResult, fit, scenario, reference, seq, starts: dict, pool) -> None:
+    """``result.localization``: ``fit`` (tau0, delta0 -> localization) from ``result``'s start, and from the
+    cheapest start of the other kind (the global search of :func:`dp_start`, or the others when that was the
+    cheapest), keeping the fit of least cost; while the kept fit has not converged, the remaining starts get
+    their turn in the order of their cost.  The plastic-impact cost that ranks the starts is a heuristic for
+    where the fit ends: on the MuJoCo benchmark with only the base joint measured, the cheaper start's fit was
+    the costlier on 2 of 30 traces, and a stalled fit can still be the cheapest."""
+    result.localization = fit(result.start_tau0, result.start_delta0)
+    first = result.start.split(",")[0]
+
+    def attempt(candidates: dict, why: str) -> None:
+        try:
+            tau_s, delta_s, label = _refined_start(scenario, reference, seq, candidates, pool)
+        except DetectionError:
+            return
+        res = fit(tau_s, delta_s)
+        if res.cost < result.localization.cost or not np.isfinite(result.localization.cost):
+            result.localization, result.start_tau0, result.start_delta0 = res, tau_s, delta_s
+            result.start = f"{label} ({why})"
+
+    tried = {first}
+    if DP_START in starts:
+        other = {DP_START: starts[DP_START]} if first != DP_START else \
+            {k: v for k, v in starts.items() if k != DP_START}
+        if other:
+            attempt(other, f"its fit cost less than that of the {first} start")
+            tried |= set(other) if first == DP_START else {DP_START}
+    if not result.localization.converged:
+        ranked = []
+        for name, tau in starts.items():
+            try:
+                ranked.append((scored_start(scenario, reference, seq, {name: tau})[0], name))
+            except DetectionError:
+                continue
+        for _, name in sorted(ranked):
+            if name in tried:
+                continue
+            attempt({name: starts[name]}, "the cheaper start's fit did not converge")
+            if result.localization.converged:
+                break
+
+
+DP_START = "dynamic programming"
+
+
+def _dp_starts(scenario, reference, seq, min_segment: float) -> dict[str, np.ndarray]:
+    """``{DP_START: tau}`` (:func:`dp_start`), or nothing when no schedule could be simulated."""
+    try:
+        return {DP_START: dp_start(scenario, reference, seq, min_segment=min_segment)[1]}
+    except DetectionError:
+        return {}
 
 
 def _unrelaxed_result(scenario, reference, seq, tau0, delta0, switch_times, **fields) -> DetectionResult:

@@ -343,3 +343,100 @@ def scored_start(scenario, reference, sequence, starts: dict) -> tuple[float, np
         raise DetectionError(f"no feasible first guess among {sorted(starts)} for {' -> '.join(sequence)}")
     name = min(costs, key=lambda k: costs[k][0])  # the first of equal costs, in the order of ``starts``
     return (*costs[name], name)
+
+
+DP_STEP = 0.005
+"""Spacing (s) of the candidate switch times of :func:`dp_start`."""
+
+
+def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segment: float = 0.015,
+             edge: float = EDGE) -> tuple[float, np.ndarray]:
+    """The impulse times that minimize the plastic-impact cost of :func:`best_start` over candidate times every
+    ``step`` seconds, every mode lasting at least ``min_segment``, by dynamic programming over the switches:
+    ``(cost, tau)``.
+
+    Why: the other first guesses (the relaxation's, the reference's spikes) can all be wrong together where the
+    model is only approximate, and :func:`refine_start` moves one time at a time, so it cannot shift a whole
+    group of them (seen with only the base joint measured on the MuJoCo benchmark: both corners of a ledge
+    80-220 ms early, with the cost lower at the true times).  The simulation is causal, so the cost up to
+    ``tau_k`` depends only on the switches before it.  ``A_k(c)``, the least cost of ``[t0, c]`` with the k-th
+    switch at candidate ``c``, follows from ``A_{k-1}``: one simulation of mode ``k-1`` from each candidate (from
+    its best path's state, after the plastic impact) to the end gives its cost to every later candidate.  That
+    is ``K`` times one simulation per candidate, each only as long as the rest of the trace.  It is exact but
+    for one approximation: of the paths that reach a candidate, only the cheapest is continued, though another
+    could reach it in another state and be cheaper later.  :class:`DetectionError` when no schedule fits."""
+    from featloc.backend.select import backend_of
+    from featloc.estimation.problem import build_problem
+    from featloc.model.hybrid import plastic_impulse
+
+    seq = tuple(sequence)
+    problem = build_problem(scenario, reference, seq, substeps=1)
+    system, grid, K = problem.system, problem.grid, problem.K
+    if K == 0:
+        return float(problem.cost(problem.pack(np.zeros(0), np.zeros((0, problem.m))))), np.zeros(0)
+    if not (step > 0 and min_segment >= 0):
+        raise DetectionError(f"dp_start: step must be > 0 and min_segment >= 0, got {step!r}, {min_segment!r}")
+    t0, tf = float(grid[0]), float(grid[-1])
+    ws = system.workspace()
+    backend = backend_of(ws.dynamics)
+    loss = problem.loss
+    mids = grid[:-1] + 0.5 * np.diff(grid)
+    xr_nodes, xr_mid = np.asarray(reference(grid)), np.asarray(reference(mids))
+    # candidates: grid nodes nearest an even grid of `step`, with room for min_segment around every switch
+    wanted = np.arange(t0 + max(edge, min_segment), tf - max(edge, min_segment) + 1e-12, step)
+    cand = np.unique(np.clip(np.searchsorted(grid, wanted), 1, grid.size - 2))
+    tc = grid[cand]
+    if cand.size < K:
+        raise DetectionError(f"dp_start: {cand.size} candidate times for {K} switches on {t0:g} .. {tf:g} s")
+
+    def flow(i: int, a: int, x: np.ndarray, b: int):
+        """Mode i from grid node a (state x) to node b: states at the nodes and the cost to each."""
+        steps = np.empty(b - a)
+        X, _, _ = backend.segment(system.modes[i], i, grid[a:b + 1], x, ws.dynamics, xr_nodes[a:b + 1],
+                                  xr_mid[a:b], loss, steps)
+        return X, np.concatenate(([0.0], np.cumsum(steps)))
+
+    C = cand.size
+    A = np.full(C, np.inf)  # A_k over the candidates
+    Xm = np.full((C, system.nx), np.nan)  # the state just before switch k, on the best path
+    back = []  # back[k][c]: the best candidate of switch k-1 for switch k at c (k >= 1)
+    try:
+        X, cum = flow(0, 0, problem.x0, int(cand[-1]))
+        A, Xm = cum[cand], X[cand]
+    except FloatingPointError:
+        pass
+    sep = min_segment - 1e-12
+    for k in range(1, K + 1):  # the mode between switch k and k+1 is mode k; k == K: the last mode to tf
+        last = k == K
+        A_next = np.full(C, np.inf)
+        X_next = np.full((C, system.nx), np.nan)
+        arg = np.full(C, -1)
+        for c in np.flatnonzero(np.isfinite(A)):
+            later = np.flatnonzero(tc > tc[c] + sep) if not last else None
+            if not last and later.size == 0:
+                continue
+            end = grid.size - 1 if last else int(cand[later[-1]])
+            x = Xm[c] + system.impulse.E @ plastic_impulse(system.modes[k], Xm[c], ws.dynamics)
+            try:
+                X, cum = flow(k, int(cand[c]), x, end)
+            except FloatingPointError:
+                continue
+            if last:
+                if tf - tc[c] >= sep and A[c] + cum[-1] < A_next[0]:
+                    A_next[0], arg[0] = A[c] + cum[-1], c
+                continue
+            rows = cand[later] - cand[c]
+            total = A[c] + cum[rows]
+            better = total < A_next[later]
+            A_next[later[better]] = total[better]
+            X_next[later[better]] = X[rows[better]]
+            arg[later[better]] = c
+        back.append(arg)
+        A, Xm = A_next, X_next
+    if not np.isfinite(A[0]):
+        raise DetectionError(f"dp_start: no schedule of {K} switches with modes of at least {min_segment:g} s "
+                             f"could be simulated for {' -> '.join(seq)}")
+    idx = [int(back[-1][0])]
+    for k in range(K - 1, 0, -1):
+        idx.append(int(back[k - 1][idx[-1]]))
+    return float(A[0]), tc[np.asarray(idx[::-1])]

@@ -1,0 +1,85 @@
+"""The global first guess of the impulse times (featloc.detection.hypotheses.dp_start): dynamic programming over
+the switch times on the plastic-impact cost, checked against exhaustive search and known truth."""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+
+import numpy as np
+import pytest
+from conftest import LEDGE
+
+import featloc
+from featloc.detection import DetectionError
+from featloc.detection.detector import detection_reference
+from featloc.detection.hypotheses import dp_start, start_costs
+
+SURFACES = LEDGE.parent / "surfaces"
+
+
+def _base_joint_only(sc):
+    """Partial kinematics: only the first joint measured, so the tip path is unknown."""
+    base = sc.robot.joint_names[0]
+    return sc.replace(measurement=dataclasses.replace(sc.measurement, measured_joints=(base,)))
+
+
+@pytest.fixture(scope="module")
+def blind_ledge(ledge, ledge_trace):
+    sc = _base_joint_only(ledge)
+    trace, truth = ledge_trace
+    return sc, detection_reference(sc, trace), truth
+
+
+def test_dp_start_cost_is_the_cost_of_its_schedule_and_the_modes_last_min_segment(blind_ledge):
+    """The cost the recursion adds up is the plastic-impact cost of the schedule it returns, simulated in one
+    pass; every mode lasts at least ``min_segment``; the times are on the candidate grid."""
+    sc, ref, truth = blind_ledge
+    cost, tau = dp_start(sc, ref, sc.sequence, step=0.005, min_segment=0.02)
+    again = start_costs(sc, ref, sc.sequence, {"dp": tau})["dp"][0]
+    assert cost == pytest.approx(again, rel=1e-9)
+    bounds = np.concatenate(([ref.t0], tau, [ref.tf]))
+    assert np.all(np.diff(bounds) >= 0.02 - 1e-9), tau
+    # the truth is found from nothing but the trace and the sequence, to the grid's spacing
+    assert np.all(np.abs(tau - truth.tau) <= 0.005), (tau, truth.tau)
+
+
+def test_dp_start_is_the_exhaustive_minimum_with_one_switch():
+    """With one switch no path is dropped, so the recursion is exact: the grid's argmin of the cost (a friction
+    change, which no velocity jump marks)."""
+    sc = _base_joint_only(featloc.load_scenario(SURFACES / "friction_finger3r.toml"))
+    trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=0.005, seed=1)
+    ref = detection_reference(sc, trace)
+    cost, tau = dp_start(sc, ref, sc.sequence, step=0.01, min_segment=0.015)
+    grid = np.asarray(ref.samples.t)
+    cand = np.unique(np.clip(np.searchsorted(grid, np.arange(ref.t0 + 0.015, ref.tf - 0.015 + 1e-12, 0.01)), 1,
+                             grid.size - 2))
+    costs = start_costs(sc, ref, sc.sequence, {float(grid[c]): np.array([grid[c]]) for c in cand})
+    best = min(costs, key=lambda k: costs[k][0])
+    assert tau[0] == pytest.approx(best) and cost == pytest.approx(costs[best][0], rel=1e-9)
+    assert abs(tau[0] - truth.tau[0]) <= 0.01
+
+
+@pytest.mark.slow
+def test_dp_start_is_no_costlier_than_an_exhaustive_search_of_two_switches(blind_ledge):
+    """With two switches the recursion keeps only the cheapest path to each candidate; on the ledge it still
+    finds the exhaustive search's minimum over the same grid."""
+    sc, ref, _ = blind_ledge
+    step, gap = 0.02, 0.015
+    cost, tau = dp_start(sc, ref, sc.sequence, step=step, min_segment=gap)
+    grid = np.asarray(ref.samples.t)
+    cand = grid[np.unique(np.clip(np.searchsorted(grid, np.arange(ref.t0 + gap, ref.tf - gap + 1e-12, step)), 1,
+                                  grid.size - 2))]
+    pairs = {(a, b): np.array([a, b]) for a, b in itertools.combinations(cand, 2) if b - a >= gap}
+    costs = start_costs(sc, ref, sc.sequence, pairs)
+    assert cost <= min(v[0] for v in costs.values()) * (1 + 1e-9)
+
+
+def test_dp_start_says_when_no_schedule_fits(blind_ledge):
+    sc, ref, _ = blind_ledge
+    with pytest.raises(DetectionError, match="no schedule of 2 switches"):
+        dp_start(sc, ref, sc.sequence, min_segment=0.15)  # three modes of 0.15 s in a 0.38 s trace
+    with pytest.raises(DetectionError, match="0 candidate times for 2 switches"):
+        dp_start(sc, ref, sc.sequence, min_segment=0.2)
+    with pytest.raises(DetectionError, match="step must be > 0"):
+        dp_start(sc, ref, sc.sequence, step=0.0)
