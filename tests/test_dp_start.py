@@ -75,6 +75,12 @@ def test_dp_start_is_no_costlier_than_an_exhaustive_search_of_two_switches(blind
     assert cost <= min(v[0] for v in costs.values()) * (1 + 1e-9)
 
 
+def test_dp_start_without_a_minimum_segment_keeps_the_switches_apart(blind_ledge):
+    sc, ref, _ = blind_ledge
+    _, tau = dp_start(sc, ref, sc.sequence, step=0.02, min_segment=0.0)
+    assert np.all(np.diff(tau) > 0) and ref.t0 < tau[0] and tau[-1] < ref.tf
+
+
 def test_dp_start_says_when_no_schedule_fits(blind_ledge):
     sc, ref, _ = blind_ledge
     with pytest.raises(DetectionError, match="no schedule of 2 switches"):

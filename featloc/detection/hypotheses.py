@@ -411,18 +411,19 @@ def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segmen
         A_next = np.full(C, np.inf)
         X_next = np.full((C, system.nx), np.nan)
         arg = np.full(C, -1)
-        for c in np.flatnonzero(np.isfinite(A)):
-            later = np.flatnonzero(tc > tc[c] + sep) if not last else None
+        room = tf - (K - k + 1) * sep  # the switches after the k-th and the last mode need min_segment each
+        for c in np.flatnonzero(np.isfinite(A) & (tc <= room)):
+            later = None if last else np.flatnonzero((np.arange(C) > c) & (tc >= tc[c] + sep))
             if not last and later.size == 0:
                 continue
             end = grid.size - 1 if last else int(cand[later[-1]])
-            x = Xm[c] + system.impulse.E @ plastic_impulse(system.modes[k], Xm[c], ws.dynamics)
+            x = system.impulse.apply(Xm[c], plastic_impulse(system.modes[k], Xm[c], ws.dynamics))
             try:
                 X, cum = flow(k, int(cand[c]), x, end)
             except FloatingPointError:
                 continue
             if last:
-                if tf - tc[c] >= sep and A[c] + cum[-1] < A_next[0]:
+                if A[c] + cum[-1] < A_next[0]:
                     A_next[0], arg[0] = A[c] + cum[-1], c
                 continue
             rows = cand[later] - cand[c]
