@@ -60,7 +60,7 @@ from featloc.detection.relaxation import RelaxationError, RelaxationResult, rela
 from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import DEFAULT_SUBSTEPS, initial_delta
-from featloc.estimation.results import Feature, LocalizationResult
+from featloc.estimation.results import Feature, LocalizationError, LocalizationResult
 
 
 def detection_reference(scenario, trace):
@@ -305,28 +305,28 @@ def _fit_starts(result: DetectionResult, fit, scenario, reference, seq, starts: 
     cheapest start of the other kind (the global search of :func:`dp_start`, or the others when that was the
     cheapest), keeping the fit of least cost; while the kept fit has not converged, the remaining starts get
     their turn in the order of their cost.  The plastic-impact cost that ranks the starts is a heuristic for
-    where the fit ends: on the MuJoCo benchmark with only the base joint measured, the cheaper start's fit was
-    the costlier on 2 of 30 traces, and a stalled fit can still be the cheapest."""
+    where the fit ends: on the MuJoCo benchmark with only the base joint measured, the other kind's fit cost less
+    on 21 of 60 traces, and a fit that stalled can still be the one of least cost."""
     result.localization = fit(result.start_tau0, result.start_delta0)
     first = result.start.split(",")[0]
+    tried = {first}
 
     def attempt(candidates: dict, why: str) -> None:
         try:
             tau_s, delta_s, label = _refined_start(scenario, reference, seq, candidates, pool)
-        except DetectionError:
+            res = fit(tau_s, delta_s)
+        except (DetectionError, LocalizationError):
             return
-        res = fit(tau_s, delta_s)
+        tried.add(label.split(",")[0])
         if res.cost < result.localization.cost or not np.isfinite(result.localization.cost):
             result.localization, result.start_tau0, result.start_delta0 = res, tau_s, delta_s
             result.start = f"{label} ({why})"
 
-    tried = {first}
     if DP_START in starts:
         other = {DP_START: starts[DP_START]} if first != DP_START else \
             {k: v for k, v in starts.items() if k != DP_START}
         if other:
             attempt(other, f"its fit cost less than that of the {first} start")
-            tried |= set(other) if first == DP_START else {DP_START}
     if not result.localization.converged:
         ranked = []
         for name, tau in starts.items():
