@@ -89,3 +89,44 @@ def test_dp_start_says_when_no_schedule_fits(blind_ledge):
         dp_start(sc, ref, sc.sequence, min_segment=0.2)
     with pytest.raises(DetectionError, match="step must be > 0"):
         dp_start(sc, ref, sc.sequence, step=0.0)
+
+
+def test_fit_starts_keeps_the_fit_of_least_cost_and_tries_on_while_it_has_not_converged(monkeypatch):
+    """The cheapest start and the cheapest of the other kind are both fitted and the cheaper fit kept, even one
+    that did not converge; while the kept fit has not converged the remaining starts are fitted in the order of
+    their plastic-impact cost, a cheaper fit replacing it, until one has converged."""
+    from types import SimpleNamespace
+
+    import featloc.detection.detector as detector
+
+    order = {"dynamic programming": 1.0, "a": 2.0, "b": 3.0, "c": 4.0}  # plastic-impact costs of the starts
+    fits = {"dynamic programming": (5.0, False), "a": (4.0, False), "b": (3.0, True), "c": (1.0, True)}
+
+    def refined(scenario, reference, seq, candidates, pool):
+        name = min(candidates, key=order.get)
+        return np.array([order[name]]), np.zeros((1, 3)), name + ", refined per feature"
+
+    monkeypatch.setattr(detector, "_refined_start", refined)
+    monkeypatch.setattr(detector, "scored_start", lambda sc, ref, seq, st: (order[next(iter(st))],))
+    fitted = []
+
+    def fit(tau, delta):
+        name = next(k for k, v in order.items() if v == tau[0])
+        fitted.append(name)
+        cost, converged = fits[name]
+        return SimpleNamespace(cost=cost, converged=converged)
+
+    starts = {k: np.array([v]) for k, v in order.items()}
+    result = SimpleNamespace(start_tau0=np.array([1.0]), start_delta0=np.zeros((1, 3)),
+                             start="dynamic programming, refined per feature")
+    detector._fit_starts(result, fit, None, None, ("x", "y"), starts, None)
+    # the global start, the cheapest other ("a": cheaper, not converged, kept), then "b" (converged): stop
+    assert fitted == ["dynamic programming", "a", "b"]
+    assert result.localization.cost == 3.0 and result.start.startswith("b, refined per feature")
+    assert "did not converge" in result.start
+    # a converged first fit of least cost is kept after the other kind's fit, and nothing else is fitted
+    fits["dynamic programming"] = (0.5, True)
+    fitted.clear()
+    result.start, result.start_tau0 = "dynamic programming, refined per feature", np.array([1.0])
+    detector._fit_starts(result, fit, None, None, ("x", "y"), starts, None)
+    assert fitted == ["dynamic programming", "a"] and result.localization.cost == 0.5
