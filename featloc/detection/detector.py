@@ -104,10 +104,9 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
     see (only some joints measured, or a change between modes of one angle and another friction), ``"starts"``;
     with no sequence, ``"friction"`` for a scenario with such modes and the relaxation where only some joints
     are measured.  Why ``"starts"`` rather than the relaxation for a given sequence: on the MuJoCo benchmark with
-    only the base joint measured (ledges, bumps, holes and friction changes at sigma <= 0.005, 30 traces on each
-    of two seeds) the median / 95th percentile |tau error| went from 6.2 / 156 and 10.2 / 195 ms (the
-    relaxation's guesses) to 4.9 / 59 and 4.3 / 69 ms, at 4.8 and 5.8 s a trace in the median instead of 9 and
-    15 s (docs/detection.md).  With
+    only the base joint measured its times were better in the median and far better in the 95th percentile, in
+    half the time or less, and adding the relaxation's guesses to them gained nothing (README, "On data featloc
+    was not built from"; docs/detection.md).  With
     the geometric stage, a feature's position is the corner of the reconstructed surface and its time the
     geometric one, combined with the model fit's where the two agree (:func:`with_geometry`;
     ``result.choice`` says which, per feature); the model fit's own times are ``result.localization.tau``.

@@ -358,7 +358,7 @@ def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segmen
     Why: the other first guesses (the relaxation's, the reference's spikes) can all be wrong together where the
     model is only approximate, and :func:`refine_start` moves one time at a time, so it cannot shift a whole
     group of them (seen with only the base joint measured on the MuJoCo benchmark: both corners of a ledge
-    80-220 ms early, with the cost lower at the true times).  The simulation is causal, so the cost up to
+    80-220 ms off, with the cost lower at the true times).  The simulation is causal, so the cost up to
     ``tau_k`` depends only on the switches before it.  ``A_k(c)``, the least cost of ``[t0, c]`` with the k-th
     switch at candidate ``c``, follows from ``A_{k-1}``: one simulation of mode ``k-1`` from each candidate (from
     its best path's state, after the plastic impact) to the end gives its cost to every later candidate.  That
