@@ -170,6 +170,7 @@ def test_a_model_fit_that_diverges_leaves_the_geometric_features():
         assert np.linalg.norm(f.tip[[0, 2]] - f.position) < sc.robot.tip_radius + 3e-3
 
 
+@pytest.mark.slow
 def test_a_failed_relaxation_with_a_given_sequence_falls_back_to_scored_starts(monkeypatch):
     """Where the relaxation cannot run (seen: its own start diverged on a MuJoCo friction trace), a given
     sequence is still localized from the first guesses that need no relaxation; with no sequence the error
@@ -202,6 +203,7 @@ def test_a_failed_relaxation_with_a_given_sequence_falls_back_to_scored_starts(m
         detect(sc.replace(sequence=None), trace, method="relaxation")
 
 
+@pytest.mark.slow
 def test_a_given_sequence_geometry_cannot_see_is_localized_from_the_starts(monkeypatch):
     """A friction change with its sequence given: "auto" takes the first guesses that need no relaxation (the
     global search over the switch times among them) and never relaxes; "starts" without a sequence is an
