@@ -305,7 +305,7 @@ def _fit_starts(result: DetectionResult, fit, scenario, reference, seq, starts: 
     cheapest), keeping the fit of least cost; while the kept fit has not converged, the remaining starts get
     their turn in the order of their cost.  The plastic-impact cost that ranks the starts is a heuristic for
     where the fit ends: on the MuJoCo benchmark with only the base joint measured, the other kind's fit cost less
-    on 21 of 60 traces, and a fit that stalled can still be the one of least cost."""
+    on 20 of 60 traces, and a fit that stalled can still be the one of least cost."""
     result.localization = fit(result.start_tau0, result.start_delta0)
     first = result.start.split(",")[0]
     tried = {first}
