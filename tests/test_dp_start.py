@@ -107,7 +107,8 @@ def test_fit_starts_keeps_the_fit_of_least_cost_and_tries_on_while_it_has_not_co
         return np.array([order[name]]), np.zeros((1, 3)), name + ", refined per feature"
 
     monkeypatch.setattr(detector, "_refined_start", refined)
-    monkeypatch.setattr(detector, "scored_start", lambda sc, ref, seq, st: (order[next(iter(st))],))
+    monkeypatch.setattr(detector, "start_costs",
+                        lambda sc, ref, seq, st: {k: (order[k], v, None) for k, v in st.items()})
     fitted = []
 
     def fit(tau, delta):

@@ -52,8 +52,8 @@ from featloc.detection.hypotheses import (
     mode_segments,
     reference_starts,
     refine_start,
-    scored_start,
     spread_guess,
+    start_costs,
     start_hypotheses,
 )
 from featloc.detection.relaxation import RelaxationError, RelaxationResult, relax
@@ -128,6 +128,14 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
             method = "friction"
         else:
             method = "geometric"
+    # the scenario's [relaxation] table fills in what the call does not give (min_segment also bounds the starts' modes)
+    cfg = dict(getattr(scenario, "relaxation", {}) or {})
+    hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
+    threshold = hyp["threshold"] if threshold is None else threshold
+    match_window = hyp["match_window"] if match_window is None else match_window
+    min_segment = hyp["min_segment"] if min_segment is None else min_segment
+    smoothing_window = hyp["smoothing_window"] if smoothing_window is None else smoothing_window
+    ambiguity = hyp["ambiguity"] if ambiguity is None else ambiguity
     if method == "friction":
         if given is not None:
             raise DetectionError("method 'friction' chooses the sequence: give no sequence (the scenario's "
@@ -141,18 +149,10 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         if reference is None:
             reference = detection_reference(scenario, trace)
         return _starts_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
-                                 localize_options, refine, start, None)
+                                 localize_options, refine, start, None, min_segment)
     if method == "geometric":
         return _geometric_detection(scenario, trace, given, reference, localize_result, substeps,
                                     localize_options, start, geometry_options)
-    # the scenario's [relaxation] table fills in what the call does not give
-    cfg = dict(getattr(scenario, "relaxation", {}) or {})
-    hyp = {k: cfg.pop(k, default) for k, default in _HYPOTHESIS_DEFAULTS.items()}
-    threshold = hyp["threshold"] if threshold is None else threshold
-    match_window = hyp["match_window"] if match_window is None else match_window
-    min_segment = hyp["min_segment"] if min_segment is None else min_segment
-    smoothing_window = hyp["smoothing_window"] if smoothing_window is None else smoothing_window
-    ambiguity = hyp["ambiguity"] if ambiguity is None else ambiguity
     options = {**cfg, **options}
     unknown = set(options) - set(_RELAX_KEYS)
     if unknown:
@@ -165,7 +165,7 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
         if given is None:  # no sequence: nothing else proposes one where geometry is blind
             raise
         return _starts_detection(scenario, trace, tuple(given), reference, localize_result, substeps,
-                                 localize_options, refine, start, str(exc))
+                                 localize_options, refine, start, str(exc), min_segment)
     t = rel.t_controls
     detected, switches = mode_segments(t, rel.weights, rel.modes, smoothing_window=smoothing_window,
                                        min_segment=min_segment, separation=rel.separation, ambiguity=ambiguity,
@@ -220,25 +220,27 @@ def detect(scenario, trace, *, sequence=None, localize_result: bool = True, thre
 
 
 def _starts_detection(scenario, trace, seq: tuple[str, ...], reference, localize_result: bool, substeps: int,
-                      localize_options, refine: bool, start: float, why: str | None) -> DetectionResult:
+                      localize_options, refine: bool, start: float, why: str | None,
+                      min_segment: float) -> DetectionResult:
     """:func:`detect` of a given sequence from the first guesses that need no relaxation: the global search over
     the switch times (:func:`dp_start`), the reference's acceleration peaks and evenly spaced times, the cheapest
     by the plastic-impact cost refined per feature over a grid of ``_GRID_STEP``, then the localization
     (:func:`_fit_starts`).  ``why``: the reason the relaxation did not run, when it failed (seen: its own start
-    diverged on a MuJoCo friction trace); None when chosen (``method="starts"``)."""
+    diverged on a MuJoCo friction trace); None when chosen (``method="starts"``).  ``min_segment``: the
+    shortest mode of :func:`dp_start`'s schedules (s)."""
     K = len(seq) - 1
     starts = {"evenly spaced": spread_guess(reference.t0, reference.tf, K), **reference_starts(reference, K),
-              **_dp_starts(scenario, reference, seq, _HYPOTHESIS_DEFAULTS["min_segment"])}
+              **_dp_starts(scenario, reference, seq, min_segment)}
+    pool = _time_grid(reference) if refine else None
     try:
-        tau0, delta0, label = _refined_start(scenario, reference, seq, starts,
-                                             _time_grid(reference) if refine else None)
+        tau0, delta0, label = _refined_start(scenario, reference, seq, starts, pool)
     except DetectionError as exc:
         raise DetectionError(f"the relaxation failed ({why}) and {exc}" if why else str(exc)) from None
     result = _unrelaxed_result(scenario, reference, seq, tau0, delta0, np.zeros(0), sequence_given=True,
                                start=label, method="starts")
     if localize_result:
         fit = _fitter(scenario, trace, seq, reference, substeps, localize_options)
-        _fit_starts(result, fit, scenario, reference, seq, starts, _time_grid(reference) if refine else None)
+        _fit_starts(result, fit, scenario, reference, seq, starts, pool)
         finish_localization(scenario, trace, result, result.localization, reference=reference)
     if why:
         result.start += f" (the relaxation failed: {why})"
@@ -327,13 +329,8 @@ def _fit_starts(result: DetectionResult, fit, scenario, reference, seq, starts: 
         if other:
             attempt(other, f"its fit cost less than that of the {first} start")
     if not result.localization.converged:
-        ranked = []
-        for name, tau in starts.items():
-            try:
-                ranked.append((scored_start(scenario, reference, seq, {name: tau})[0], name))
-            except DetectionError:
-                continue
-        for _, name in sorted(ranked):
+        costs = start_costs(scenario, reference, seq, starts)  # infeasible starts are left out
+        for _, name in sorted((c[0], name) for name, c in costs.items()):
             if name in tried:
                 continue
             attempt({name: starts[name]}, "the cheaper start's fit did not converge")
