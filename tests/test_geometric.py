@@ -226,6 +226,47 @@ def test_convex_roll_is_not_biased(finger_ledge):
     assert np.linalg.norm(biased.positions[1] - corners[1]) > 5 * max(err[1], 1e-6)
 
 
+def test_a_flight_off_the_top_is_timed():
+    """The tip leaves a bump's top at its far edge, flies on level for 10 mm and drops steeply onto the down
+    flank (seen on MuJoCo traces).  The flight joins the top's segment, so the centre crosses the corner's
+    bisector in that segment's first half; the corner is still timed (it was nan when only the half-segments
+    next to the cut were searched), to what its position allows."""
+    sc = _scenario("bump", "finger3r")
+    r = sc.robot.tip_radius
+    ang = np.radians([0.0, 30.0, 0.0, -30.0, 0.0])
+    corners = [sc.robot.tip_position(sc.simulation_q0)[[0, 2]] - np.array([0.0, r])]
+    for a, length in zip(ang, [0.014, 0.008, 0.006, 0.030, 0.016], strict=True):
+        corners.append(corners[-1] + length * _tangent(a))
+    edges = np.array(corners[1:-1])
+
+    def kink(k):  # where the two centre lines of corner k meet
+        n1, n2 = _normal(ang[k]), _normal(ang[k + 1])
+        return np.linalg.solve(np.vstack([n1, n2]), np.array([n1 @ edges[k] + r, n2 @ edges[k] + r]))
+
+    level = kink(2) + np.array([0.010, 0.0])
+    drop = _tangent(math.radians(-70.0))
+    n3 = _normal(ang[3])
+    land = level + (n3 @ edges[2] + r - n3 @ level) / (n3 @ drop) * drop  # on the down flank's centre line
+    pts = np.array([corners[0] + r * _normal(0.0), kink(0), kink(1), kink(2), level, land, kink(3),
+                    corners[-1] + r * _normal(0.0)])
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    speed, dt = 0.16, 0.001
+    t = 0.0004 + dt * np.arange(int(s[-1] / speed / dt))
+    centre = np.column_stack([np.interp(speed * t, s, pts[:, 0]), np.interp(speed * t, s, pts[:, 1])])
+    tau = []
+    for k in range(4):  # when the centre crosses each corner's bisector
+        u = _tangent(ang[k]) + _tangent(ang[k + 1])
+        d = (centre - edges[k]) @ (u / np.linalg.norm(u))
+        i = int(np.flatnonzero((d[:-1] < 0) & (d[1:] >= 0))[0])
+        tau.append(t[i] - d[i] / (d[i + 1] - d[i]) * dt)
+    res = fit_geometry(sc, trace_of_path(sc, t, centre), sequence="scenario")
+    assert np.all(np.isfinite(res.tau)) and np.all(np.isfinite(res.tau_std))
+    pos_err = np.linalg.norm(res.positions - edges, axis=1)
+    assert pos_err[2] < 0.5e-3
+    # the corner is off by its position error along the path, no more
+    assert abs(res.tau[2] - tau[2]) < pos_err[2] / speed + 1e-3
+
+
 # --------------------------------------------------------------------------------------------------------
 # featloc's simulated surfaces
 # --------------------------------------------------------------------------------------------------------

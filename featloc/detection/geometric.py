@@ -975,7 +975,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         if u @ (path[hi - 1] - path[lo]) < 0:  # u along the direction of travel (a path towards -x)
             u = -u
         tk, i = _crossing(t, path, P, u, bounds[k + 1], lo, hi)
-        if i < 0:  # the smoothed path does not cross the bisector between the segments' middles
+        if i < 0:
+            # a flight over a convex corner parallel to the face before it joins that face's segment, and
+            # the path crosses the bisector in the segment's first half: search both segments whole
+            lo, hi = bounds[k], bounds[k + 2]
+            tk, i = _crossing(t, path, P, u, bounds[k + 1], lo, hi)
+        if i < 0:  # the smoothed path does not cross the bisector within the two segments
             continue
         j0, j1 = max(i - 1, 0), min(i + 2, N - 1)
         sp = abs(float(u @ (path[j1] - path[j0]) / (t[j1] - t[j0])))
