@@ -14,7 +14,7 @@ from conftest import LEDGE
 import featloc
 from featloc.cli.main import main
 from featloc.detection import DetectionError
-from featloc.detection.detector import combined_time, detect, detection_reference, with_geometry
+from featloc.detection.detector import combined_time, detect, detection_reference, scale_factor, with_geometry
 from featloc.detection.hypotheses import mode_segments
 from featloc.detection.model_order import select_model_order
 from featloc.io.files import write_trace
@@ -75,7 +75,7 @@ def test_geometric_stage_is_the_default_and_positions_come_from_the_reconstructi
         tol_t, tol_p = (1e-3, 1e-5) if sigma == 0 else (15e-3, 5e-4)  # the convex corner's geometric time
         assert np.all(np.abs(times - truth.tau) < tol_t), (sigma, times - truth.tau)
         assert np.all(np.linalg.norm(positions - truth.positions, axis=1) < tol_p), (sigma, positions)
-        parts = res.choice.removeprefix("times: ").removesuffix("; positions: reconstructed surface").split(", ")
+        parts = res.choice.removeprefix("times: ").split("; positions: reconstructed surface")[0].split(", ")
         assert len(parts) == 2 and set(parts) <= {"geometric", "combined"}, res.choice
         for k, part in enumerate(parts):  # each time is the geometric one, or its combination with the fit's
             both = combined_time(res.geometry.tau[k], res.geometry.tau_std[k], loc.tau[k], loc.tau_std[k])
@@ -117,12 +117,50 @@ def test_with_geometry_combines_only_a_converged_fit():
                           position_std=np.full((3, 2), 1e-4))
     fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
-    assert choice == "times: combined, geometric, localization; positions: reconstructed surface"
+    assert choice == ("times: combined, geometric, localization; positions: reconstructed surface; time "
+                      "standard errors x 9.5 (the two times disagree beyond them)")
     np.testing.assert_allclose([f.time for f in loc.features], [0.8 * 0.103 + 0.2 * 0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.position for f in loc.features], geo.positions)
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
     assert choice == "times: geometric, geometric, localization; positions: reconstructed surface"
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
+
+
+def test_scale_factor_is_the_birge_ratio_of_the_two_times():
+    """sqrt(mean z²) over the features with both times, z the difference over its SE; never below 1."""
+    assert scale_factor([0.1, 0.2], [0.001, 0.001], [0.1, 0.2], [0.001, 0.001]) == 1.0
+    s = math.hypot(0.003, 0.004)
+    got = scale_factor([0.1, 0.2, np.nan], [0.003, 0.003, 0.003], [0.1 + 4 * s, 0.2 - 2 * s, 0.5],
+                       [0.004, 0.004, 0.004])
+    np.testing.assert_allclose(got, math.sqrt((16 + 4) / 2))
+    assert scale_factor([np.nan], [0.001], [0.1], [0.001]) == 1.0
+
+
+def test_with_geometry_widens_the_time_errors_when_the_two_times_disagree():
+    """Two features whose geometric and model times differ by 6 SE of their difference: every reported time SE
+    is widened by the trace's scale factor (here 6), the estimates are those of the unscaled rule, and the
+    positions keep theirs.  An unconverged fit says nothing (factor 1)."""
+    from types import SimpleNamespace
+
+    from featloc.estimation.results import Feature
+
+    def feature(i, t, s):
+        return Feature(index=i, time=t, time_std=s, position=np.zeros(2), position_std=np.zeros(2),
+                       tip=np.zeros(3), q=np.zeros(3), from_mode="a", to_mode="b")
+
+    s = math.hypot(0.002, 0.001)
+    geo = SimpleNamespace(tau=np.array([0.100, 0.200, np.nan]), tau_std=np.array([0.002, 0.002, np.nan]),
+                          tau_std_shared=np.zeros(3), positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
+                          position_std=np.full((3, 2), 1e-4))
+    fit = [feature(0, 0.100 + 6 * s, 0.001), feature(1, 0.200 - 6 * s, 0.001), feature(2, 0.300, 0.001)]
+    loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
+    assert choice == ("times: geometric, geometric, localization; positions: reconstructed surface; time "
+                      "standard errors x 6 (the two times disagree beyond them)")
+    np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
+    np.testing.assert_allclose([f.time_std for f in loc.features], [0.012, 0.012, 0.006])
+    np.testing.assert_allclose([f.position_std for f in loc.features], geo.position_std)
+    loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
+    np.testing.assert_allclose([f.time_std for f in loc.features], [0.002, 0.002, 0.001])
 
 
 def test_with_geometry_weighs_by_what_the_model_fit_does_not_share():
@@ -143,7 +181,9 @@ def test_with_geometry_weighs_by_what_the_model_fit_does_not_share():
     assert choice.startswith("times: combined")
     f = loc.features[0]
     np.testing.assert_allclose(f.time, 0.8 * 0.103 + 0.2 * 0.100)  # the weights of SEs 2 and 1 ms, as if exact
-    np.testing.assert_allclose(f.time_std, math.hypot(0.8 * 0.001 + 0.2 * 0.002, shared))
+    # widened by the scale factor of the one pair (its difference over the SE of the unshared parts)
+    scale = 0.003 / math.hypot(0.002, 0.001)
+    np.testing.assert_allclose(f.time_std, math.hypot(scale * (0.8 * 0.001 + 0.2 * 0.002), shared))
     # counted as independent, the same SE would have moved the time almost onto the model fit's
     geo.tau_std_shared = np.array([0.0])
     loc, _ = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)

@@ -508,26 +508,44 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     fit alone."""
     if len(loc.features) != len(geo.tau):
         return loc, "localization (its features do not pair with the geometric corners)"
+    # the mode angles' uncertainty moves both times alike: weigh by the rest, then add it back
+    shared = [float(sh) if np.isfinite(sh) else 0.0 for sh in geo.tau_std_shared]
+    indep = [math.sqrt(max(float(sg) ** 2 - sh**2, 0.0)) for sg, sh in zip(geo.tau_std, shared, strict=True)]
+    scale = scale_factor(geo.tau, indep, [f.time for f in loc.features], [f.time_std for f in loc.features]) \
+        if loc.converged else 1.0
     features, choice = [], []
-    for f, tg, sg, sh, pg, psg in zip(loc.features, geo.tau, geo.tau_std, geo.tau_std_shared, geo.positions,
-                                      geo.position_std, strict=True):
+    for f, tg, sg, sh, pg, psg in zip(loc.features, geo.tau, indep, shared, geo.positions, geo.position_std,
+                                      strict=True):
         placed = bool(np.all(np.isfinite(pg)))
-        time_, std = f.time, f.time_std
+        time_, std = f.time, scale * f.time_std
         if not np.isfinite(tg):
             choice.append("localization")
         else:
-            # the mode angles' uncertainty moves both times alike: weigh by the rest, then add it back
-            shared = float(sh) if np.isfinite(sh) else 0.0
-            indep = math.sqrt(max(float(sg) ** 2 - shared**2, 0.0))
-            both = combined_time(float(tg), indep, f.time, f.time_std) if loc.converged else None
-            time_, std = (both[0], math.hypot(both[1], shared)) if both is not None else (float(tg), float(sg))
+            both = combined_time(float(tg), sg, f.time, f.time_std) if loc.converged else None
+            time_, std = both if both is not None else (float(tg), sg)
+            std = math.hypot(scale * std, sh)
             choice.append("combined" if both is not None else "geometric")
         features.append(dataclasses.replace(
             f, time=float(time_), time_std=float(std),
             position=np.asarray(pg, float) if placed else f.position,
             position_std=np.asarray(psg, float) if placed else f.position_std))
     loc.features = features
-    return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface"
+    scaled = f"; time standard errors x {scale:.2g} (the two times disagree beyond them)" if scale > 1.0 else ""
+    return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface" + scaled
+
+
+def scale_factor(t_geo, s_geo, t_model, s_model) -> float:
+    """The factor by which the standard errors of a trace's times are too small, as their two estimates show:
+    ``max(1, sqrt(mean z²))``, ``z = (t_model - t_geo) / hypot(s_geo, s_model)`` over the features where both
+    are finite, and 1 where none is (the scale factor of the Particle Data Group's weighted averages, the Birge
+    ratio, pooled over the trace's features).  The geometric and the model fit's times err apart where the
+    model does not describe the data (soft contact, creep, a flight), and then both standard errors miss
+    that error.  Measured on the MuJoCo benchmark (docs/detection.md): the reported times within 2 SE went
+    from 67 to 78 % (seed 0) and from 71 to 81 % (seed 1), noise-free from 38 to 72 % and from 35 to 62 %;
+    on featloc's own traces, where the model is right, from 83-97 % to 85-98 %."""
+    z = [(tm - tg) / math.hypot(sg, sm) for tg, sg, tm, sm in zip(t_geo, s_geo, t_model, s_model, strict=True)
+         if all(math.isfinite(x) for x in (tg, sg, tm, sm)) and math.hypot(sg, sm) > 0]
+    return max(1.0, math.sqrt(sum(x * x for x in z) / len(z))) if z else 1.0
 
 
 def _refined_start(scenario, reference, seq, starts: dict, pool) -> tuple[np.ndarray, np.ndarray, str]:
