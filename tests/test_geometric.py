@@ -514,3 +514,27 @@ def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge):
     slope_only = fit_geometry(dataclasses.replace(finger_ledge, modes=modes), trace, sequence="scenario")
     assert [ln.angle_std > 0 for ln in slope_only.lines] == [False, True, False]
     assert np.all(exact.tau_std < slope_only.tau_std) and np.all(slope_only.tau_std < known.tau_std)
+
+
+def test_every_segment_keeps_the_class_its_own_line_is_nearest():
+    """A MuJoCo trace of the model-mismatch benchmark (``python -m benchmarks.mismatch.generate --seed 1``,
+    mm025: the 3R finger, stick-slip up a 59° flank).  The number of segments is chosen on the arc-resampled
+    path and the cuts are then placed on the samples; that had left a 15-sample stretch of the flank labelled
+    flat although its own line rose at 48° (4.8 standard errors nearer the slope), and the flank counted as
+    two.  Every segment's mode angle must be the nearest to its own free line, and the ledge one ledge."""
+    d = Path(__file__).parent / "data" / "mismatch_seed1_mm025"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    truth = json.loads((d / "truth.json").read_text())
+    trace = featloc.read_trace(d / "trace.csv")
+    res = fit_geometry(sc.replace(sequence=None), trace)
+    assert res.sequence == tuple(truth["sequence"])
+    xz = res.path[:, 1:]
+    for k, line in enumerate(res.lines):
+        lo = line.i_start + (res.guard if k > 0 else 0)
+        hi = line.i_end - (res.guard if k < len(res.lines) - 1 else 0)
+        c = xz[lo:hi] - xz[lo:hi].mean(axis=0)
+        tx, tz = np.linalg.svd(c, full_matrices=False)[2][0]
+        own = math.atan(tz / tx)  # the segment's own free line (total least squares)
+        nearest = min((m.angle for m in sc.modes.values() if m.contact), key=lambda a: abs(a - own))
+        assert abs(line.angle - nearest) < 1e-9, (line.label, math.degrees(own))
+    assert np.all(np.abs(res.tau - np.array(truth["tau"])) < 6e-3), res.tau - np.array(truth["tau"])

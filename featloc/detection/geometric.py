@@ -104,6 +104,7 @@ kept: better noise-free, worse at 0.005-0.05 rad."""
 
 _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
+_MISASSIGNED_Z = 3.0  # standard errors by which a segment's own line must be nearer another class (_misassigned)
 
 
 class GeometricError(ValueError):
@@ -550,6 +551,25 @@ def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise
     return False
 
 
+def _misassigned(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float, w2: float,
+                 cls: Sequence[int], angles: Sequence[float], z_min: float = _MISASSIGNED_Z):
+    """The segment, cut at ``cuts`` and of classes ``cls``, whose own free line is nearer another class's
+    angle than its own by the most standard errors of that line's angle, at least ``z_min``; as (segment,
+    nearest class), or ``None``.  The classes are chosen on the arc-resampled path and the cuts then placed
+    on the samples, which can move a cut far enough that a segment's class no longer describes it."""
+    bounds = [0, *cuts, n]
+    worst, out = z_min, None
+    for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        lo, hi = (int(x) for x in _fit_bounds(a, b, n, guard, end_guard))
+        ang, _, _, d, ss = _fit_line(path[lo:hi], None)
+        sd = math.sqrt(_line_variances(d, ss, True, noise, w2)[1])
+        near = min(range(len(angles)), key=lambda c: abs(ang - angles[c]))
+        z = (abs(ang - angles[cls[k]]) - abs(ang - angles[near])) / max(sd, 1e-12)
+        if z >= worst:
+            worst, out = z, (k, near)
+    return out
+
+
 def _slow_resampled(path: np.ndarray) -> np.ndarray:
     """``path`` with its slow stretches resampled by arc length: a sample counts as its step of arc length in
     median steps, at most one, and the path is interpolated at whole counts.  Where the tip is slow (a start
@@ -927,6 +947,19 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
+            if angles == "scenario":
+                # a segment its cuts no longer fit takes its own line's nearest class (merged with an equal
+                # neighbour), and the cuts are placed again, until every class describes its segment
+                for _ in range(len(cls)):
+                    bad = _misassigned(path, cuts, N, g, end_g, noise, w2, cls, all_angles)
+                    if bad is None:
+                        break
+                    cls = list(cls)
+                    cls[bad[0]] = bad[1]
+                    cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
+                    fit_angles = [all_angles[c] for c in cls]
+                    cuts, cost = _dp_sequence(pr, fit_angles)
+                labels = _label_classes(scenario, cls, all_angles, class_names)
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
