@@ -947,18 +947,17 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
-            if angles == "scenario":
-                # a segment its cuts no longer fit takes its own line's nearest class (merged with an equal
-                # neighbour), and the cuts are placed again, until every class describes its segment
-                for _ in range(len(cls)):
-                    bad = _misassigned(path, cuts, N, g, end_g, noise, w2, cls, all_angles)
-                    if bad is None:
-                        break
-                    cls = list(cls)
-                    cls[bad[0]] = bad[1]
-                    cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
-                    fit_angles = [all_angles[c] for c in cls]
-                    cuts, cost = _dp_sequence(pr, fit_angles)
+            bad = _misassigned(path, cuts, N, g, end_g, noise, w2, cls, all_angles) \
+                if angles == "scenario" else None
+            if bad is not None:
+                # the segment its cuts no longer fit takes its own line's nearest class (merged with an equal
+                # neighbour) and the cuts are placed again, once: repeated, each new placement could move
+                # another segment off its class, and on the MuJoCo benchmark it lost true corners (docs/geometric.md)
+                cls = list(cls)
+                cls[bad[0]] = bad[1]
+                cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
+                fit_angles = [all_angles[c] for c in cls]
+                cuts, cost = _dp_sequence(pr, fit_angles)
                 labels = _label_classes(scenario, cls, all_angles, class_names)
         bic = cost + pen * len(labels)
         trans, unseen = None, []
