@@ -118,7 +118,7 @@ def test_with_geometry_combines_only_a_converged_fit():
     fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
     assert choice == ("times: combined, geometric, localization; positions: reconstructed surface; time "
-                      "standard errors x 9.5 (the two times disagree beyond them)")
+                      "standard errors x 9.53 (the two times disagree beyond them)")
     np.testing.assert_allclose([f.time for f in loc.features], [0.8 * 0.103 + 0.2 * 0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.position for f in loc.features], geo.positions)
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
@@ -155,7 +155,7 @@ def test_with_geometry_widens_the_time_errors_when_the_two_times_disagree():
     fit = [feature(0, 0.100 + 6 * s, 0.001), feature(1, 0.200 - 6 * s, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
     assert choice == ("times: geometric, geometric, localization; positions: reconstructed surface; time "
-                      "standard errors x 6 (the two times disagree beyond them)")
+                      "standard errors x 6.00 (the two times disagree beyond them)")
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.time_std for f in loc.features], [0.012, 0.012, 0.006])
     np.testing.assert_allclose([f.position_std for f in loc.features], geo.position_std)

@@ -530,7 +530,7 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
             position=np.asarray(pg, float) if placed else f.position,
             position_std=np.asarray(psg, float) if placed else f.position_std))
     loc.features = features
-    scaled = f"; time standard errors x {scale:.2g} (the two times disagree beyond them)" if scale > 1.0 else ""
+    scaled = f"; time standard errors x {scale:.2f} (the two times disagree beyond them)" if scale > 1.0 else ""
     return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface" + scaled
 
 
