@@ -176,6 +176,9 @@ def test_demo_end_to_end(tmp_path, capsys):
     assert np.all(np.abs(times - truth["tau"]) < 0.015), times - truth["tau"]
     assert np.all(np.linalg.norm(positions - np.array(truth["positions"]), axis=1) < 5e-4)
     assert (tmp_path / "demo" / "localization.png").stat().st_size > 10_000
+    # how the times were obtained is printed and kept with the result
+    assert res["detection"]["method"] == "geometric"
+    assert res["detection"]["choice"].startswith("times: ") and f"features: {res['detection']['choice']}" in out
 
 
 def test_a_stall_is_polished_on_a_finer_grid(ledge, ledge_trace):

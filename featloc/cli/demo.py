@@ -41,8 +41,11 @@ def cmd_demo(args) -> int:
           f"({res.elapsed_s:.1f} s): |DJ| = {res.grad_norm:.2g}")
     same = tuple(det.sequence) == tuple(truth.sequence)
     print_features(res, truth if same else None)
+    if det.choice:  # which times are combined, and whether their standard errors were widened
+        print(f"features: {det.choice}")
     doc = res.to_dict()
-    doc["detection"] = {"sequence": list(det.sequence), "tau0": det.tau0.tolist(), "delta0": det.delta0.tolist()}
+    doc["detection"] = {"sequence": list(det.sequence), "tau0": det.tau0.tolist(), "delta0": det.delta0.tolist(),
+                        "method": det.method, "choice": det.choice}
     atomic_write_text(out / "result.json", to_json(doc))
     written = ["trace.csv", "truth.json", "result.json"]
     from featloc.viz.figures import plot_localization
