@@ -8,6 +8,7 @@ from featloc.detection.detector import (
     detect,
     finish_localization,
     geometry_blind,
+    scale_factor,
     with_geometry,
 )
 from featloc.detection.hypotheses import best_start, fit_schedule, mode_segments, refine_start, start_hypotheses
@@ -16,4 +17,4 @@ from featloc.detection.results import Candidate, DetectionError, DetectionResult
 
 __all__ = ["Candidate", "Detector", "DetectionError", "DetectionResult", "ModelOrderResult", "best_start",
            "combined_time", "detect", "finish_localization", "fit_schedule", "geometry_blind", "mode_segments",
-           "refine_start", "select_model_order", "start_hypotheses", "with_geometry"]
+           "refine_start", "scale_factor", "select_model_order", "start_hypotheses", "with_geometry"]
