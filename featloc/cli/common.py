@@ -25,13 +25,14 @@ def parse_delta(text: str) -> list[list[float]]:
 
 def print_features(result, truth=None, file=sys.stdout) -> None:
     """A readable table of the features (with the truth when known)."""
-    head = f"{'feature':>8} {'from->to':>16} {'tau [s]':>9} {'+-':>8} {'x [mm]':>9} {'z [mm]':>9}"
+    head = f"{'feature':>8} {'from->to':>16} {'tau [s]':>9} {'+-':>8} {'x [mm]':>9} {'+-':>6} {'z [mm]':>9} {'+-':>6}"
     if truth is not None:
         head += f" {'true tau':>9} {'err [ms]':>9} {'pos err [mm]':>12}"
     print(head, file=file)
     for f in result.features:
+        sx, sz = (float(v) * 1e3 for v in np.asarray(f.position_std, float).reshape(-1)[:2])
         line = (f"{f.index + 1:>8} {f.from_mode + '->' + f.to_mode:>16} {f.time:9.4f} {f.time_std:8.1e} "
-                f"{f.position[0] * 1e3:9.3f} {f.position[1] * 1e3:9.3f}")
+                f"{f.position[0] * 1e3:9.3f} {sx:6.3f} {f.position[1] * 1e3:9.3f} {sz:6.3f}")
         if truth is not None:
             err = np.linalg.norm(f.position - truth.positions[f.index]) * 1e3
             line += f" {truth.tau[f.index]:9.4f} {(f.time - truth.tau[f.index]) * 1e3:9.3f} {err:12.3f}"
