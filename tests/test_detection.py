@@ -117,7 +117,7 @@ def test_with_geometry_combines_only_a_converged_fit():
                           position_std=np.full((3, 2), 1e-4))
     fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
-    assert choice == ("times: combined, geometric, localization; positions: reconstructed surface; time "
+    assert choice == ("times: combined, geometric, localization; positions: reconstructed surface; "
                       "standard errors x 9.53 (the two times disagree beyond them)")
     np.testing.assert_allclose([f.time for f in loc.features], [0.8 * 0.103 + 0.2 * 0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.position for f in loc.features], geo.positions)
@@ -136,10 +136,10 @@ def test_scale_factor_is_the_birge_ratio_of_the_two_times():
     assert scale_factor([np.nan], [0.001], [0.1], [0.001]) == 1.0
 
 
-def test_with_geometry_widens_the_time_errors_when_the_two_times_disagree():
+def test_with_geometry_widens_the_errors_when_the_two_times_disagree():
     """Two features whose geometric and model times differ by 6 SE of their difference: every reported time SE
-    is widened by the trace's scale factor (here 6), the estimates are those of the unscaled rule, and the
-    positions keep theirs.  An unconverged fit says nothing (factor 1)."""
+    and position SE is widened by the trace's scale factor (here 6), and the estimates are those of the
+    unscaled rule.  An unconverged fit says nothing (factor 1)."""
     from types import SimpleNamespace
 
     from featloc.estimation.results import Feature
@@ -154,13 +154,15 @@ def test_with_geometry_widens_the_time_errors_when_the_two_times_disagree():
                           position_std=np.full((3, 2), 1e-4))
     fit = [feature(0, 0.100 + 6 * s, 0.001), feature(1, 0.200 - 6 * s, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
-    assert choice == ("times: geometric, geometric, localization; positions: reconstructed surface; time "
+    assert choice == ("times: geometric, geometric, localization; positions: reconstructed surface; "
                       "standard errors x 6.00 (the two times disagree beyond them)")
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.time_std for f in loc.features], [0.012, 0.012, 0.006])
-    np.testing.assert_allclose([f.position_std for f in loc.features], geo.position_std)
+    # the corners come from the same line fits as the geometric times: their standard errors widen alike
+    np.testing.assert_allclose([f.position_std for f in loc.features], 6.0 * geo.position_std)
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
     np.testing.assert_allclose([f.time_std for f in loc.features], [0.002, 0.002, 0.001])
+    np.testing.assert_allclose([f.position_std for f in loc.features], geo.position_std)
 
 
 def test_with_geometry_weighs_by_what_the_model_fit_does_not_share():

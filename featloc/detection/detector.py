@@ -528,9 +528,9 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
         features.append(dataclasses.replace(
             f, time=float(time_), time_std=float(std),
             position=np.asarray(pg, float) if placed else f.position,
-            position_std=np.asarray(psg, float) if placed else f.position_std))
+            position_std=scale * np.asarray(psg, float) if placed else f.position_std))
     loc.features = features
-    scaled = f"; time standard errors x {scale:.2f} (the two times disagree beyond them)" if scale > 1.0 else ""
+    scaled = f"; standard errors x {scale:.2f} (the two times disagree beyond them)" if scale > 1.0 else ""
     return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface" + scaled
 
 
@@ -542,7 +542,9 @@ def scale_factor(t_geo, s_geo, t_model, s_model) -> float:
     model does not describe the data (soft contact, creep, a flight), and then both standard errors miss
     that error.  Measured on the MuJoCo benchmark (docs/detection.md): the reported times within 2 SE went
     from 67 to 78 % (seed 0) and from 71 to 81 % (seed 1), noise-free from 38 to 72 % and from 35 to 62 %;
-    on featloc's own traces, where the model is right, from 83-97 % to 85-98 %."""
+    on featloc's own traces, where the model is right, from 83-97 % to 85-98 %.  :func:`with_geometry`
+    widens the reconstructed corners' standard errors by it too (they come from the same line fits as the
+    geometric times): positions within their 95 % ellipse 44 -> 55 %, 40 -> 44 % and 42 -> 50 % (seeds 0-2)."""
     z = [(tm - tg) / math.hypot(sg, sm) for tg, sg, tm, sm in zip(t_geo, s_geo, t_model, s_model, strict=True)
          if all(math.isfinite(x) for x in (tg, sg, tm, sm)) and math.hypot(sg, sm) > 0]
     return max(1.0, math.sqrt(sum(x * x for x in z) / len(z))) if z else 1.0
