@@ -496,8 +496,10 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     it.  The position is the corner where the fitted contact lines meet.  The time is the geometric one (when
     the measured tip centre crosses the corner's bisector) combined with the model fit's
     (:func:`combined_time`) where the fit converged and the two agree within :data:`CONSISTENCY` standard
-    errors, else the geometric one alone; where that is not finite the model fit's.  ``loc.tau`` stays the
-    model fit's own times.  Returns ``(result, choice)``.
+    errors, else the geometric one alone; where that is not finite the model fit's.  Every time and position
+    standard error of the trace is multiplied by :func:`scale_factor` of the two sets of times (1 unless they
+    disagree beyond their standard errors).  ``loc.tau`` stays the model fit's own times.  Returns
+    ``(result, choice)``.
 
     Why, decided by measurement (``benchmarks/accuracy.py`` and ``benchmarks/combination.py``; the numbers are
     in docs/detection.md): on the MuJoCo traces drawn away from featloc's model the model fit's times alone
