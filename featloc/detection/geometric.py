@@ -535,16 +535,23 @@ def _line_variances(d: np.ndarray, ss: float, free: bool, noise: float, w2: floa
     return var_shift, var_ang
 
 
-def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float, w2: float,
-               min_angle: float) -> bool:
-    """Whether two adjacent free lines of the segments cut at ``cuts`` turn by less than ``min_angle`` or
-    than 3 standard errors of the turn: no corner that can be localized."""
+def _free_lines(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float,
+                w2: float) -> list[tuple[float, float]]:
+    """(angle, variance of the angle) of each segment's own free line, the segments cut at ``cuts``."""
     bounds = [0, *cuts, n]
     fits = []
     for a, b in zip(bounds[:-1], bounds[1:], strict=True):
         lo, hi = (int(x) for x in _fit_bounds(a, b, n, guard, end_guard))
         ang, _, _, d, ss = _fit_line(path[lo:hi], None)
         fits.append((ang, _line_variances(d, ss, True, noise, w2)[1]))
+    return fits
+
+
+def _weak_turn(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float, w2: float,
+               min_angle: float) -> bool:
+    """Whether two adjacent free lines of the segments cut at ``cuts`` turn by less than ``min_angle`` or
+    than 3 standard errors of the turn: no corner that can be localized."""
+    fits = _free_lines(path, cuts, n, guard, end_guard, noise, w2)
     for (a1, v1), (a2, v2) in zip(fits[:-1], fits[1:], strict=True):
         if abs(a2 - a1) < max(min_angle, 3.0 * math.sqrt(v1 + v2)):
             return True
@@ -557,14 +564,10 @@ def _misassigned(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noi
     angle than its own by the most standard errors of that line's angle, at least ``z_min``; as (segment,
     nearest class), or ``None``.  The classes are chosen on the arc-resampled path and the cuts then placed
     on the samples, which can move a cut far enough that a segment's class no longer describes it."""
-    bounds = [0, *cuts, n]
     worst, out = z_min, None
-    for k, (a, b) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        lo, hi = (int(x) for x in _fit_bounds(a, b, n, guard, end_guard))
-        ang, _, _, d, ss = _fit_line(path[lo:hi], None)
-        sd = math.sqrt(_line_variances(d, ss, True, noise, w2)[1])
+    for k, (ang, var) in enumerate(_free_lines(path, cuts, n, guard, end_guard, noise, w2)):
         near = min(range(len(angles)), key=lambda c: abs(ang - angles[c]))
-        z = (abs(ang - angles[cls[k]]) - abs(ang - angles[near])) / max(sd, 1e-12)
+        z = (abs(ang - angles[cls[k]]) - abs(ang - angles[near])) / max(math.sqrt(var), 1e-12)
         if z >= worst:
             worst, out = z, (k, near)
     return out
