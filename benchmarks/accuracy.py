@@ -64,6 +64,7 @@ SETTINGS = {
     "true_parameters": [],
     "friction_smoothing": None,
     "tip_radius_std": None,  # what-if: [robot] tip_radius_std (m) of every scenario; None: the scenario's (none)
+    "penetration_std": None,  # what-if: [contact] penetration_std (m) of every scenario; None: the scenario's (none)
 }
 QUICK = 12  # traces of --quick: the first 12 (every surface type and noise level; generate.design)
 
@@ -125,6 +126,8 @@ def load_case(trace_dir: Path, with_sequence: bool):
         doc["robot"]["tip_radius_std"] = float(SETTINGS["tip_radius_std"])
     if SETTINGS["friction_smoothing"] is not None:
         doc.setdefault("contact", {})["friction_smoothing"] = float(SETTINGS["friction_smoothing"])
+    if SETTINGS["penetration_std"] is not None:
+        doc.setdefault("contact", {})["penetration_std"] = float(SETTINGS["penetration_std"])
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "scenario.toml"
         path.write_text(_dump_toml(doc))
@@ -582,12 +585,16 @@ def main(argv=None) -> None:
     ap.add_argument("--tip-radius-std", type=float, default=None,
                     help="what-if: [robot] tip_radius_std in mm for every scenario (the generator's users know the "
                          "radius to 0.5 mm, rounded: 0.5 / sqrt(12) = 0.144 mm)")
+    ap.add_argument("--penetration-std", type=float, default=None,
+                    help="what-if: [contact] penetration_std in mm for every scenario (how deep the tip may sink "
+                         "into each face, independently per face)")
     ap.add_argument("--angle-std", type=float, default=None,
                     help="fit_geometry's angle_std (degrees) in the geometric and pipeline methods")
     args = ap.parse_args(argv)
     SETTINGS["true_parameters"] = list(args.true_parameters)
     SETTINGS["friction_smoothing"] = args.friction_smoothing
     SETTINGS["tip_radius_std"] = None if args.tip_radius_std is None else args.tip_radius_std * 1e-3
+    SETTINGS["penetration_std"] = None if args.penetration_std is None else args.penetration_std * 1e-3
     if args.angle_std is not None:
         SETTINGS["geometric_options"] = {**SETTINGS["geometric_options"], "angle_std": args.angle_std}
         SETTINGS["detect_options"] = {**SETTINGS["detect_options"],

@@ -114,7 +114,7 @@ def test_with_geometry_combines_only_a_converged_fit():
     geo = SimpleNamespace(tau=np.array([0.100, 0.200, np.nan]), tau_std=np.array([0.002, 0.002, np.nan]),
                           tau_std_shared=np.array([0.0, 0.0, np.nan]),
                           positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
-                          position_std=np.full((3, 2), 1e-4))
+                          position_std=np.full((3, 2), 1e-4), position_cov_shared=np.zeros((3, 2, 2)))
     fit = [feature(0, 0.103, 0.001), feature(1, 0.230, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
     assert choice == ("times: combined, geometric, localization; positions: reconstructed surface; "
@@ -138,8 +138,9 @@ def test_scale_factor_is_the_birge_ratio_of_the_two_times():
 
 def test_with_geometry_widens_the_errors_when_the_two_times_disagree():
     """Two features whose geometric and model times differ by 6 SE of their difference: every reported time SE
-    and position SE is widened by the trace's scale factor (here 6), and the estimates are those of the
-    unscaled rule.  An unconverged fit says nothing (factor 1)."""
+    and position SE is widened by the trace's scale factor (here 6), all but the part of a position's that the
+    user's stated uncertainties make (``position_cov_shared``), and the estimates are those of the unscaled
+    rule.  An unconverged fit says nothing (factor 1)."""
     from types import SimpleNamespace
 
     from featloc.estimation.results import Feature
@@ -151,7 +152,8 @@ def test_with_geometry_widens_the_errors_when_the_two_times_disagree():
     s = math.hypot(0.002, 0.001)
     geo = SimpleNamespace(tau=np.array([0.100, 0.200, np.nan]), tau_std=np.array([0.002, 0.002, np.nan]),
                           tau_std_shared=np.zeros(3), positions=np.array([[1.0, 2.0], [3.0, 4.0], [5.0, 6.0]]),
-                          position_std=np.full((3, 2), 1e-4))
+                          position_std=np.full((3, 2), 1e-4), position_cov_shared=np.zeros((3, 2, 2)))
+    geo.position_cov_shared[0, 0, 0] = 0.6e-4**2  # of corner 1's x SE of 1e-4, 0.8e-4 is the line fits'
     fit = [feature(0, 0.100 + 6 * s, 0.001), feature(1, 0.200 - 6 * s, 0.001), feature(2, 0.300, 0.001)]
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
     assert choice == ("times: geometric, geometric, localization; positions: reconstructed surface; "
@@ -159,7 +161,9 @@ def test_with_geometry_widens_the_errors_when_the_two_times_disagree():
     np.testing.assert_allclose([f.time for f in loc.features], [0.100, 0.200, 0.300])
     np.testing.assert_allclose([f.time_std for f in loc.features], [0.012, 0.012, 0.006])
     # the corners come from the same line fits as the geometric times: their standard errors widen alike
-    np.testing.assert_allclose([f.position_std for f in loc.features], 6.0 * geo.position_std)
+    expected = 6.0 * geo.position_std
+    expected[0, 0] = math.hypot(6.0 * 0.8e-4, 0.6e-4)
+    np.testing.assert_allclose([f.position_std for f in loc.features], expected)
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=False), geo)
     np.testing.assert_allclose([f.time_std for f in loc.features], [0.002, 0.002, 0.001])
     np.testing.assert_allclose([f.position_std for f in loc.features], geo.position_std)
@@ -178,7 +182,7 @@ def test_with_geometry_weighs_by_what_the_model_fit_does_not_share():
     shared = 0.003
     geo = SimpleNamespace(tau=np.array([0.100]), tau_std=np.array([math.hypot(0.002, shared)]),
                           tau_std_shared=np.array([shared]), positions=np.array([[1.0, 2.0]]),
-                          position_std=np.full((1, 2), 1e-4))
+                          position_std=np.full((1, 2), 1e-4), position_cov_shared=np.zeros((1, 2, 2)))
     loc, choice = with_geometry(SimpleNamespace(features=list(fit), converged=True), geo)
     assert choice.startswith("times: combined")
     f = loc.features[0]

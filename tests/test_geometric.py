@@ -182,6 +182,45 @@ def test_tip_radius_uncertainty_moves_the_corners_as_a_refit_with_another_radius
         fit_geometry(finger_ledge, trace, sequence="scenario", radius_std=-1.0)
 
 
+def test_penetration_uncertainty_widens_the_standard_errors_not_the_estimates(finger_ledge, ledge_path):
+    """``penetration_std`` (default ``[contact] penetration_std``): the tip sinks into each face by an amount of
+    its own, so every contact line's offset is uncertain by it independently.  Each corner's covariance gains
+    s^2 N^-1 N^-T (N the two faces' normals as rows: the corner solves N p = offsets), each line offset's variance
+    s^2, and the times' standard errors grow by a part the model fit shares (``tau_std_shared``); no estimate
+    changes, neither here nor in ``detect``, which weighs the two times by the rest."""
+    t, centre, _, _ = ledge_path
+    trace = trace_of_path(finger_ledge, t, centre, noise=0.002, seed=3)
+    s = 2e-4
+    base = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=0.0)
+    wide = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=0.0, penetration_std=s)
+    for k in range(base.n_corners):
+        N = np.vstack([base.lines[k].normal, base.lines[k + 1].normal])
+        Ni = np.linalg.inv(N)
+        np.testing.assert_allclose(wide.position_cov[k] - base.position_cov[k], s**2 * Ni @ Ni.T, rtol=1e-6,
+                                   atol=1e-9 * s**2)
+        # the turn is 30 degrees: the corner moves along the path by about s sqrt(2) / (2 sin 15 deg)
+        assert math.sqrt(np.max(np.linalg.eigvalsh(s**2 * Ni @ Ni.T))) > 2.5 * s
+    np.testing.assert_array_equal(wide.positions, base.positions)
+    np.testing.assert_array_equal(wide.tau, base.tau)
+    assert np.all(wide.tau_std > base.tau_std) and np.all(wide.tau_std_shared > 0)
+    np.testing.assert_allclose(wide.tau_std**2 - wide.tau_std_shared**2, base.tau_std**2 - base.tau_std_shared**2,
+                               rtol=1e-9)
+    for a, b in zip(wide.lines, base.lines, strict=True):
+        assert a.offset_std**2 == pytest.approx(b.offset_std**2 + s**2, rel=1e-9)
+    # from the scenario, and through detect: the same features, wider standard errors
+    sc = finger_ledge.replace(contact=dataclasses.replace(finger_ledge.contact, penetration_std=s))
+    np.testing.assert_allclose(fit_geometry(sc, trace, sequence="scenario", angle_std=0.0).position_cov,
+                               wide.position_cov)
+    from featloc.detection import detect
+
+    plain, soft = (detect(x, trace, sequence=x.sequence).localization.features for x in (finger_ledge, sc))
+    for a, b in zip(plain, soft, strict=True):
+        assert b.time == a.time and np.array_equal(b.position, a.position)
+        assert b.time_std > a.time_std and np.all(b.position_std > a.position_std)
+    with pytest.raises(GeometricError, match="penetration_std"):
+        fit_geometry(finger_ledge, trace, sequence="scenario", penetration_std=-1.0)
+
+
 def test_noiseless_free_angles_exact(finger_ledge, ledge_path):
     t, centre, tau, corners = ledge_path
     res = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, centre), angles="free")

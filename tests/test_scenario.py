@@ -370,6 +370,7 @@ def test_empty_modes(folder):
         (("features", "sequence"), ["flat", 1], ("[features] sequence", "entry 2")),
         (("features", "default"), 1, ("[features] default", "string")),
         (("contact", "baumgarte"), "x", ("[contact] baumgarte", "finite number")),
+        (("contact", "penetration_std"), -1e-4, ("[contact] penetration_std", ">= 0", "sinks into each face")),
         (("measurement", "measured_joints"), "joint1", ("[measurement] measured_joints", "list of strings")),
         (("measurement", "velocity_weight"), -1.0, ("[measurement] velocity_weight", "finite number >= 0")),
         (("measurement", "velocity_weight"), "x", ("[measurement] velocity_weight", "finite number")),

@@ -498,8 +498,9 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     (:func:`combined_time`) where the fit converged and the two agree within :data:`CONSISTENCY` standard
     errors, else the geometric one alone; where that is not finite the model fit's.  Every time and position
     standard error of the trace is multiplied by :func:`scale_factor` of the two sets of times (1 unless they
-    disagree beyond their standard errors).  ``loc.tau`` stays the model fit's own times.  Returns
-    ``(result, choice)``.
+    disagree beyond their standard errors), all but the part from what the scenario says the user knows only so
+    well (the mode angles, the tip radius, the tip's sinking: ``tau_std_shared``, ``position_cov_shared``),
+    which is added back unscaled.  ``loc.tau`` stays the model fit's own times.  Returns ``(result, choice)``.
 
     Why, decided by measurement (``benchmarks/accuracy.py`` and ``benchmarks/combination.py``; the numbers are
     in docs/detection.md): on the MuJoCo traces drawn away from featloc's model the model fit's times alone
@@ -515,9 +516,12 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
     indep = [math.sqrt(max(float(sg) ** 2 - sh**2, 0.0)) for sg, sh in zip(geo.tau_std, shared, strict=True)]
     scale = scale_factor(geo.tau, indep, [f.time for f in loc.features], [f.time_std for f in loc.features]) \
         if loc.converged else 1.0
+    # the positions likewise: the scale factor widens the line fits' part, not what the user states
+    pos_shared = np.diagonal(np.asarray(geo.position_cov_shared, float), axis1=1, axis2=2).reshape(-1, 2)
+    pos_indep = np.sqrt(np.maximum(np.asarray(geo.position_std, float) ** 2 - pos_shared, 0.0))
     features, choice = [], []
-    for f, tg, sg, sh, pg, psg in zip(loc.features, geo.tau, indep, shared, geo.positions, geo.position_std,
-                                      strict=True):
+    for f, tg, sg, sh, pg, psi, pss in zip(loc.features, geo.tau, indep, shared, geo.positions, pos_indep,
+                                           pos_shared, strict=True):
         placed = bool(np.all(np.isfinite(pg)))
         time_, std = f.time, scale * f.time_std
         if not np.isfinite(tg):
@@ -530,7 +534,7 @@ def with_geometry(loc: LocalizationResult, geo) -> tuple[LocalizationResult, str
         features.append(dataclasses.replace(
             f, time=float(time_), time_std=float(std),
             position=np.asarray(pg, float) if placed else f.position,
-            position_std=scale * np.asarray(psg, float) if placed else f.position_std))
+            position_std=np.sqrt((scale * psi) ** 2 + pss) if placed else f.position_std))
     loc.features = features
     scaled = f"; standard errors x {scale:.2f} (the two times disagree beyond them)" if scale > 1.0 else ""
     return loc, "times: " + ", ".join(choice) + "; positions: reconstructed surface" + scaled

@@ -169,12 +169,15 @@ class GeometricResult:
             path: nearly parallel free lines).
         tau_std: (k,) standard errors of ``tau`` (s); ``nan`` with ``tau``.
         tau_std_shared: (k,) the part of ``tau_std`` that comes from the mode angles' own uncertainty
-            (``angle_std``; 0 when the angles are exact or fitted freely): ``tau_std² = independent² +
-            shared²``.  The model fit takes the same angles, so :func:`featloc.detection.detector.with_geometry`
-            combines the two times by the independent part.
+            (``angle_std``; 0 when the angles are exact or fitted freely), the tip radius's and the tip's
+            sinking into the faces (``radius_std``, ``penetration_std``): ``tau_std² = independent² + shared²``.
+            The model fit takes the same angles and rigid contact, so
+            :func:`featloc.detection.detector.with_geometry` combines the two times by the independent part.
         positions: (k, 2) corners (x, z) on the surface: intersections of adjacent contact lines (m).
         position_std: (k, 2) standard errors of ``positions`` (m).
         position_cov: (k, 2, 2) covariances of ``positions`` (m²).
+        position_cov_shared: (k, 2, 2) the part of ``position_cov`` from what the user states they know only
+            so well (``angle_std``, ``radius_std``, ``penetration_std``), not from the path's own scatter.
         lines: the segments (:class:`SegmentLine`), k + 1 of them.
         change_indices: (k,) first sample of each new segment (DP cut).
         bic: penalized cost of the segmentation (normalized cost + penalty × segments), also for a given
@@ -204,6 +207,7 @@ class GeometricResult:
     positions: np.ndarray
     position_std: np.ndarray
     position_cov: np.ndarray
+    position_cov_shared: np.ndarray
     lines: tuple[SegmentLine, ...]
     change_indices: np.ndarray
     bic: float
@@ -600,11 +604,12 @@ def _intersect(l1, l2) -> np.ndarray:
 
 def _corner_cov(seg1, seg2, var_radius: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Corner of two contact lines, its 2x2 covariance and the part of it from the user's own uncertainty of the
-    mode angles and the tip radius.  Each ``seg`` is (angle, offset, centroid, var_angle, var_shift, mode_angle):
-    the line through ``centroid`` (on the contact line) with normal shift ``var_shift`` and rotation ``var_angle``
-    about it, independent; ``mode_angle``: the angle is the scenario's, so ``var_angle`` is the user's
-    uncertainty of it.  ``var_radius``: the tip radius's variance, which moves both contact lines together (each
-    is its centre line moved by the radius)."""
+    mode angles, the tip radius and the tip's sinking.  Each ``seg`` is (angle, offset, centroid, var_angle,
+    var_shift, mode_angle, var_sink): the line through ``centroid`` (on the contact line) with normal shift
+    ``var_shift`` and rotation ``var_angle`` about it, independent; ``mode_angle``: the angle is the
+    scenario's, so ``var_angle`` is the user's uncertainty of it; ``var_sink``: how deep the tip may sink into
+    this face (a normal shift of its own).  ``var_radius``: the tip radius's variance, which moves both contact
+    lines together (each is its centre line moved by the radius)."""
 
     def line(angle, dshift, cen, dangle):
         a = angle + dangle
@@ -620,8 +625,8 @@ def _corner_cov(seg1, seg2, var_radius: float = 0.0) -> tuple[np.ndarray, np.nda
         e = np.zeros(5)
         e[i] = h
         J[:, i] = (corner(e) - corner(-e)) / (2 * h)
-    C = np.diag([seg1[3], seg1[4], seg2[3], seg2[4], var_radius])
-    shared = np.diag([seg1[3] if seg1[5] else 0.0, 0.0, seg2[3] if seg2[5] else 0.0, 0.0, var_radius])
+    C = np.diag([seg1[3], seg1[4] + seg1[6], seg2[3], seg2[4] + seg2[6], var_radius])
+    shared = np.diag([seg1[3] if seg1[5] else 0.0, seg1[6], seg2[3] if seg2[5] else 0.0, seg2[6], var_radius])
     return P, J @ C @ J.T, J @ shared @ J.T
 
 
@@ -759,7 +764,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  penalty: str | float = "bic", min_segment: float | None = None,
                  guard: int | None = None, min_angle: float = 2.0,
                  resolution: float = RESOLUTION, count: str = "arc",
-                 angle_std: float | None = ANGLE_STD, radius_std: float | None = None) -> GeometricResult:
+                 angle_std: float | None = ANGLE_STD, radius_std: float | None = None,
+                 penetration_std: float | None = None) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -791,6 +797,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         radius_std: m; how well the tip radius is known (SD): it moves every contact line, and so the corners
             and the lines' offsets, and enters their standard errors (a corner's time hardly: the corner moves
             along its bisector's normal).  ``None``: the robot's ``[robot] tip_radius_std`` (default 0).
+        penetration_std: m; how deep the tip may sink into each face, independently per face (SD; soft
+            contact: the centre line of a face lies that much nearer the surface than the tip radius says, and
+            by another amount on the next face, which moves their corner along the path by their difference over
+            ``2 sin(turn / 2)``).  It enters every line offset's, corner's and time's standard error, as a part
+            the model fit shares (``tau_std_shared``: its rigid contact does not see the sinking either), so no
+            estimate depends on it.  ``None``: the scenario's ``[contact] penetration_std`` (default 0).
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -815,6 +827,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     if radius_std is None:
         radius_std = float(scenario.robot.tip_radius_std)
     var_r = _non_negative(radius_std, f"radius_std must be a number of metres >= 0 or None, got {radius_std!r}") ** 2
+    if penetration_std is None:
+        penetration_std = float(scenario.contact.penetration_std)
+    var_pen = _non_negative(penetration_std, "penetration_std must be a number of metres >= 0 or None, got "
+                                             f"{penetration_std!r}") ** 2
 
     def var_prior(label: str) -> float:
         # the user's SD of a segment's mode angle; a segment stands for every mode of that angle
@@ -983,13 +999,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         offset = c_off - r
         # offset about the origin: c = n·cen, so var(c) = var_shift + (t·cen)² var_angle
         tan = np.array([math.cos(ang), math.sin(ang)])
-        off_std = math.sqrt(var_shift + (tan @ cen_contact) ** 2 * var_ang + var_r)
+        off_std = math.sqrt(var_shift + (tan @ cen_contact) ** 2 * var_ang + var_r + var_pen)
         lines.append(SegmentLine(label=labels[k], angle=float(ang), angle_std=math.sqrt(var_ang),
                                  offset=float(offset), offset_std=off_std, t_start=float(t[a]),
                                  t_end=float(t[b - 1]), i_start=int(a), i_end=int(b), n_fit=int(m),
                                  rms=math.sqrt(float(d @ d) / max(m, 1)),
                                  centroid=(float(cen_contact[0]), float(cen_contact[1]))))
-        seg_unc.append((ang, offset, cen_contact, var_ang, var_shift, fit_angles[k] is not None))
+        seg_unc.append((ang, offset, cen_contact, var_ang, var_shift, fit_angles[k] is not None, var_pen))
 
     # corners and times
     K = len(lines) - 1
@@ -999,9 +1015,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     tau_shared = np.full(K, np.nan)
     pos = np.zeros((K, 2))
     cov = np.zeros((K, 2, 2))
+    cov_shared = np.zeros((K, 2, 2))
     for k in range(K):
         P, C, C_shared = _corner_cov(seg_unc[k], seg_unc[k + 1], var_r)
-        pos[k], cov[k] = P, C
+        pos[k], cov[k], cov_shared[k] = P, C, C_shared
         u = lines[k].tangent + lines[k + 1].tangent
         u /= np.linalg.norm(u)
         # the centre path crosses the bisector of the contact corner: same line for the centre corner
@@ -1033,7 +1050,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     out_path = np.column_stack([t, path])
     return GeometricResult(
         sequence=tuple(labels), tau=tau, tau_std=tau_std, tau_std_shared=tau_shared, positions=pos,
-        position_std=std, position_cov=cov,
+        position_std=std, position_cov=cov, position_cov_shared=cov_shared,
         lines=tuple(lines), change_indices=np.asarray(cuts, dtype=int), bic=float(bic), cost=float(cost),
         penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
         min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,

@@ -283,7 +283,8 @@ def scenario_from_dict(d: Mapping, base_dir: str | Path, source: str = "<dict>",
         ct = r.table(d, sec)
         r.keys(ct, sec)
         contact = ContactSpec(r.number(ct, sec, "friction_smoothing", 0.01, " (m/s)"),
-                              r.number(ct, sec, "baumgarte", 20.0, " (1/s)"))
+                              r.number(ct, sec, "baumgarte", 20.0, " (1/s)"),
+                              r.number(ct, sec, "penetration_std", 0.0, " (m)"))
         sec = "measurement"
         ms = r.table(d, sec)
         r.keys(ms, sec)

@@ -282,16 +282,23 @@ class ContactSpec:
 
     friction_smoothing: float = 0.01  # m/s: Coulomb friction mu*lambda*tanh(v_t/eps)
     baumgarte: float = 20.0  # 1/s: normal-velocity stabilisation
+    # m: SD of how deep the tip sinks into each face, independently per face (soft contact); it enters the
+    # geometric stage's standard errors only (featloc.detection.geometric.fit_geometry's penetration_std)
+    penetration_std: float = 0.0
 
     def __post_init__(self):
-        eps, beta = self.friction_smoothing, self.baumgarte
+        eps, beta, pen = self.friction_smoothing, self.baumgarte, self.penetration_std
         if not is_number(eps) or not math.isfinite(eps) or eps <= 0:
             raise ScenarioError(f"[contact] friction_smoothing: expected a finite number > 0 (m/s), "
                                 f"got {eps!r}")
         if not is_number(beta) or not math.isfinite(beta) or beta < 0:
             raise ScenarioError(f"[contact] baumgarte: expected a finite number >= 0 (1/s), got {beta!r}")
+        if not is_number(pen) or not math.isfinite(pen) or pen < 0:
+            raise ScenarioError(f"[contact] penetration_std: expected a finite number >= 0 (m: the SD of how deep "
+                                f"the tip sinks into each face), got {pen!r}")
         object.__setattr__(self, "friction_smoothing", float(eps))
         object.__setattr__(self, "baumgarte", float(beta))
+        object.__setattr__(self, "penetration_std", float(pen))
 
 
 @dataclass(frozen=True)
@@ -543,7 +550,7 @@ ALLOWED_KEYS: dict[str | None, tuple[str, ...]] = {
     "controller": ("kind", "kp", "kd", "gravity_compensation", "desired"),
     "mode": ("angle_deg", "friction", "angle_std_deg"),
     "features": ("sequence", "default", "convex"),
-    "contact": ("friction_smoothing", "baumgarte"),
+    "contact": ("friction_smoothing", "baumgarte", "penetration_std"),
     "measurement": ("smoothing_sigma", "measured_joints", "velocity_weight"),
     "simulation": ("t0", "tf", "dt", "tau", "q0", "noise", "seed"),
 }
