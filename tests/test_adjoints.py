@@ -246,3 +246,45 @@ def test_hessian_model_is_checked(ledge, ledge_trace):
     trace, _ = ledge_trace
     with pytest.raises(LocalizationError, match="hessian_model must be one of"):
         build_problem(ledge, make_reference(trace, ledge.robot), hessian_model="newton")
+
+
+@pytest.mark.slow
+def test_a_friction_changes_impulse_is_held_at_zero(ledge, ledge_trace):
+    """A friction change (two modes of one angle) is crossed without an impact: its impulse is no parameter.
+    The problem then has K + m (K - 1) parameters before x0; its gradient and Hessian are the rows of the full
+    sweep's at delta = 0 there, and match central differences of J over the remaining parameters."""
+    import dataclasses
+
+    from featloc.model.scenario import Mode
+
+    rough = Mode("rough", 0.0, 3 * ledge.modes["flat"].friction)
+    sc = dataclasses.replace(ledge, modes={**ledge.modes, "rough": rough})
+    trace, _ = ledge_trace
+    ref = make_reference(trace, sc.robot, smoothing_sigma=0.0)
+    seq = ("flat", "rough", "slope")
+    pb = build_problem(sc, ref, seq, substeps=8)
+    full = dataclasses.replace(pb, impulse_free=None)
+    assert pb.impulse_free == (False, True)
+    m = pb.m
+    assert pb.n_params == 2 + m and full.n_params == 2 + 2 * m
+    rng = np.random.default_rng(5)
+    tau, delta = np.array([0.15, 0.25]), np.vstack([np.zeros(m), 0.3 * rng.standard_normal(m)])
+    p = pb.pack(tau, delta)
+    assert p.size == pb.n_params
+    t2, d2 = pb.split(p)
+    np.testing.assert_array_equal(t2, tau)
+    np.testing.assert_array_equal(d2, delta)
+    assert pb.cost(p) == full.cost(full.pack(tau, delta))
+    _, res = pb.derivatives(p, hessian=True)
+    _, res_full = full.derivatives(full.pack(tau, delta), hessian=True)
+    keep = np.r_[0, 1, 2 + m + np.arange(m)]  # tau_1, tau_2 and the corner's impulse
+    np.testing.assert_allclose(res.grad, res_full.grad[keep], rtol=0, atol=1e-12 * np.max(np.abs(res_full.grad)))
+    np.testing.assert_allclose(res.hess, res_full.hess[np.ix_(keep, keep)], rtol=1e-12)
+    g_fd = fd_jacobian(lambda y: np.array([pb.cost(y)]), p, _steps(2, m)[:p.size])[0]
+    assert np.max(np.abs(res.grad - g_fd)) / np.max(np.abs(g_fd)) < 1e-5
+    H_fd = fd_jacobian(lambda y: pb.derivatives(y, hessian=False)[1].grad, p, _steps(2, m)[:p.size])
+    H_fd = 0.5 * (H_fd + H_fd.T)
+    err = np.abs(res.hess - H_fd) / np.max(np.abs(H_fd))
+    off = ~np.eye(p.size, dtype=bool)
+    off[1, 1] = False  # tau_2's own diagonal carries the O(h^3) of the step ending at it (see above)
+    assert np.max(err[off]) < 1e-4 and err[1, 1] < 1e-2

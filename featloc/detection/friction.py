@@ -36,6 +36,7 @@ from featloc.estimation.localization import localize
 from featloc.estimation.problem import initial_delta
 from featloc.estimation.results import LocalizationResult
 from featloc.estimation.statistics import bic, bic_terms
+from featloc.model.scenario import is_friction_change
 
 
 @dataclass(frozen=True)
@@ -69,15 +70,6 @@ class FrictionSelection:
     def to_dict(self) -> dict:
         return {"candidates": [c.to_dict() for c in self.candidates], "choice": self.choice.to_dict(),
                 "correlation_time": self.correlation_time, "elapsed_s": self.elapsed_s}
-
-
-def is_friction_change(scenario, a: str, b: str) -> bool:
-    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction
-    (a mode the scenario does not list, such as a convex corner's roll, is none)."""
-    ma, mb = scenario.modes.get(a), scenario.modes.get(b)
-    if ma is None or mb is None:
-        return False
-    return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
 
 
 def friction_variants(scenario, name: str) -> list[str]:
@@ -123,8 +115,9 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
 
     ``labels``: the geometric stage's mode per segment; ``corner_tau``: its corner times (finite).  Each
     candidate is fitted by :func:`~featloc.estimation.localization.localize` (``tol``, ``max_iter``, the kink
-    corner model, as the model-order selection) and scored by ``bic(cost, K (1 + n), ...)`` with one correlation
-    time for all, the best fit's.  See the module docstring for the candidates and the identifiability rule.
+    corner model, as the model-order selection) and scored by ``bic(cost, p, ...)``, ``p`` the times and the
+    fitted impulses (a friction change's is held at zero), with one correlation time for all, the best fit's.
+    See the module docstring for the candidates and the identifiability rule.
     Raises :class:`DetectionError` when no candidate could be fitted."""
     start = time.perf_counter()
     labels = tuple(labels)
@@ -167,7 +160,9 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
     c = float(min(fits, key=lambda f: f[2].cost)[2].residual_correlation_time)
     candidates = []
     for seq, inserted, res, note in fits:
-        score = bic(res.cost, (len(seq) - 1) * (1 + m), reference, sigma, c)
+        # the times and the fitted impulses: a friction change's is held at zero (no impact), so it costs one
+        # parameter, its time, where it cost 1 + m when its impulse was fitted too (docs/detection.md)
+        score = bic(res.cost, res.problem.n_tau_delta, reference, sigma, c)
         if inserted is not None:
             tau = np.asarray(res.tau, float)
             edges = np.concatenate(([t[0]], tau, [t[-1]]))

@@ -408,7 +408,6 @@ def _bisector_crossing(robot, traj: HybridTrajectory, t_in: float, t_out: float,
 
 def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elapsed,
             std_method: str = "hessian") -> LocalizationResult:
-    K, m = problem.K, problem.m
     tau, delta = problem.split(p)
     traj, res = info["trajectory"], info["adjoint"]
     t_samples = np.asarray(problem.reference.samples.t, float)
@@ -429,8 +428,8 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
 
-    def split(sd):
-        return sd[:K], sd[K:K * (1 + m)].reshape(K, m)
+    def split(sd):  # an impulse held at zero has standard error 0
+        return problem.split(sd)
 
     tau_std, delta_std = split(std)
     result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,

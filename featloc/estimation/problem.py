@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
@@ -12,6 +13,7 @@ from featloc.estimation.loss import Loss, huber_thresholds
 from featloc.estimation.results import LocalizationError
 from featloc.model.grid import refine_grid
 from featloc.model.hybrid import HybridSystem, HybridTrajectory, simulate
+from featloc.model.scenario import is_friction_change
 
 DEFAULT_SUBSTEPS = 1
 """RK4 steps per sample of the localization by default.  Measured (benchmarks/localize.py (f) and (g)): since
@@ -35,6 +37,9 @@ class LocalizationProblem:
     # "exact" (Theorems 1-3), "gauss-newton" (Omega without psi . D1^2 f, estimation.adjoints) or "auto" (the
     # optimizer's choice, estimation.solver; a single evaluation of an "auto" problem is exact)
     hessian_model: str = "exact"
+    # per transition, whether its velocity impulse is a parameter; False holds it at zero (a friction change: no
+    # impact, the velocity is continuous).  None: every impulse is fitted (the paper)
+    impulse_free: tuple[bool, ...] | None = None
 
     @property
     def loss(self) -> Loss:
@@ -50,20 +55,44 @@ class LocalizationProblem:
         return self.system.impulse.m
 
     @property
+    def free_impulses(self) -> np.ndarray:
+        """Indices of the transitions whose impulse is a parameter."""
+        if self.impulse_free is None:
+            return np.arange(self.K)
+        return np.flatnonzero(np.asarray(self.impulse_free, bool))
+
+    @property
+    def n_tau_delta(self) -> int:
+        """Parameters before x0: the K times and the free impulses' components."""
+        return self.K + self.m * int(self.free_impulses.size)
+
+    @property
     def n_params(self) -> int:
-        return self.K * (1 + self.m) + (self.x0.size if self.estimate_x0 else 0)
+        return self.n_tau_delta + (self.x0.size if self.estimate_x0 else 0)
+
+    @property
+    def full_index(self) -> np.ndarray:
+        """Where each parameter sits in the full vector (tau_1..K, delta_1..K, x0) of the adjoint sweeps."""
+        K, m = self.K, self.m
+        delta = (K + m * self.free_impulses[:, None] + np.arange(m)[None, :]).ravel()
+        x0 = K + K * m + np.arange(self.x0.size if self.estimate_x0 else 0)
+        return np.concatenate([np.arange(K), delta, x0]).astype(int)
 
     def pack(self, tau, delta, x0=None) -> np.ndarray:
-        parts = [np.asarray(tau, float).ravel(), np.asarray(delta, float).ravel()]
+        delta = np.asarray(delta, float).reshape(self.K, self.m)
+        parts = [np.asarray(tau, float).ravel(), delta[self.free_impulses].ravel()]
         if self.estimate_x0:
             parts.append(np.asarray(self.x0 if x0 is None else x0, float).ravel())
         return np.concatenate(parts)
 
     def split(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return p[:self.K], p[self.K:self.K * (1 + self.m)].reshape(self.K, self.m)
+        """``(tau, delta)``, the impulses held at zero included."""
+        delta = np.zeros((self.K, self.m), dtype=np.result_type(p, float))
+        delta[self.free_impulses] = p[self.K:self.n_tau_delta].reshape(-1, self.m)
+        return p[:self.K], delta
 
     def initial_state(self, p: np.ndarray) -> np.ndarray:
-        return p[self.K * (1 + self.m):] if self.estimate_x0 else self.x0
+        return p[self.n_tau_delta:] if self.estimate_x0 else self.x0
 
     def trajectory(self, p: np.ndarray, ws=None) -> HybridTrajectory:
         tau, delta = self.split(p)
@@ -77,9 +106,13 @@ class LocalizationProblem:
         """The trajectory at ``p`` (``traj`` when the caller has just simulated it) and its adjoint result."""
         traj = self.trajectory(p, ws) if traj is None else traj
         with np.errstate(over="ignore", invalid="ignore"):  # an overflowing Hessian sweep is checked by optimize
-            return traj, sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
-                                       initial_state=self.estimate_x0,
-                                       hessian_model="exact" if self.hessian_model == "auto" else self.hessian_model)
+            res = sensitivities(self.system, traj, self.reference, self.loss, hessian, ws,
+                                initial_state=self.estimate_x0,
+                                hessian_model="exact" if self.hessian_model == "auto" else self.hessian_model)
+        if self.impulse_free is not None and not all(self.impulse_free):
+            i = self.full_index  # the sweeps are over every impulse: keep the parameters' rows
+            res = dataclasses.replace(res, grad=res.grad[i], hess=None if res.hess is None else res.hess[np.ix_(i, i)])
+        return traj, res
 
 
 def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
@@ -112,8 +145,12 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
         # its least reliable value) that would lift the model's tip off the data (seen 0.7 mm on the Omni)
         n = x0.size // 2
         x0 = consistent_state(system.modes[0], x0[:n], x0[n:])
+    # a friction change is crossed without an impact: its impulse is no parameter (beyond the paper, which fits
+    # one at every transition; held at zero it costs no degrees of freedom, nor the BIC of a change m of them)
+    free = tuple(not is_friction_change(scenario, a, b) for a, b in zip(seq[:-1], seq[1:], strict=True))
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0,
-                               hessian_model=hessian_model)
+                               hessian_model=hessian_model,
+                               impulse_free=None if all(free) or len(free) != system.n_impulses else free)
 
 
 def initial_state_guess(system: HybridSystem, reference, window: int = 15) -> np.ndarray:

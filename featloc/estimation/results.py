@@ -128,12 +128,13 @@ class LocalizationResult:
         if self.tau_std_sandwich is not None:  # computed already (NaN when it could not be)
             return self._noise
         K, m = self.tau.size, self.delta.shape[1] if self.delta.ndim == 2 else 0
-        n_p = K * (1 + m)
         nc, note = None, "no problem, trajectory or Hessian at the result"
         if self.problem is not None and self.trajectory is not None and self.hessian is not None:
             nc, note = sandwich_at(self.problem, self.problem.pack(self.tau, self.delta, self.x0), self.hessian)
-        std = nc.std[:n_p] if nc is not None else np.full(n_p, np.nan)
-        self.tau_std_sandwich, self.delta_std_sandwich = std[:K], std[K:].reshape(K, m)
+        if nc is not None:  # an impulse held at zero (a friction change) has standard error 0
+            self.tau_std_sandwich, self.delta_std_sandwich = self.problem.split(nc.std)
+        else:
+            self.tau_std_sandwich, self.delta_std_sandwich = np.full(K, np.nan), np.full((K, m), np.nan)
         self.noise_sigma = math.sqrt(nc.sigma2) if nc is not None else math.nan
         self.sandwich_note = note
         self._noise = nc

@@ -153,14 +153,14 @@ def reference_gradient(op: ReferenceOperator, traj, weights: np.ndarray) -> np.n
 def _fd_steps(problem, p: np.ndarray) -> np.ndarray:
     """Central-difference steps per parameter: 1e-6 s for tau (well inside an RK4 step), 1e-5 (relative,
     at least absolute) for delta, 1e-7 rad and 1e-5 rad/s for x0's q and qdot."""
-    K, m = problem.K, problem.m
+    K, nd = problem.K, problem.n_tau_delta
     steps = np.empty(p.size)
     steps[:K] = 1e-6
-    steps[K:K * (1 + m)] = 1e-5 * np.maximum(1.0, np.abs(p[K:K * (1 + m)]))
-    if p.size > K * (1 + m):
+    steps[K:nd] = 1e-5 * np.maximum(1.0, np.abs(p[K:nd]))
+    if p.size > nd:
         n = problem.x0.size // 2
-        steps[K * (1 + m):K * (1 + m) + n] = 1e-7
-        steps[K * (1 + m) + n:] = 1e-5 * np.maximum(1.0, np.abs(p[K * (1 + m) + n:]))
+        steps[nd:nd + n] = 1e-7
+        steps[nd + n:] = 1e-5 * np.maximum(1.0, np.abs(p[nd + n:]))
     return steps
 
 

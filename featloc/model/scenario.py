@@ -54,6 +54,7 @@ __all__ = [
     "SimulationSpec",
     "Scenario",
     "CONTROLLER_KINDS",
+    "is_friction_change",
 ]
 
 CONTROLLER_KINDS = ("joint_pd",)
@@ -521,6 +522,16 @@ class Scenario:
         robot = getattr(self.robot, "name", "?")
         return (f"Scenario(name={self.name!r}, path={self.path!r}, robot={robot!r}, "
                 f"modes={list(self.modes)}, sequence={self.sequence}, default={self.default!r})")
+
+
+def is_friction_change(scenario: Scenario, a: str, b: str) -> bool:
+    """Whether the transition ``a -> b`` is a friction change: two contact modes of one angle, another friction
+    (a mode the scenario does not list, such as a convex corner's roll, is none).  The tip crosses it without an
+    impact: the velocity is continuous there, only the friction force changes."""
+    ma, mb = scenario.modes.get(a), scenario.modes.get(b)
+    if ma is None or mb is None:
+        return False
+    return ma.contact and mb.contact and abs(ma.angle - mb.angle) < 1e-9 and ma.friction != mb.friction
 
 
 def _check_sequence(seq: tuple, modes: Mapping[str, Mode]) -> None:
