@@ -115,8 +115,8 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
 
     ``labels``: the geometric stage's mode per segment; ``corner_tau``: its corner times (finite).  Each
     candidate is fitted by :func:`~featloc.estimation.localization.localize` (``tol``, ``max_iter``, the kink
-    corner model, as the model-order selection) and scored by ``bic(cost, p, ...)``, ``p`` the times and the
-    fitted impulses (a friction change's is held at zero), with one correlation time for all, the best fit's.
+    corner model, as the model-order selection) and scored by ``bic(cost, K (1 + n), ...)`` (a friction change
+    charged as a corner, although its impulse is held at zero) with one correlation time for all, the best fit's.
     See the module docstring for the candidates and the identifiability rule.
     Raises :class:`DetectionError` when no candidate could be fitted."""
     start = time.perf_counter()
@@ -160,9 +160,10 @@ def select_friction(scenario, trace, labels, corner_tau, reference, *, grid_step
     c = float(min(fits, key=lambda f: f[2].cost)[2].residual_correlation_time)
     candidates = []
     for seq, inserted, res, note in fits:
-        # the times and the fitted impulses: a friction change's is held at zero (no impact), so it costs one
-        # parameter, its time, where it cost 1 + m when its impulse was fitted too (docs/detection.md)
-        score = bic(res.cost, res.problem.n_tau_delta, reference, sigma, c)
+        # each transition is charged 1 + m parameters, a friction change too although its impulse is held at
+        # zero (its time alone is fitted): charged its one parameter, the selection invented a change on 10 of
+        # 43 MuJoCo windows without one (2 so) for 5 more right of 36 friction traces (docs/detection.md)
+        score = bic(res.cost, (len(seq) - 1) * (1 + m), reference, sigma, c)
         if inserted is not None:
             tau = np.asarray(res.tau, float)
             edges = np.concatenate(([t[0]], tau, [t[-1]]))

@@ -82,9 +82,8 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
 
     ``BIC = n_eff ln(RSS / n_obs) + p ln(n_eff)`` with ``RSS = 2 J / dt`` the residual sum of squares of the
     fit, ``n_obs`` the number of measured scalar residuals, ``p = K (1 + m)`` free parameters (times and
-    impulses; ``m`` fewer for each friction change, whose impulse is held at zero) and ``n_eff = n_obs / c``
-    the effective number of independent residuals: ``c`` is the residuals' own correlation time
-    (:func:`featloc.estimation.statistics.correlation_time`, that of the best fit so far,
+    impulses) and ``n_eff = n_obs / c`` the effective number of independent residuals: ``c`` is the residuals'
+    own correlation time (:func:`featloc.estimation.statistics.correlation_time`, that of the best fit so far,
     the same for every candidate), at least the ``2 sqrt(pi) sigma_G`` of a Gaussian smoothing of ``sigma_G``
     samples.  Gaussian residuals of unknown variance (profiled out by its maximum-likelihood estimate RSS/n):
     Schwarz (1978).  With the smoothing alone, the unexplained contact mechanics of an independent trace (MuJoCo,
@@ -143,9 +142,9 @@ def select_model_order(scenario, trace, candidates=None, max_impulses: int = 2, 
         c = correlation()
         out = []
         for s in seqs:
-            res = rows[s]
-            # the times and the fitted impulses (a friction change's is held at zero: no impact)
-            p = res.problem.n_tau_delta if res.problem is not None else (len(s) - 1) * (1 + m)
+            # a friction change is charged as a corner, although its impulse is held at zero (as the friction
+            # selection charges it, featloc.detection.friction)
+            res, p = rows[s], (len(s) - 1) * (1 + m)
             out.append(Candidate(s, len(s) - 1, float(res.cost), float(2.0 * res.cost / dt), p,
                                  bic(res.cost, p, reference, sigma, c), bool(res.converged), np.asarray(res.tau)))
         return out
