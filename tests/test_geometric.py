@@ -577,3 +577,22 @@ def test_every_segment_keeps_the_class_its_own_line_is_nearest():
         nearest = min((m.angle for m in sc.modes.values() if m.contact), key=lambda a: abs(a - own))
         assert abs(line.angle - nearest) < 1e-9, (line.label, math.degrees(own))
     assert np.all(np.abs(res.tau - np.array(truth["tau"])) < 6e-3), res.tau - np.array(truth["tau"])
+
+
+def test_the_guard_is_that_of_the_turns_found():
+    """A MuJoCo trace of the model-mismatch benchmark (``python -m benchmarks.mismatch.generate --seed 0``,
+    mm028: the 3R arm, a 7.5 mm tip, noise-free, a hole with a 57° down flank and a 36° up flank).  With no
+    sequence the segments are first chosen with the guard of the largest turn between any two modes (93°, down
+    to up), 48 samples at each inner end: the flat's end guard took in the whole down flank and the up flank's
+    start guard the bottom, so the hole counted as one 36° step.  The fit is redone with the guard of the turns
+    found, until its own turns need no longer one: then the hole is found, as when its sequence is given."""
+    d = Path(__file__).parent / "data" / "mismatch_seed0_mm028"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    truth = json.loads((d / "truth.json").read_text())
+    trace = featloc.read_trace(d / "trace.csv")
+    given = fit_geometry(sc, trace, sequence="scenario")
+    found = fit_geometry(sc.replace(sequence=None), trace)
+    assert [sc.modes[m].angle for m in found.sequence] == [sc.modes[m].angle for m in truth["sequence"]]
+    assert found.guard == given.guard
+    np.testing.assert_allclose(found.tau, given.tau, atol=1e-9)
+    assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])

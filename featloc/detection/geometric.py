@@ -577,6 +577,11 @@ def _misassigned(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noi
     return out
 
 
+def _largest_turn(angles: Sequence[float], cls: Sequence[int]) -> float:
+    """Largest |angle change| (rad) between adjacent segments of classes ``cls``; 0 for one segment."""
+    return max((abs(angles[c1] - angles[c0]) for c0, c1 in zip(cls[:-1], cls[1:], strict=True)), default=0.0)
+
+
 def _slow_resampled(path: np.ndarray) -> np.ndarray:
     """``path`` with its slow stretches resampled by arc length: a sample counts as its step of arc length in
     median steps, at most one, and the path is interpolated at whole counts.  Where the tip is slow (a start
@@ -765,7 +770,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  guard: int | None = None, min_angle: float = 2.0,
                  resolution: float = RESOLUTION, count: str = "arc",
                  angle_std: float | None = ANGLE_STD, radius_std: float | None = None,
-                 penetration_std: float | None = None) -> GeometricResult:
+                 penetration_std: float | None = None, guard_turn: str = "found") -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -803,6 +808,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             ``2 sin(turn / 2)``).  It enters every line offset's, corner's and time's standard error, as a part
             the model fit shares (``tau_std_shared``: its rigid contact does not see the sinking either), so no
             estimate depends on it.  ``None``: the scenario's ``[contact] penetration_std`` (default 0).
+        guard_turn: with no sequence and the scenario's angles, which turn sets the default guard.  ``"found"``:
+            the largest turn between adjacent segments of the fit, which starts with that of ``"modes"`` and is
+            redone with the guard of the turns it found until they need no longer one (a given sequence of those
+            segments gets the same guard; a long guard hides misfit: a 93° guard took in a hole's 57° flank and
+            its bottom).  ``"modes"``: the largest turn between any two modes, one pass (what
+            :class:`featloc.online.OnlineDetector` uses: the refits cost its window fits 2.4× the time).
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -842,6 +853,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             if md.contact and abs(md.angle - own.angle) < _ANGLE_TOL])
     if angles not in ("scenario", "free"):
         raise GeometricError(f"angles must be 'scenario' or 'free', got {angles!r}")
+    if guard_turn not in ("found", "modes"):
+        raise GeometricError(f"guard_turn must be 'found' or 'modes', got {guard_turn!r}")
     if count not in ("arc", "samples"):
         raise GeometricError(f"count must be 'arc' or 'samples', got {count!r}")
     robot = scenario.robot
@@ -899,17 +912,23 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         dtheta = max(abs(a - b) for a in all_angles for b in all_angles)
     else:
         dtheta = math.radians(30.0)
-    if guard is None:
+    if guard is not None and int(guard) < 0:
+        raise GeometricError(f"guard must be >= 0 samples, got {guard!r}")
+
+    def guards(turn: float) -> tuple[int, int]:
+        """(line-fit guard, DP guard) in samples for corners that turn by at most ``turn`` (rad)."""
+        if guard is not None:
+            return int(guard), int(guard)
         # the part of a rolling arc (half-length r θ/2 each side of the bisector) that deviates from its line
         # by more than the smoothed noise (s²/2r at arc length s from the tangent point)
         eps = max(noise * math.sqrt(w2), 1e-5)
-        arc_len = max(0.0, r * dtheta / 2.0 - math.sqrt(2.0 * r * eps))
+        arc_len = max(0.0, r * turn / 2.0 - math.sqrt(2.0 * r * eps))
         arc = 0 if v <= 0 else int(math.ceil(arc_len / (v * dt)))
-        g = int(math.ceil(1.5 * sigma)) + arc + 1
-    else:
-        g = int(guard)
-        if g < 0:
-            raise GeometricError(f"guard must be >= 0 samples, got {guard!r}")
+        # The DP leaves out only the rolling-arc part (a guard hides its samples' misfit, so it must be short);
+        # the smoothing's rounding of a corner costs every cut there alike.  The line fits use the full guard.
+        return int(math.ceil(1.5 * sigma)) + arc + 1, arc + 1
+
+    g, g_dp = guards(dtheta)
     if min_segment is None:
         min_seg = max(int(round(0.015 / dt)), _MIN_FIT + 2)
     else:
@@ -921,20 +940,22 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         raise GeometricError(f"{trace.source or 'trace'}: {N} samples is shorter than one segment "
                              f"({min_seg} samples); shorten min_segment")
     centre = path.mean(axis=0)
-    # The DP leaves out only the rolling-arc part (a guard hides its samples' misfit, so it must be short);
-    # the smoothing's rounding of a corner costs every cut there alike.  The final line fits use the full guard.
-    g_dp = min(arc + 1 if guard is None else g, g)
     end_g = int(math.ceil(2.0 * sigma))
     mom = _Moments(path - centre)
-    pr = _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / noise**2)
-    # the number of segments is chosen with misfit in units of the resolution; the cuts, given those segments,
-    # with the noise (a cut placed to the resolution only would let a line fit take in samples of its neighbour)
-    pr_select = pr if misfit_unit == noise else _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
-    path_sel, N_sel = path, N
+    path_sel, N_sel, mom_sel = path, N, mom
     resampled = _slow_resampled(path) if seq is None and count == "arc" else path
     if resampled is not path and resampled.shape[0] >= 2 * min_seg:
-        path_sel, N_sel = resampled, resampled.shape[0]
-        pr_select = _Problem(_Moments(path_sel - centre), N_sel, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
+        path_sel, N_sel, mom_sel = resampled, resampled.shape[0], _Moments(resampled - centre)
+
+    def problems(g_dp: int) -> tuple[_Problem, _Problem]:
+        """The cuts' problem (misfit in units of the noise) and the segment count's (of the resolution, on the
+        resampled path): a cut placed to the resolution only would let a line fit take in its neighbour's samples."""
+        pr = _Problem(mom, N, g_dp, end_g, min_seg, w2, 1.0 / noise**2)
+        if misfit_unit == noise and mom_sel is mom:
+            return pr, pr
+        return pr, _Problem(mom_sel, N_sel, g_dp, end_g, min_seg, w2, 1.0 / misfit_unit**2)
+
+    pr, pr_select = problems(g_dp)
     n_eff = max(N * w2, 2.0)  # the penalty counts the trace's samples; the resampling only weighs the misfit
     p_par = 2 if angles == "scenario" else 3
     if isinstance(penalty, str):
@@ -955,6 +976,22 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     else:
         if angles == "scenario":
             cuts, cls, cost = _dp_classes(pr_select, all_angles, pen)
+            # The guard was that of the largest turn between any two modes; where the segments found turn less,
+            # it hid their neighbours' misfit (a 7.5 mm tip's 93° guard took in a hole's 57° flank and its
+            # bottom).  Fitted again with the guard of the turns found, until a fit's own turns need no longer
+            # guard than it had (the guard a given sequence of those segments gets); the last such fit is kept.
+            # One segment has no inner end, so no guard.
+            tried = {dtheta}
+            turn = _largest_turn(all_angles, cls)
+            while guard_turn == "found" and len(cls) > 1 and turn not in tried and guards(turn)[1] < g_dp:
+                tried.add(turn)
+                g2, g_dp2 = guards(turn)
+                pr2, select2 = problems(g_dp2)
+                cuts2, cls2, cost2 = _dp_classes(select2, all_angles, pen)
+                turn2 = _largest_turn(all_angles, cls2)
+                if guards(turn2)[1] <= g_dp2:
+                    g, g_dp, pr, pr_select, cuts, cls, cost = g2, g_dp2, pr2, select2, cuts2, cls2, cost2
+                turn = turn2
             fit_angles = [all_angles[c] for c in cls]
             labels = _label_classes(scenario, cls, all_angles, class_names)
         else:
