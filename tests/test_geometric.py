@@ -365,8 +365,9 @@ def test_a_slow_start_that_wobbles_is_no_segment(simulated):
         res = fit_geometry(sc, noisy)
         assert res.sequence == truth.sequence, (seed, res.sequence)
         assert np.all(np.abs(res.tau - (truth.tau + (n_slow - n_src) * dt)) < 8e-3), (seed, res.tau)
-        # each sample counted once (count="samples", the online windows' choice): the stub comes back
-        assert len(fit_geometry(sc, noisy, count="samples").sequence) > len(truth.sequence)
+        # each sample counted once (count="samples", the online windows' choice) the DP takes the stub again,
+        # but it spans too little path to be a face (fit_geometry's held-tip rule), so it goes all the same
+        assert fit_geometry(sc, noisy, count="samples").sequence == truth.sequence
     with pytest.raises(GeometricError, match="count must be 'arc' or 'samples'"):
         fit_geometry(sc, slow, count="time")
 
@@ -596,3 +597,23 @@ def test_the_guard_is_that_of_the_turns_found():
     assert found.guard == given.guard
     np.testing.assert_allclose(found.tau, given.tau, atol=1e-9)
     assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])
+
+
+def test_a_tip_held_still_is_no_face(finger_ledge):
+    """The tip rests for 100 ms before it moves (a start from rest), jittering 0.5 mm along 30°, the ledge's flank
+    angle: counted sample by sample, a 30° line fits that cluster so much better than the flat that it paid for a
+    segment of its own (seen on the MuJoCo benchmark, seed 1 mm005).  It spans less than half the path of a
+    minimum segment at the median speed, so it is no face: the trace is the ledge alone."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.024, 0.012, 0.024], r, speed=0.3,
+                                             roll=False)
+    n_hold = 100
+    rng = np.random.default_rng(3)
+    hold = centre[0] + rng.uniform(-5e-4, 5e-4, (n_hold, 1)) * _tangent(math.radians(30.0))
+    dt = float(t[1] - t[0])
+    t_all = np.concatenate([t[0] + dt * np.arange(n_hold), t + dt * n_hold])
+    trace = trace_of_path(finger_ledge, t_all, np.vstack([hold, centre]))
+    res = fit_geometry(finger_ledge.replace(sequence=None), trace)
+    assert [finger_ledge.modes[m].angle for m in res.sequence] == [0.0, math.radians(30.0), 0.0], res.sequence
+    np.testing.assert_allclose(res.tau, tau + dt * n_hold, atol=1e-3)

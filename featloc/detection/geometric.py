@@ -15,8 +15,9 @@ No dynamics, no initial guess.  The steps (issue 15):
    penalty, on the path with its slow stretches resampled by arc length (a sample slower than the median
    counts as its share of a median step: a start from rest, creep or stick-slip puts many samples on a short
    stretch whose contact-mechanics wobble would otherwise pay for a segment), and the cuts of the chosen
-   segments are then placed on the samples themselves; with a sequence, exactly that sequence is fitted
-   (labels fixed in order).
+   segments are then placed on the samples themselves; a segment that spans less than half the path a
+   minimum segment covers at the median speed is a tip held still, no face, and goes to its neighbours; with
+   a sequence, exactly that sequence is fitted (labels fixed in order).
 3. **Corners.**  A corner is the intersection of adjacent *contact* lines (the centre lines moved by the tip
    radius ``r`` against their normals, i.e. onto the surface); its time ``tau`` is when the centre path
    crosses the corner's bisector (the line through the corner along ``n1 + n2``).  These are the definitions
@@ -104,6 +105,7 @@ kept: better noise-free, worse at 0.005-0.05 rad."""
 
 _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
+_HELD_FRACTION = 0.5  # of a minimum segment's path at the median speed: less is a tip held still (_held)
 _MISASSIGNED_Z = 3.0  # standard errors by which a segment's own line must be nearer another class (_misassigned)
 
 
@@ -577,6 +579,20 @@ def _misassigned(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noi
     return out
 
 
+def _held(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], min_seg: int) -> list[int]:
+    """Segments whose samples ``[bounds[k], bounds[k+1])`` span less than :data:`_HELD_FRACTION` of the path a
+    minimum segment covers at the median speed, along their line: the tip stood (nearly) still there."""
+    ds = float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    out = []
+    for k, ang in enumerate(angles):
+        if ang is None:
+            continue
+        s = path[bounds[k]:bounds[k + 1]] @ np.array([math.cos(ang), math.sin(ang)])
+        if s.size and float(s.max() - s.min()) < _HELD_FRACTION * min_seg * ds:
+            out.append(k)
+    return out
+
+
 def _largest_turn(angles: Sequence[float], cls: Sequence[int]) -> float:
     """Largest |angle change| (rad) between adjacent segments of classes ``cls``; 0 for one segment."""
     return max((abs(angles[c1] - angles[c0]) for c0, c1 in zip(cls[:-1], cls[1:], strict=True)), default=0.0)
@@ -1015,6 +1031,15 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                 fit_angles = [all_angles[c] for c in cls]
                 cuts, cost = _dp_sequence(pr, fit_angles)
                 labels = _label_classes(scenario, cls, all_angles, class_names)
+        held = _held(path, [0, *cuts, N], fit_angles, min_seg) if angles == "scenario" else []
+        if held and len(held) < len(cls):
+            # a tip held still (a start from rest, the controller settling at the end) is a cluster of jitter
+            # that a line of any class fits: it is no face; its neighbours take its samples (once)
+            cls = [c for i, c in enumerate(cls) if i not in held]
+            cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
+            fit_angles = [all_angles[c] for c in cls]
+            cuts, cost = _dp_sequence(pr, fit_angles)
+            labels = _label_classes(scenario, cls, all_angles, class_names)
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
