@@ -34,7 +34,6 @@ import numpy as np
 
 from featloc.detection.friction import (
     has_friction_variants,
-    is_friction_change,
     profile_friction_changes,
     reconstructed_friction_positions,
     select_friction,
@@ -61,6 +60,7 @@ from featloc.detection.results import DetectionError, DetectionResult
 from featloc.estimation.localization import localize
 from featloc.estimation.problem import DEFAULT_SUBSTEPS, initial_delta
 from featloc.estimation.results import Feature, LocalizationError, LocalizationResult
+from featloc.model.scenario import is_friction_change
 
 
 def detection_reference(scenario, trace):

@@ -146,7 +146,7 @@ def build_problem(scenario, reference, sequence=None, *, substeps: int = 1,
         n = x0.size // 2
         x0 = consistent_state(system.modes[0], x0[:n], x0[n:])
     # a friction change is crossed without an impact: its impulse is no parameter (beyond the paper, which fits
-    # one at every transition; held at zero it costs no degrees of freedom, nor the BIC of a change m of them)
+    # one at every transition); the selections' BIC still charges it as a corner (featloc.detection.friction)
     free = tuple(not is_friction_change(scenario, a, b) for a, b in zip(seq[:-1], seq[1:], strict=True))
     return LocalizationProblem(system, reference, grid, x0, np.asarray(weights, float), seq, estimate_x0,
                                hessian_model=hessian_model,
