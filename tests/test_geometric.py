@@ -600,10 +600,11 @@ def test_the_guard_is_that_of_the_turns_found():
 
 
 def test_a_tip_held_still_is_no_face(finger_ledge):
-    """The tip rests for 100 ms before it moves (a start from rest), jittering 0.5 mm along 30°, the ledge's flank
-    angle: counted sample by sample, a 30° line fits that cluster so much better than the flat that it paid for a
-    segment of its own (seen on the MuJoCo benchmark, seed 1 mm005).  It spans less than half the path of a
-    minimum segment at the median speed, so it is no face: the trace is the ledge alone."""
+    """The tip rests for 100 ms before it moves (a start from rest), jittering up to 0.5 mm along 30°, the ledge's
+    flank angle: a 30° line fits that cluster so much better than the flat that it paid for a segment of its own,
+    even with the slow stretches counted by arc length (the jitter is path too; seen on the MuJoCo benchmark,
+    seed 1 mm005).  It spans less than half the path of a minimum segment at the median speed, so it is no face:
+    the trace is the ledge alone."""
     r = finger_ledge.robot.tip_radius
     start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
     t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.024, 0.012, 0.024], r, speed=0.3,
