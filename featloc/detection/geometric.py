@@ -1017,6 +1017,14 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                 cuts, cost = _dp_sequence(pr_select, [None] * len(cuts))
             fit_angles = [None] * (len(cuts) + 1)
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
+
+        def placed(classes: list[int]):
+            """Equal neighbours merged and the cuts placed again on the samples: (classes, angles, cuts, cost,
+            labels)."""
+            merged = [c for i, c in enumerate(classes) if i == 0 or c != classes[i - 1]]
+            fit = [all_angles[c] for c in merged]
+            return (merged, fit, *_dp_sequence(pr, fit), _label_classes(scenario, merged, all_angles, class_names))
+
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
             bad = _misassigned(path, cuts, N, g, end_g, noise, w2, cls, all_angles) \
@@ -1025,21 +1033,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                 # the segment its cuts no longer fit takes its own line's nearest class (merged with an equal
                 # neighbour) and the cuts are placed again, once: repeated, each new placement could move
                 # another segment off its class, and on the MuJoCo benchmark it lost true corners (docs/geometric.md)
-                cls = list(cls)
-                cls[bad[0]] = bad[1]
-                cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
-                fit_angles = [all_angles[c] for c in cls]
-                cuts, cost = _dp_sequence(pr, fit_angles)
-                labels = _label_classes(scenario, cls, all_angles, class_names)
+                cls, fit_angles, cuts, cost, labels = placed([bad[1] if i == bad[0] else c for i, c in enumerate(cls)])
         held = _held(path, [0, *cuts, N], fit_angles, min_seg) if angles == "scenario" else []
         if held and len(held) < len(cls):
             # a tip held still (a start from rest, the controller settling at the end) is a cluster of jitter
             # that a line of any class fits: it is no face; its neighbours take its samples (once)
-            cls = [c for i, c in enumerate(cls) if i not in held]
-            cls = [c for i, c in enumerate(cls) if i == 0 or c != cls[i - 1]]
-            fit_angles = [all_angles[c] for c in cls]
-            cuts, cost = _dp_sequence(pr, fit_angles)
-            labels = _label_classes(scenario, cls, all_angles, class_names)
+            cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i not in held])
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 

@@ -428,10 +428,7 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
     gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
 
-    def split(sd):  # an impulse held at zero has standard error 0
-        return problem.split(sd)
-
-    tau_std, delta_std = split(std)
+    tau_std, delta_std = problem.split(std)  # an impulse held at zero has standard error 0
     result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,
                                 int(info["iterations"]), bool(info["converged"]), info["reason"], info["history"],
                                 [], tau_std, delta_std, float(s2), H, elapsed, traj,
@@ -444,7 +441,7 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         nc = result.sandwich()
         if nc is not None:
             cov = nc.cov[:p.size, :p.size]
-            result.tau_std, result.delta_std = split(np.sqrt(np.maximum(np.diag(cov), 0.0)))
+            result.tau_std, result.delta_std = problem.split(np.sqrt(np.maximum(np.diag(cov), 0.0)))
             result.covariance, result.std_method = cov, "sandwich"
             result.std_note = f"sandwich: {result.sandwich_note}"
         else:
