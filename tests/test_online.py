@@ -272,26 +272,64 @@ with open(dst, "w") as f:
 """
 
 
-@pytest.mark.slow
-def test_watch_follows_a_file_written_at_real_speed(tmp_path):
+_BAG_WRITER = """
+import sqlite3, sys, time
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+src, folder = sys.argv[1], sys.argv[2]
+import pathlib
+folder = pathlib.Path(folder)
+rows = [ln.split(",") for ln in open(src).read().splitlines()]
+names = rows[0][1:]
+st = get_typestore(Stores.ROS2_HUMBLE)
+JS = "sensor_msgs/msg/JointState"
+folder.mkdir()
+conn = sqlite3.connect(folder / (folder.name + "_0.db3"))
+conn.executescript("CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
+                   "serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL); "
+                   "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, "
+                   "timestamp INTEGER NOT NULL, data BLOB NOT NULL);")
+conn.execute("INSERT INTO topics VALUES (1, '/joint_states', ?, 'cdr', '')", (JS,))
+conn.commit()
+w0 = time.perf_counter(); t0 = float(rows[1][0])
+for r in rows[1:]:
+    t = float(r[0])
+    delay = (t - t0) - (time.perf_counter() - w0)
+    if delay > 0:
+        time.sleep(delay)
+    ns = 1_700_000_000_000_000_000 + int(round(t * 1e9))
+    stamp = st.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+    msg = st.types[JS](header=st.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""), name=names,
+                       position=np.array([float(x) for x in r[1:]]), velocity=np.zeros(0), effort=np.zeros(0))
+    conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)",
+                 (ns, bytes(st.serialize_cdr(msg, JS))))
+    conn.commit()  # as ros2 bag record --max-cache-size 0: every message reaches the file at once
+conn.close()
+(folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}")
+"""
+
+
+def _watch_live(tmp_path: Path, live: Path, writer: str, idle_timeout: str):
+    """``featloc watch SCENARIO LIVE --follow`` while ``writer`` (a script: source CSV, destination) writes the
+    bump trace at real speed in another process; the watch's events checked against the truth."""
     name = "bump_finger3r"
     sc = _scenario(name)
     trace, truth = featloc.simulate_trace(sc, sc.simulation.tau, noise=0.001, seed=2)
-    src, live, out = tmp_path / "src.csv", tmp_path / "live.csv", tmp_path / "events.json"
+    src, out = tmp_path / "src.csv", tmp_path / "events.json"
     featloc.write_trace(src, trace)
     watch = subprocess.Popen(
         [sys.executable, "-m", "featloc.cli", "watch", str(bundled_path("scenarios", "surfaces", f"{name}.toml")),
-         str(live), "--follow", "--idle-timeout", "0.5", "--json", str(out)],
+         str(live), "--follow", "--idle-timeout", idle_timeout, "--json", str(out)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
         env={**__import__("os").environ, "PYTHONPATH": str(REPO)})
     try:
         first = watch.stdout.readline()  # the watcher is ready (imports done): start writing
         assert first.startswith("watching"), first + watch.stderr.read()
         start = time.perf_counter()
-        writer = subprocess.run([sys.executable, "-c", _WRITER, str(src), str(live)], timeout=30)
-        assert writer.returncode == 0
+        done = subprocess.run([sys.executable, "-c", writer, str(src), str(live)], timeout=60)
+        assert done.returncode == 0
         written = time.perf_counter() - start
-        rest, err = watch.communicate(timeout=30)
+        rest, err = watch.communicate(timeout=60)
     finally:
         watch.kill()
     assert watch.returncode == 0, err
@@ -299,8 +337,26 @@ def test_watch_follows_a_file_written_at_real_speed(tmp_path):
     doc = json.loads(out.read_text())
     events = [FeatureEvent(**{**e, "position": tuple(e["position"]), "position_std": tuple(e["position_std"])})
               for e in doc["events"]]
+    return trace, truth, events, doc, rest
+
+
+@pytest.mark.slow
+def test_watch_follows_a_file_written_at_real_speed(tmp_path):
+    trace, truth, events, doc, rest = _watch_live(tmp_path, tmp_path / "live.csv", _WRITER, "0.5")
     _check_stream(events, truth.tau, tol_ms=3.0)
     printed = [ln for ln in rest.splitlines() if ln.startswith(("new", "revised", "retracted"))]
     assert printed == [ev.line() for ev in events]
-    assert doc["stats"]["compute_per_second"] < 1.0 and math.isclose(doc["stats"]["duration_s"],
-                                                                      trace.tf - trace.t0)
+    # the compute per second of trace is measured by benchmarks/online.py, not asserted in a timed test
+    assert doc["stats"]["fits"] > 5 and math.isclose(doc["stats"]["duration_s"], trace.tf - trace.t0)
+
+
+@pytest.mark.slow
+def test_watch_follows_a_ros2_bag_while_it_is_recorded(tmp_path):
+    """The same through a ROS 2 sqlite3 bag that another process records at real speed; the watch ends when
+    the recorder writes metadata.yaml, well before its idle timeout."""
+    pytest.importorskip("rosbags")
+    start = time.perf_counter()
+    trace, truth, events, doc, _ = _watch_live(tmp_path, tmp_path / "rec", _BAG_WRITER, "30")
+    assert time.perf_counter() - start < 25  # it did not wait for the 30 s idle timeout
+    _check_stream(events, np.asarray(truth.tau) - trace.t0, tol_ms=3.0)  # bag times start at the first message
+    assert doc["stats"]["fits"] > 5 and math.isclose(doc["stats"]["duration_s"], trace.tf - trace.t0, rel_tol=1e-6)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -334,3 +335,191 @@ def test_batch_topic_needs_a_bag(tmp_path, capsys):
     assert err == (f"featloc batch: error: {runs}: --topic /joint_states given but none of its 1 trace(s) is a "
                    "ROS bag (a .bag file or a ROS 2 bag folder with metadata.yaml)")
     assert not (tmp_path / "out").exists()
+
+
+# ------------------------------------------------------------------------------------------------------------
+# following a ROS 2 bag while it is recorded (featloc watch --follow)
+# ------------------------------------------------------------------------------------------------------------
+
+_STORE2 = None
+
+
+def _cdr(t: float, names, pos, *, stamp_zero=False) -> bytes:
+    """One JointState message, serialized as ROS 2 records it."""
+    global _STORE2
+    if _STORE2 is None:
+        _STORE2 = get_typestore(Stores.ROS2_HUMBLE)
+    st = _STORE2
+    ns = T_START_NS + int(round(t * 1e9))
+    stamp = st.types["builtin_interfaces/msg/Time"](sec=0 if stamp_zero else ns // 10**9,
+                                                    nanosec=0 if stamp_zero else ns % 10**9)
+    msg = st.types[JS](header=st.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""), name=list(names),
+                       position=np.asarray(pos, float), velocity=np.zeros(0), effort=np.zeros(0))
+    return bytes(st.serialize_cdr(msg, JS))
+
+
+class _Sqlite3Recorder:
+    """Writes a ROS 2 sqlite3 bag the way ``ros2 bag record`` does while recording: the tables first, then
+    committed batches of messages; ``close()`` writes metadata.yaml."""
+
+    SCHEMA = """
+    CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+                        serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);
+    CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
+                          data BLOB NOT NULL);
+    """
+
+    def __init__(self, folder: Path, topics=(("/joint_states", JS),)):
+        import sqlite3
+
+        folder.mkdir()
+        self.folder = folder
+        self.conn = sqlite3.connect(folder / f"{folder.name}_0.db3")
+        self.conn.executescript(self.SCHEMA)
+        self.ids = {}
+        for k, (name, typ) in enumerate(topics, start=1):
+            self.conn.execute("INSERT INTO topics VALUES (?, ?, ?, 'cdr', '')", (k, name, typ))
+            self.ids[name] = k
+        self.conn.commit()
+
+    def write(self, samples, topic="/joint_states", **kw) -> None:
+        for t, names, pos in samples:
+            self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (?, ?, ?)",
+                              (self.ids[topic], T_START_NS + int(round(t * 1e9)) + 1_000_000,
+                               _cdr(t, names, pos, **kw)))
+        self.conn.commit()
+
+    def close(self) -> None:
+        self.conn.close()
+        (self.folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+
+
+def _mcap_record(op: int, content: bytes) -> bytes:
+    return bytes([op]) + len(content).to_bytes(8, "little") + content
+
+
+def _mcap_str(s: str) -> bytes:
+    return len(s.encode()).to_bytes(4, "little") + s.encode()
+
+
+def _mcap_stream(samples, topic="/joint_states") -> bytes:
+    """An MCAP file as a recorder appends it, unchunked: magic, header, schema, channel, messages, data end,
+    footer, magic."""
+    magic = b"\x89MCAP0\r\n"
+    out = magic + _mcap_record(0x01, _mcap_str("ros2") + _mcap_str("test"))
+    out += _mcap_record(0x03, (1).to_bytes(2, "little") + _mcap_str(JS) + _mcap_str("ros2msg") + _mcap_str(""))
+    out += _mcap_record(0x04, (1).to_bytes(2, "little") + (1).to_bytes(2, "little") + _mcap_str(topic)
+                        + _mcap_str("cdr") + (0).to_bytes(4, "little"))
+    for i, (t, names, pos) in enumerate(samples):
+        ns = T_START_NS + int(round(t * 1e9)) + 1_000_000
+        out += _mcap_record(0x05, (1).to_bytes(2, "little") + i.to_bytes(4, "little") + ns.to_bytes(8, "little")
+                            + ns.to_bytes(8, "little") + _cdr(t, names, pos))
+    out += _mcap_record(0x0F, (0).to_bytes(4, "little"))
+    return out + _mcap_record(0x02, bytes(20)) + magic
+
+
+def _polling_writer(steps):
+    """``(sleep, clock)`` for follow_bag: each poll runs the next writer step (then nothing more)."""
+    clock = [0.0]
+    it = iter(steps)
+
+    def sleep(dt):
+        clock[0] += dt
+        step = next(it, None)
+        if step is not None:
+            step()
+
+    return sleep, lambda: clock[0]
+
+
+def test_follow_a_sqlite3_bag_while_it_is_recorded(tmp_path, ledge, ledge_samples):
+    from featloc.io.follow import follow_bag, is_ros2_storage
+
+    trace, samples = ledge_samples
+    folder = tmp_path / "live"
+    rec = _Sqlite3Recorder(folder)  # the tables exist, no message yet
+    assert is_ros2_storage(folder) and not is_bag(folder)  # no metadata.yaml while recording
+    batches = [samples[i:i + 17] for i in range(0, len(samples), 17)]
+    sleep, clock = _polling_writer([*(lambda b=b: rec.write(b) for b in batches), rec.close])
+    got = list(follow_bag(folder, ledge.robot, follow=True, idle_timeout=5.0, poll=0.01, sleep=sleep, clock=clock))
+    assert clock() < 5.0  # it stopped when the recorder closed the bag, not at the idle timeout
+    np.testing.assert_allclose([t for t, _ in got], trace.t - trace.t[0], atol=1e-9)  # none lost, none twice
+    np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)  # by name, the gripper ignored
+
+
+def test_follow_an_mcap_bag_byte_by_byte_chunk(tmp_path, ledge, ledge_samples):
+    """A record appended in pieces is held back until it is whole; the end record stops the stream."""
+    from featloc.io.follow import follow_bag
+
+    trace, samples = ledge_samples
+    folder = tmp_path / "live_mcap"
+    folder.mkdir()
+    data = _mcap_stream(samples)
+    path = folder / "live_mcap_0.mcap"
+    cuts = list(range(0, len(data), 997)) + [len(data)]
+
+    def append(a, b):
+        with open(path, "ab") as fh:
+            fh.write(data[a:b])
+
+    sleep, clock = _polling_writer([lambda a=a, b=b: append(a, b) for a, b in itertools.pairwise(cuts)])
+    got = list(follow_bag(path, ledge.robot, follow=True, idle_timeout=5.0, poll=0.01, sleep=sleep, clock=clock))
+    assert clock() < 5.0
+    np.testing.assert_allclose([t for t, _ in got], trace.t - trace.t[0], atol=1e-9)
+    np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)
+
+
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap", "mcap-zstd"])
+def test_follow_bag_reads_a_finished_bag_as_read_bag(tmp_path, ledge, ledge_samples, storage):
+    """rosbags' own writer (MCAP: chunked, optionally zstd-compressed) read whole, as read_bag reads it."""
+    from rosbags.rosbag2 import StoragePlugin
+    from rosbags.rosbag2.enums import CompressionFormat, CompressionMode
+
+    from featloc.io.follow import follow_bag
+
+    store = get_typestore(Stores.ROS2_HUMBLE)
+    bag = tmp_path / "done"
+    writer = Writer2(bag, version=9, storage_plugin=StoragePlugin.SQLITE3 if storage == "sqlite3"
+                     else StoragePlugin.MCAP)
+    if storage == "mcap-zstd":
+        writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)
+    with writer:
+        conn = writer.add_connection("/joint_states", JS, typestore=store)
+        other = writer.add_connection("/chatter", "std_msgs/msg/String", typestore=store)
+        for i, (t, names, pos) in enumerate(ledge_samples[1]):
+            ns = T_START_NS + int(round(t * 1e9))
+            writer.write(conn, ns + 1_000_000, _cdr(t, names, pos))
+            if i % 10 == 0:
+                writer.write(other, ns, bytes(store.serialize_cdr(store.types["std_msgs/msg/String"](data="hi"),
+                                                                  "std_msgs/msg/String")))
+    whole = read_bag(bag, ledge.robot)
+    got = list(follow_bag(bag, ledge.robot))
+    np.testing.assert_allclose([t for t, _ in got], whole.t, atol=1e-12)
+    np.testing.assert_array_equal(np.vstack([q for _, q in got]), whole.q)
+
+
+def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
+    from featloc.io.follow import follow_bag
+
+    names = ["joint1", "joint2", "joint3"]
+    rec = _Sqlite3Recorder(tmp_path / "bad", topics=(("/joint_states", JS), ("/chatter", "std_msgs/msg/String")))
+    rec.write([(0.0, names, [0.1, 0.2, 0.3]), (0.001, ["joint1", "joint3"], [0.1, 0.3])])
+    rec.close()
+    with pytest.raises(TraceError, match=r"bad: topic /joint_states: message 2: missing joint\(s\) joint2"):
+        list(follow_bag(tmp_path / "bad", ledge.robot))
+    with pytest.raises(TraceError, match=r"topic '/chatter' has type std_msgs/msg/String, expected "):
+        list(follow_bag(tmp_path / "bad", ledge.robot, topic="/chatter"))
+    rec = _Sqlite3Recorder(tmp_path / "back")
+    rec.write([(0.002, names, [0.1, 0.2, 0.3]), (0.001, names, [0.1, 0.2, 0.3])])
+    with pytest.raises(TraceError, match=r"message 2: time goes backwards: header\.stamp"):
+        list(follow_bag(tmp_path / "back", ledge.robot))
+    with pytest.raises(TraceError, match=r"no ROS 2 bag storage file \(\.db3 or \.mcap\) within the idle timeout"):
+        list(follow_bag(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
+    with pytest.raises(TraceError, match=r"no message on a topic '/js' within the idle timeout .*: /joint_states"):
+        list(follow_bag(tmp_path / "back", ledge.robot, topic="/js", follow=True, idle_timeout=0.02, poll=0.005))
+    (tmp_path / "junk.mcap").write_bytes(b"this is not mcap")
+    with pytest.raises(TraceError, match=r"junk\.mcap: not an MCAP file"):
+        list(follow_bag(tmp_path / "junk.mcap", ledge.robot))
+    (tmp_path / "junk.db3").write_bytes(b"this is not sqlite, " * 100)
+    with pytest.raises(TraceError, match=r"junk\.db3: not a ROS 2 sqlite3 bag"):
+        list(follow_bag(tmp_path / "junk.db3", ledge.robot))

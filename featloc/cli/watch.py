@@ -1,4 +1,5 @@
-"""``featloc watch``: online detection (:mod:`featloc.online`) on a trace CSV, also while it is being written.
+"""``featloc watch``: online detection (:mod:`featloc.online`) on a trace, also while it is being written (a CSV,
+or a ROS 2 bag being recorded).
 """
 
 from __future__ import annotations
@@ -7,25 +8,24 @@ import time
 
 
 def _samples(args, robot):
-    """``(t, q)`` per sample of ``args.trace``: followed as it grows (CSV), or read whole (CSV, NPZ, bags)."""
+    """``(t, q)`` per sample of ``args.trace``: followed as it grows (CSV, ROS 2 bag), or read whole (CSV, NPZ,
+    bags)."""
     from pathlib import Path
 
     from featloc.io import rosbag
     from featloc.io.files import is_npz, read_trace
-    from featloc.io.follow import follow_csv
+    from featloc.io.follow import follow_trace, is_ros2_storage
 
     path = Path(args.trace)
-    whole = rosbag.is_bag(path) or (path.is_file() and is_npz(path))
-    if whole:
+    if (rosbag.is_bag(path) and not (args.follow and is_ros2_storage(path))) or (path.is_file() and is_npz(path)):
         if args.follow:
-            raise ValueError(f"{path}: --follow reads CSV traces only; a ROS bag or NPZ file is read whole "
-                             "(drop --follow to replay it)")
+            raise ValueError(f"{path}: --follow reads CSV traces and ROS 2 bags (a folder, or its .db3 / .mcap "
+                             "file); a ROS 1 bag or NPZ file is read whole (drop --follow to replay it)")
         trace = read_trace(path, robot, topic=args.topic)
         yield from zip(trace.t.tolist(), trace.q, strict=True)
         return
-    if args.topic is not None:
-        raise ValueError(f"{path}: --topic is for ROS bags, not CSV traces")
-    yield from follow_csv(path, robot, follow=args.follow, idle_timeout=args.idle_timeout, poll=args.poll)
+    yield from follow_trace(path, robot, topic=args.topic, follow=args.follow, idle_timeout=args.idle_timeout,
+                            poll=args.poll)
 
 
 def cmd_watch(args) -> int:
@@ -71,17 +71,18 @@ def register_cli(subparsers) -> None:
 
     w = subparsers.add_parser(
         "watch", help="online detection: print features as the trace's samples arrive (--follow: a CSV still "
-                      "being written)",
+                      "being written, or a ROS 2 bag being recorded)",
         description="Online detection (featloc.online, docs/online.md): each sample is pushed as it is read; "
                     "every event (new, revised, retracted feature) is printed as one line when it happens. "
-                    "Only CSV traces can be followed while they grow; ROS bags and NPZ files are read whole and "
-                    "replayed.")
+                    "CSV traces and ROS 2 bags (sqlite3 or MCAP: the bag's folder, or its storage file) can be "
+                    "followed while they grow; ROS 1 bags and NPZ files are read whole and replayed.")
     w.add_argument("scenario")
     add_trace_arguments(w)
     w.add_argument("--follow", action="store_true",
-                   help="keep reading the CSV as it grows (and wait for it to appear); stop after --idle-timeout")
+                   help="keep reading the CSV or ROS 2 bag as it grows (and wait for it to appear); stop after "
+                        "--idle-timeout, or when the recorder closes the bag (its metadata.yaml appears)")
     w.add_argument("--idle-timeout", type=float, default=2.0,
-                   help="with --follow: seconds without a new row after which the stream is over (default 2)")
+                   help="with --follow: seconds without a new sample after which the stream is over (default 2)")
     w.add_argument("--poll", type=float, default=0.005, help="with --follow: polling interval (s, default 0.005)")
     w.add_argument("--realtime", action="store_true",
                    help="replay at real speed: push each sample when the wall clock reaches its time")

@@ -31,7 +31,7 @@ from featloc.util import suggest
 if TYPE_CHECKING:  # pragma: no cover
     from featloc.model.robot import Robot
 
-__all__ = ["JOINT_STATE", "is_bag", "bag_topics", "read_bag"]
+__all__ = ["JOINT_STATE", "bag_topics", "choose_topic", "is_bag", "joint_row", "read_bag", "typestore"]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 _ROS2_FILES = (".db3", ".mcap")
@@ -63,6 +63,14 @@ def _anyreader():
     return AnyReader
 
 
+def typestore(version: int):
+    """rosbags' message types of ROS 1 (Noetic) or ROS 2 (Humble): what (de)serializes ``JointState``."""
+    _anyreader()  # the same clear error when rosbags is missing
+    from rosbags.typesys import Stores, get_typestore
+
+    return get_typestore(Stores.ROS1_NOETIC if version == 1 else Stores.ROS2_HUMBLE)
+
+
 def _open(path: Path, where: str):
     root = _bag_root(path)
     if root is None:
@@ -71,9 +79,7 @@ def _open(path: Path, where: str):
         raise TraceError(f"{where}: not a ROS bag (expected a ROS 1 '.bag' file or a ROS 2 bag folder with "
                          "metadata.yaml)")
     AnyReader = _anyreader()
-    from rosbags.typesys import Stores, get_typestore
-
-    store = get_typestore(Stores.ROS1_NOETIC if root[1] == 1 else Stores.ROS2_HUMBLE)
+    store = typestore(root[1])
     try:
         return AnyReader([root[0]], default_typestore=store)
     except FileNotFoundError:
@@ -95,7 +101,9 @@ def bag_topics(path: str | Path) -> dict[str, str]:
         raise TraceError(f"{path}: cannot read ROS bag ({type(exc).__name__}: {exc})") from None
 
 
-def _choose_topic(where: str, topics: dict[str, str], topic: str | None) -> str:
+def choose_topic(where: str, topics: dict[str, str], topic: str | None) -> str:
+    """The ``JointState`` topic to read among ``topics`` (``{topic: message type}``): ``topic``, checked, or the
+    only ``JointState`` one; a :class:`TraceError` (naming ``where``) lists the candidates otherwise."""
     joint_topics = sorted(t for t, ty in topics.items() if ty == JOINT_STATE)
     listing = ", ".join(joint_topics) or "none"
     if topic is None:
@@ -115,6 +123,37 @@ def _choose_topic(where: str, topics: dict[str, str], topic: str | None) -> str:
     return topic
 
 
+def joint_row(msg, names: Sequence[str] | None, label: str) -> tuple[tuple[str, ...], np.ndarray, int]:
+    """``(names, positions in that order, header stamp in ns)`` of one deserialized ``JointState`` message.
+    ``names`` (the robot's joints, or those of an earlier message) may be ``None``: then this message's own
+    joints, in its order.  Raises :class:`TraceError` starting with ``label`` for an empty, inconsistent or
+    incomplete message or a non-finite position."""
+    msg_names = [str(n) for n in msg.name]
+    pos = np.asarray(msg.position, dtype=float).ravel()
+    if len(pos) != len(msg_names):
+        raise TraceError(f"{label}: {len(msg_names)} joint names but {len(pos)} positions")
+    dup = sorted({n for n in msg_names if msg_names.count(n) > 1})
+    if dup:
+        raise TraceError(f"{label}: duplicate joint name(s) {', '.join(dup)}")
+    if names is None:
+        if not msg_names:
+            raise TraceError(f"{label}: no joints (empty name list)")
+        names = tuple(msg_names)
+    index = {n: k for k, n in enumerate(msg_names)}
+    missing = [n for n in names if n not in index]
+    if missing:
+        got = ", ".join(msg_names) or "none"
+        raise TraceError(f"{label}: missing joint(s) {', '.join(missing)} (message has: {got}; "
+                         f"needed: {', '.join(names)})")
+    row = pos[[index[n] for n in names]]
+    bad = np.flatnonzero(~np.isfinite(row))
+    if bad.size:
+        j = int(bad[0])
+        raise TraceError(f"{label}: joint {names[j]!r}: non-finite position {float(row[j])}")
+    stamp = msg.header.stamp
+    return tuple(names), row, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
+
+
 def _collect(reader, where: str, topic: str, expected: Sequence[str] | None):
     conns = [c for c in reader.connections if c.topic == topic]
     names: tuple[str, ...] | None = tuple(expected) if expected is not None else None
@@ -127,30 +166,8 @@ def _collect(reader, where: str, topic: str, expected: Sequence[str] | None):
             msg = reader.deserialize(raw, conn.msgtype)
         except Exception as exc:  # noqa: BLE001
             raise TraceError(f"{label}: cannot deserialize ({type(exc).__name__}: {exc})") from None
-        msg_names = [str(n) for n in msg.name]
-        pos = np.asarray(msg.position, dtype=float).ravel()
-        if len(pos) != len(msg_names):
-            raise TraceError(f"{label}: {len(msg_names)} joint names but {len(pos)} positions")
-        dup = sorted({n for n in msg_names if msg_names.count(n) > 1})
-        if dup:
-            raise TraceError(f"{label}: duplicate joint name(s) {', '.join(dup)}")
-        if names is None:
-            if not msg_names:
-                raise TraceError(f"{label}: no joints (empty name list)")
-            names = tuple(msg_names)
-        index = {n: k for k, n in enumerate(msg_names)}
-        missing = [n for n in names if n not in index]
-        if missing:
-            got = ", ".join(msg_names) or "none"
-            raise TraceError(f"{label}: missing joint(s) {', '.join(missing)} (message has: {got}; "
-                             f"needed: {', '.join(names)})")
-        row = pos[[index[n] for n in names]]
-        bad = np.flatnonzero(~np.isfinite(row))
-        if bad.size:
-            j = int(bad[0])
-            raise TraceError(f"{label}: joint {names[j]!r}: non-finite position {float(row[j])}")
-        stamp = msg.header.stamp
-        stamps.append(int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec))
+        names, row, stamp = joint_row(msg, names, label)
+        stamps.append(stamp)
         bag_times.append(int(timestamp))
         rows.append(row)
     return names, stamps, bag_times, rows
@@ -170,7 +187,7 @@ def read_bag(path: str | Path, robot: Robot | None = None, *, topic: str | None 
     try:
         with reader:
             topics = {c.topic: c.msgtype for c in reader.connections}
-            topic = _choose_topic(where, topics, topic)
+            topic = choose_topic(where, topics, topic)
             names, stamps, bag_times, rows = _collect(reader, where, topic, expected)
     except TraceError:
         raise
