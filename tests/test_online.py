@@ -273,39 +273,10 @@ with open(dst, "w") as f:
 
 
 _BAG_WRITER = """
-import sqlite3, sys, time
-import numpy as np
-from rosbags.typesys import Stores, get_typestore
-src, folder = sys.argv[1], sys.argv[2]
-import pathlib
-folder = pathlib.Path(folder)
-rows = [ln.split(",") for ln in open(src).read().splitlines()]
-names = rows[0][1:]
-st = get_typestore(Stores.ROS2_HUMBLE)
-JS = "sensor_msgs/msg/JointState"
-folder.mkdir()
-conn = sqlite3.connect(folder / (folder.name + "_0.db3"))
-conn.executescript("CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL, "
-                   "serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL); "
-                   "CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, "
-                   "timestamp INTEGER NOT NULL, data BLOB NOT NULL);")
-conn.execute("INSERT INTO topics VALUES (1, '/joint_states', ?, 'cdr', '')", (JS,))
-conn.commit()
-w0 = time.perf_counter(); t0 = float(rows[1][0])
-for r in rows[1:]:
-    t = float(r[0])
-    delay = (t - t0) - (time.perf_counter() - w0)
-    if delay > 0:
-        time.sleep(delay)
-    ns = 1_700_000_000_000_000_000 + int(round(t * 1e9))
-    stamp = st.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
-    msg = st.types[JS](header=st.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""), name=names,
-                       position=np.array([float(x) for x in r[1:]]), velocity=np.zeros(0), effort=np.zeros(0))
-    conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)",
-                 (ns, bytes(st.serialize_cdr(msg, JS))))
-    conn.commit()  # as ros2 bag record --max-cache-size 0: every message reaches the file at once
-conn.close()
-(folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}")
+import sys
+import featloc
+from featloc.io.rosbag import record_trace
+record_trace(featloc.read_trace(sys.argv[1]), sys.argv[2], realtime=True)  # committed message by message
 """
 
 

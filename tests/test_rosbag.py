@@ -358,40 +358,15 @@ def _cdr(t: float, names, pos, *, stamp_zero=False) -> bytes:
     return bytes(st.serialize_cdr(msg, JS))
 
 
-class _Sqlite3Recorder:
-    """Writes a ROS 2 sqlite3 bag the way ``ros2 bag record`` does while recording: the tables first, then
-    committed batches of messages; ``close()`` writes metadata.yaml."""
+def _recorder(folder: Path):
+    from featloc.io.rosbag import Ros2BagRecorder
 
-    SCHEMA = """
-    CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
-                        serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);
-    CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
-                          data BLOB NOT NULL);
-    """
+    return Ros2BagRecorder(folder, ["joint1", "joint2", "joint3"], start_ns=T_START_NS)
 
-    def __init__(self, folder: Path, topics=(("/joint_states", JS),)):
-        import sqlite3
 
-        folder.mkdir()
-        self.folder = folder
-        self.conn = sqlite3.connect(folder / f"{folder.name}_0.db3")
-        self.conn.executescript(self.SCHEMA)
-        self.ids = {}
-        for k, (name, typ) in enumerate(topics, start=1):
-            self.conn.execute("INSERT INTO topics VALUES (?, ?, ?, 'cdr', '')", (k, name, typ))
-            self.ids[name] = k
-        self.conn.commit()
-
-    def write(self, samples, topic="/joint_states", **kw) -> None:
-        for t, names, pos in samples:
-            self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (?, ?, ?)",
-                              (self.ids[topic], T_START_NS + int(round(t * 1e9)) + 1_000_000,
-                               _cdr(t, names, pos, **kw)))
-        self.conn.commit()
-
-    def close(self) -> None:
-        self.conn.close()
-        (self.folder / "metadata.yaml").write_text("rosbag2_bagfile_information: {}\n")
+def _write(rec, samples) -> None:
+    for t, names, pos in samples:
+        rec.write(t, pos, names=names)
 
 
 def _mcap_record(op: int, content: bytes) -> bytes:
@@ -437,14 +412,19 @@ def test_follow_a_sqlite3_bag_while_it_is_recorded(tmp_path, ledge, ledge_sample
 
     trace, samples = ledge_samples
     folder = tmp_path / "live"
-    rec = _Sqlite3Recorder(folder)  # the tables exist, no message yet
+    rec = _recorder(folder)  # the tables exist, no message yet
     assert is_ros2_storage(folder) and not is_bag(folder)  # no metadata.yaml while recording
     batches = [samples[i:i + 17] for i in range(0, len(samples), 17)]
-    sleep, clock = _polling_writer([*(lambda b=b: rec.write(b) for b in batches), rec.close])
+    steps = [lambda b=b: _write(rec, b) for b in batches]
+    steps.insert(3, rec.split)  # the rest goes to live_1.db3
+    sleep, clock = _polling_writer([*steps, rec.close])
     got = list(follow_bag(folder, ledge.robot, follow=True, idle_timeout=5.0, poll=0.01, sleep=sleep, clock=clock))
     assert clock() < 5.0  # it stopped when the recorder closed the bag, not at the idle timeout
     np.testing.assert_allclose([t for t, _ in got], trace.t - trace.t[0], atol=1e-9)  # none lost, none twice
     np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)  # by name, the gripper ignored
+    assert is_bag(folder) and len(list(folder.glob("*.db3"))) == 2  # closed: a bag read_bag reads, split in two
+    whole = read_bag(folder, ledge.robot)
+    np.testing.assert_array_equal(whole.q, trace.q)
 
 
 def test_follow_an_mcap_bag_byte_by_byte_chunk(tmp_path, ledge, ledge_samples):
@@ -496,23 +476,25 @@ def test_follow_bag_reads_a_finished_bag_as_read_bag(tmp_path, ledge, ledge_samp
     got = list(follow_bag(bag, ledge.robot))
     np.testing.assert_allclose([t for t, _ in got], whole.t, atol=1e-12)
     np.testing.assert_array_equal(np.vstack([q for _, q in got]), whole.q)
+    with pytest.raises(TraceError, match=r"topic '/chatter' has type std_msgs/msg/String, expected "):
+        list(follow_bag(bag, ledge.robot, topic="/chatter"))
 
 
 def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
     from featloc.io.follow import follow_bag
 
     names = ["joint1", "joint2", "joint3"]
-    rec = _Sqlite3Recorder(tmp_path / "bad", topics=(("/joint_states", JS), ("/chatter", "std_msgs/msg/String")))
-    rec.write([(0.0, names, [0.1, 0.2, 0.3]), (0.001, ["joint1", "joint3"], [0.1, 0.3])])
+    rec = _recorder(tmp_path / "bad")
+    _write(rec, [(0.0, names, [0.1, 0.2, 0.3]), (0.001, ["joint1", "joint3"], [0.1, 0.3])])
     rec.close()
     with pytest.raises(TraceError, match=r"bad: topic /joint_states: message 2: missing joint\(s\) joint2"):
         list(follow_bag(tmp_path / "bad", ledge.robot))
-    with pytest.raises(TraceError, match=r"topic '/chatter' has type std_msgs/msg/String, expected "):
-        list(follow_bag(tmp_path / "bad", ledge.robot, topic="/chatter"))
-    rec = _Sqlite3Recorder(tmp_path / "back")
-    rec.write([(0.002, names, [0.1, 0.2, 0.3]), (0.001, names, [0.1, 0.2, 0.3])])
+    rec = _recorder(tmp_path / "back")
+    _write(rec, [(0.002, names, [0.1, 0.2, 0.3]), (0.001, names, [0.1, 0.2, 0.3])])
     with pytest.raises(TraceError, match=r"message 2: time goes backwards: header\.stamp"):
         list(follow_bag(tmp_path / "back", ledge.robot))
+    with pytest.raises(TraceError, match=r"back: exists already; a recorder creates a new bag folder"):
+        _recorder(tmp_path / "back")
     with pytest.raises(TraceError, match=r"no ROS 2 bag storage file \(\.db3 or \.mcap\) within the idle timeout"):
         list(follow_bag(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
     with pytest.raises(TraceError, match=r"no message on a topic '/js' within the idle timeout .*: /joint_states"):

@@ -31,7 +31,8 @@ from featloc.util import suggest
 if TYPE_CHECKING:  # pragma: no cover
     from featloc.model.robot import Robot
 
-__all__ = ["JOINT_STATE", "bag_topics", "choose_topic", "is_bag", "joint_row", "read_bag", "typestore"]
+__all__ = ["JOINT_STATE", "Ros2BagRecorder", "bag_topics", "choose_topic", "is_bag", "joint_row", "read_bag",
+           "record_trace", "typestore"]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 _ROS2_FILES = (".db3", ".mcap")
@@ -210,3 +211,112 @@ def read_bag(path: str | Path, robot: Robot | None = None, *, topic: str | None 
     q = np.vstack(rows)
     warn_degrees(q, here)
     return Trace(t, q, names, where)
+
+
+# --------------------------------------------------------------------------------------------------------
+# Writing a ROS 2 bag as a recorder does (for testing a live pipeline: featloc watch --follow)
+# --------------------------------------------------------------------------------------------------------
+
+_SQLITE_SCHEMA = """
+CREATE TABLE topics(id INTEGER PRIMARY KEY, name TEXT NOT NULL, type TEXT NOT NULL,
+                    serialization_format TEXT NOT NULL, offered_qos_profiles TEXT NOT NULL);
+CREATE TABLE messages(id INTEGER PRIMARY KEY, topic_id INTEGER NOT NULL, timestamp INTEGER NOT NULL,
+                      data BLOB NOT NULL);
+CREATE INDEX timestamp_idx ON messages (timestamp ASC);
+"""
+
+_METADATA = """rosbag2_bagfile_information:
+  version: 5
+  storage_identifier: sqlite3
+  relative_file_paths: [{files}]
+  duration: {{nanoseconds: {duration}}}
+  starting_time: {{nanoseconds_since_epoch: {start}}}
+  message_count: {count}
+  topics_with_message_count:
+  - message_count: {count}
+    topic_metadata: {{name: {topic}, type: {type}, serialization_format: cdr, offered_qos_profiles: ''}}
+  compression_format: ''
+  compression_mode: ''
+"""
+
+
+class Ros2BagRecorder:
+    """Writes ``sensor_msgs/JointState`` messages to a ROS 2 sqlite3 bag the way ``ros2 bag record`` does while
+    recording: the folder and its storage file at once, each :meth:`write` committed so that a reader sees it
+    (as with ``--max-cache-size 0``), :meth:`split` to go on in the next storage file, and ``metadata.yaml``
+    only at :meth:`close`.  Stamps are ``start_ns`` plus the sample time; the receive time is the same.
+
+    For testing a live pipeline (``featloc watch BAG --follow``) without ROS; a finished bag reads back with
+    :func:`read_bag`."""
+
+    def __init__(self, folder: str | Path, joint_names: Sequence[str], *, topic: str = "/joint_states",
+                 start_ns: int = 1_700_000_000 * 1_000_000_000):
+        folder = Path(folder)
+        if folder.exists():
+            raise TraceError(f"{folder}: exists already; a recorder creates a new bag folder")
+        self.store = typestore(2)
+        folder.mkdir(parents=True)
+        self.folder, self.topic, self.names = folder, topic, [str(n) for n in joint_names]
+        self.start_ns, self.files, self.count = int(start_ns), [], 0
+        self.first_ns: int | None = None
+        self.last_ns: int | None = None
+        self.conn = None
+        self.split()
+
+    def split(self) -> None:
+        """Close the current storage file and go on in the next one (``<folder>_<k>.db3``)."""
+        import sqlite3
+
+        if self.conn is not None:
+            self.conn.close()
+        name = f"{self.folder.name}_{len(self.files)}.db3"
+        self.files.append(name)
+        self.conn = sqlite3.connect(self.folder / name)
+        self.conn.executescript(_SQLITE_SCHEMA)
+        self.conn.execute("INSERT INTO topics VALUES (1, ?, ?, 'cdr', '')", (self.topic, JOINT_STATE))
+        self.conn.commit()
+
+    def write(self, t: float, q: Sequence[float] | np.ndarray, names: Sequence[str] | None = None) -> None:
+        """One message: joint positions ``q`` at sample time ``t`` (s), in ``joint_names`` order or, given, in
+        this message's own ``names`` (a publisher may order and choose its joints freely)."""
+        st = self.store
+        ns = self.start_ns + int(round(float(t) * 1e9))
+        stamp = st.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
+        msg = st.types[JOINT_STATE](header=st.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""),
+                                    name=self.names if names is None else [str(n) for n in names],
+                                    position=np.asarray(q, float).ravel(),
+                                    velocity=np.zeros(0), effort=np.zeros(0))
+        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)",
+                          (ns, bytes(st.serialize_cdr(msg, JOINT_STATE))))
+        self.conn.commit()
+        self.count += 1
+        self.first_ns = ns if self.first_ns is None else self.first_ns
+        self.last_ns = ns
+
+    def close(self) -> None:
+        """Close the storage and write ``metadata.yaml``: the bag is complete."""
+        self.conn.close()
+        first = self.first_ns if self.first_ns is not None else self.start_ns
+        last = self.last_ns if self.last_ns is not None else first
+        text = _METADATA.format(files=", ".join(self.files), duration=last - first,
+                                start=first, count=self.count, topic=self.topic, type=JOINT_STATE)
+        (self.folder / "metadata.yaml").write_text(text)
+
+
+def record_trace(trace: Trace, folder: str | Path, *, realtime: bool = False,
+                 topic: str = "/joint_states") -> Path:
+    """Write ``trace`` to a new ROS 2 bag ``folder`` with :class:`Ros2BagRecorder`, message by message; with
+    ``realtime`` each message when the wall clock reaches its time, as a robot's recorder would.  Returns
+    the folder."""
+    import time
+
+    rec = Ros2BagRecorder(folder, trace.joint_names, topic=topic)
+    w0, t0 = time.perf_counter(), float(trace.t[0])
+    for t, q in zip(trace.t, trace.q, strict=True):
+        if realtime:
+            delay = (float(t) - t0) - (time.perf_counter() - w0)
+            if delay > 0:
+                time.sleep(delay)
+        rec.write(float(t), q)
+    rec.close()
+    return Path(folder)
