@@ -16,7 +16,12 @@ Per trace: **compute per second of trace** (all push/finish time over the trace'
 **agreement with the offline estimate** (``fit_geometry`` on the whole trace, same corner matched by time):
 |Δtau| and |Δposition|; and the error vs truth of both (and the offline fit's own lost / duplicate / spurious corners).
 
-Run:  python -m benchmarks.online [--quick] [--fast] [--mismatch DIR] [--json OUT.json]
+With ``--through-bag`` the samples take the path of a live robot: another process records each trace into a
+ROS 2 sqlite3 bag at real speed (:func:`featloc.io.rosbag.record_trace`, every message committed) and the
+detector is fed by :func:`featloc.io.follow.follow_bag` polling that bag, as ``featloc watch BAG --follow``
+does; the latency then includes the recorder's commit and the follower's poll (5 ms).
+
+Run:  python -m benchmarks.online [--quick] [--fast] [--through-bag] [--mismatch DIR] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -63,6 +68,46 @@ def replay(detector, t: np.ndarray, q: np.ndarray, fast: bool) -> tuple[list[tup
     return out, wall0
 
 
+_RECORDER = """
+import sys, time
+import featloc
+from featloc.io.rosbag import record_trace, typestore
+trace = featloc.read_trace(sys.argv[1])
+typestore(2)  # built before the clock starts, as a recorder is running before the robot moves
+print(time.perf_counter(), flush=True)  # the recording starts (CLOCK_MONOTONIC: the same clock as the reader's)
+record_trace(trace, sys.argv[2], realtime=True)
+"""
+
+
+def replay_through_bag(detector, trace) -> tuple[list[tuple[float, object]], float]:
+    """As :func:`replay` at real speed, but through a ROS 2 bag that another process records while
+    :func:`featloc.io.follow.follow_bag` follows it; wall times relative to the start of the recording."""
+    import subprocess
+    import tempfile
+
+    from featloc.io.files import write_trace
+    from featloc.io.follow import follow_bag
+
+    with tempfile.TemporaryDirectory() as tmp:
+        src, bag = Path(tmp) / "trace.csv", Path(tmp) / "bag"
+        write_trace(src, trace)
+        rec = subprocess.Popen([sys.executable, "-c", _RECORDER, str(src), str(bag)], stdout=subprocess.PIPE,
+                               text=True, env={**os.environ, "PYTHONPATH": str(HERE.parent)})
+        try:
+            wall0 = float(rec.stdout.readline())
+            out = []
+            for ti, qi in follow_bag(bag, detector.scenario.robot, follow=True, idle_timeout=5.0):
+                events = detector.push(ti + float(trace.t[0]), qi)  # bag times start at 0: the trace's own
+                now = time.perf_counter() - wall0
+                out.extend((now, ev) for ev in events)
+            events = detector.finish()
+            now = time.perf_counter() - wall0
+            out.extend((now, ev) for ev in events)
+        finally:
+            rec.wait(timeout=60)
+    return out, wall0
+
+
 def _match(a: np.ndarray, b: np.ndarray, tol: float) -> list[tuple[int, int]]:
     """One-to-one pairs (i, j) of times a[i], b[j] within ``tol``, nearest first."""
     pairs = sorted((abs(x - y), i, j) for i, x in enumerate(a) for j, y in enumerate(b) if abs(x - y) <= tol)
@@ -75,7 +120,7 @@ def _match(a: np.ndarray, b: np.ndarray, tol: float) -> list[tuple[int, int]]:
     return out
 
 
-def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: float) -> dict:
+def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: float, through_bag: bool = False) -> dict:
     from featloc.detection.geometric import fit_geometry
     from featloc.online import OnlineDetector
 
@@ -85,7 +130,10 @@ def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: fl
     t = np.asarray(trace.t)
     q = np.asarray(trace.reordered(scenario.robot.joint_names).q
                    if set(trace.joint_names) == set(scenario.robot.joint_names) else trace.q)
-    timed, _ = replay(det, t, q, fast)
+    if through_bag:
+        timed, _ = replay_through_bag(det, featloc_trace(t, q, scenario.robot.joint_names))
+    else:
+        timed, _ = replay(det, t, q, fast)
     feats = det.features
     f_tau = np.array([f.time for f in feats])
     f_pos = np.array([f.position for f in feats]).reshape(-1, 2)
@@ -122,6 +170,12 @@ def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: fl
     rec["d_tau_ms"] = [1e3 * abs(f_tau[i] - o_tau[j]) for i, j in agree]
     rec["d_pos_mm"] = [1e3 * float(np.linalg.norm(f_pos[i] - o_pos[j])) for i, j in agree]
     return rec
+
+
+def featloc_trace(t, q, names):
+    from featloc.io.trace import Trace
+
+    return Trace(np.asarray(t, float), np.asarray(q, float), tuple(names), "replay")
 
 
 def simulated_cases(quick: bool):
@@ -200,6 +254,8 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer traces (noise 0.005 seed 1; 12 mismatch traces)")
     ap.add_argument("--fast", action="store_true", help="no sleeping: latency in stream time (data + compute)")
+    ap.add_argument("--through-bag", action="store_true",
+                    help="feed the detector through a ROS 2 bag that another process records at real speed")
     ap.add_argument("--mismatch", type=Path, default=HERE / "mismatch" / "out", help="MuJoCo trace folders")
     ap.add_argument("--no-mismatch", action="store_true", help="only featloc's simulated traces")
     ap.add_argument("--tol", type=float, default=0.02, help="matching tolerance in time (s), default 0.02")
@@ -214,14 +270,15 @@ def main(argv=None) -> int:
     start = time.perf_counter()
     for source in sources:
         for name, kind, sc, trace, tau, pos in source:
-            rec = run_case(name, sc, trace, tau, pos, args.fast, args.tol)
+            rec = run_case(name, sc, trace, tau, pos, args.fast, args.tol, args.through_bag)
             rec["set"] = kind
             records.append(rec)
             lat = rec["latency_ms"]
             print(f"{name}: {rec['n_online']}/{rec['n_true']} features, lost {rec['lost']}, spurious "
                   f"{rec['spurious']}, latency {np.round(lat, 0).tolist()} ms, compute {rec['compute_per_s']:.2f} "
                   "s per s", flush=True)
-    mode = "fast (no sleeping; latency in stream time + compute)" if args.fast else "real speed"
+    mode = ("real speed, through a ROS 2 bag being recorded" if args.through_bag else
+            "fast (no sleeping; latency in stream time + compute)" if args.fast else "real speed")
     print(f"\n{len(records)} traces, replay at {mode}, {time.perf_counter() - start:.0f} s\n")
     print(table(records))
     if args.json:

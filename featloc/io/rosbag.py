@@ -19,6 +19,7 @@ Every problem raises :class:`featloc.io.files.TraceError` naming the bag, the to
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -64,8 +65,10 @@ def _anyreader():
     return AnyReader
 
 
+@functools.cache
 def typestore(version: int):
-    """rosbags' message types of ROS 1 (Noetic) or ROS 2 (Humble): what (de)serializes ``JointState``."""
+    """rosbags' message types of ROS 1 (Noetic) or ROS 2 (Humble): what (de)serializes ``JointState``; built
+    once per process (it takes tenths of a second)."""
     _anyreader()  # the same clear error when rosbags is missing
     from rosbags.typesys import Stores, get_typestore
 
@@ -272,7 +275,9 @@ class Ros2BagRecorder:
         name = f"{self.folder.name}_{len(self.files)}.db3"
         self.files.append(name)
         self.conn = sqlite3.connect(self.folder / name)
-        self.conn.executescript(_SQLITE_SCHEMA)
+        # rosbag2's default sqlite3 settings: no fsync per commit (with one, a commit took 1.8 ms here and a
+        # 1 kHz recording fell behind real time)
+        self.conn.executescript("PRAGMA journal_mode=MEMORY; PRAGMA synchronous=OFF;" + _SQLITE_SCHEMA)
         self.conn.execute("INSERT INTO topics VALUES (1, ?, ?, 'cdr', '')", (self.topic, JOINT_STATE))
         self.conn.commit()
 
