@@ -181,7 +181,9 @@ class _Storage:
         self.topics: dict[int, tuple[str, str, str]] = {}  # id -> (topic, message type, serialization format)
         self.complete = False
 
-    def poll(self) -> list[tuple[str, int, bytes]]:
+    def poll(self, wanted: Callable[[str, str], bool]) -> list[tuple[str, int, bytes]]:
+        """The new messages of the topics ``wanted(topic, message type)`` accepts (the others are skipped:
+        a bag may hold camera images next to the joint states)."""
         raise NotImplementedError
 
     def topic_types(self) -> dict[str, tuple[str, str]]:
@@ -204,7 +206,7 @@ class _Sqlite3Storage(_Storage):
         self.sqlite3 = sqlite3
         self.last_id = 0
 
-    def poll(self) -> list[tuple[str, int, bytes]]:
+    def poll(self, wanted: Callable[[str, str], bool]) -> list[tuple[str, int, bytes]]:
         sqlite3 = self.sqlite3
         try:
             if self.handle is None:
@@ -212,8 +214,11 @@ class _Sqlite3Storage(_Storage):
             cur = self.handle.cursor()
             for tid, name, typ, fmt in cur.execute("SELECT id, name, type, serialization_format FROM topics"):
                 self.topics[int(tid)] = (str(name), str(typ), str(fmt))
-            rows = cur.execute("SELECT id, topic_id, timestamp, data FROM messages WHERE id > ? ORDER BY id",
-                               (self.last_id,)).fetchall()
+            ids = [tid for tid, (name, typ, _) in self.topics.items() if wanted(name, typ)]
+            if not ids:
+                return []
+            rows = cur.execute(f"SELECT id, topic_id, timestamp, data FROM messages WHERE id > ? AND topic_id IN "
+                               f"({', '.join('?' * len(ids))}) ORDER BY id", (self.last_id, *ids)).fetchall()
         except sqlite3.OperationalError as exc:
             text = str(exc)
             if "locked" in text or "busy" in text or "no such table" in text or "unable to open" in text:
@@ -239,7 +244,7 @@ class _McapStorage(_Storage):
         self.magic = False
         self.schemas: dict[int, str] = {}
 
-    def poll(self) -> list[tuple[str, int, bytes]]:
+    def poll(self, wanted: Callable[[str, str], bool]) -> list[tuple[str, int, bytes]]:
         if self.complete:
             return []
         if self.handle is None:
@@ -260,12 +265,12 @@ class _McapStorage(_Storage):
             op, length = view[pos], int.from_bytes(view[pos + 1:pos + 9], "little")
             if len(view) - pos - 9 < length:
                 break  # the record is still being written
-            self._record(op, bytes(view[pos + 9:pos + 9 + length]), out)
+            self._record(op, bytes(view[pos + 9:pos + 9 + length]), out, wanted)
             pos += 9 + length
         self.buf = bytes(view[pos:])
         return out
 
-    def _record(self, op: int, content: bytes, out: list) -> None:
+    def _record(self, op: int, content: bytes, out: list, wanted: Callable[[str, str], bool]) -> None:
         if op == 0x03:  # Schema: id, name, encoding, data
             sid = int.from_bytes(content[:2], "little")
             self.schemas[sid] = _mcap_string(content, 2)[0]
@@ -276,8 +281,9 @@ class _McapStorage(_Storage):
             self.topics[cid] = (topic, self.schemas.get(sid, ""), encoding)
         elif op == 0x05:  # Message: channel id, sequence, log time, publish time, data
             cid = int.from_bytes(content[:2], "little")
-            log_time = int.from_bytes(content[6:14], "little")
-            out.append((self.topics.get(cid, (f"<channel {cid}>", "", ""))[0], log_time, content[22:]))
+            name, typ, _ = self.topics.get(cid, (f"<channel {cid}>", "", ""))
+            if wanted(name, typ):
+                out.append((name, int.from_bytes(content[6:14], "little"), content[22:]))
         elif op == 0x06:  # Chunk: start, end, uncompressed size, crc, compression, records
             size = int.from_bytes(content[16:24], "little")
             compression, at = _mcap_string(content, 28)
@@ -286,7 +292,7 @@ class _McapStorage(_Storage):
             pos = 0
             while pos + 9 <= len(records):
                 length = int.from_bytes(records[pos + 1:pos + 9], "little")
-                self._record(records[pos], records[pos + 9:pos + 9 + length], out)
+                self._record(records[pos], records[pos + 9:pos + 9 + length], out, wanted)
                 pos += 9 + length
         elif op in (0x0F, 0x02):  # DataEnd, Footer: the recorder closed the file
             self.complete = True
@@ -346,6 +352,11 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
     count, first, last_ns, use_stamps = 0, None, None, True
     last_new = clock()
 
+    def wanted(name: str, typ: str) -> bool:  # the chosen topic, or the candidates until one is chosen
+        if chosen is not None:
+            return name == chosen
+        return name == topic if topic is not None else typ == JOINT_STATE
+
     def known_types() -> dict[str, str]:  # {topic: message type} of every storage file opened so far
         return {t: ty for st in storages for t, (ty, _) in st.topic_types().items()}
 
@@ -361,14 +372,14 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
     try:
         while True:
             closed = follow and (folder / "metadata.yaml").is_file()  # seen before the poll: nothing comes after
-            new = storages[-1].poll() if storages else []
+            new = storages[-1].poll(wanted) if storages else []
             if not new:
                 nxt = next_file()
                 if nxt is not None:
                     if storages:  # the recorder split the bag: what is left of the last file first
-                        new = storages[-1].poll()
+                        new = storages[-1].poll(wanted)
                     storages.append(_open_storage(nxt))
-                    new += storages[-1].poll()
+                    new += storages[-1].poll(wanted)
             for name, bag_ns, raw in new:
                 if chosen is None:
                     types = known_types()
