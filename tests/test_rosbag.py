@@ -493,7 +493,7 @@ def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
     _write(rec, [(0.002, names, [0.1, 0.2, 0.3]), (0.001, names, [0.1, 0.2, 0.3])])
     with pytest.raises(TraceError, match=r"message 2: time goes backwards: header\.stamp"):
         list(follow_bag(tmp_path / "back", ledge.robot))
-    with pytest.raises(TraceError, match=r"back: exists already; a recorder creates a new bag folder"):
+    with pytest.raises(TraceError, match=r"back: exists already and is not an empty folder"):
         _recorder(tmp_path / "back")
     with pytest.raises(TraceError, match=r"no ROS 2 bag storage file \(\.db3 or \.mcap\) within the idle timeout"):
         list(follow_bag(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
@@ -505,3 +505,26 @@ def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
     (tmp_path / "junk.db3").write_bytes(b"this is not sqlite, " * 100)
     with pytest.raises(TraceError, match=r"junk\.db3: not a ROS 2 sqlite3 bag"):
         list(follow_bag(tmp_path / "junk.db3", ledge.robot))
+
+
+def test_follow_trace_waits_for_a_bag_folder_and_its_storage_file(tmp_path, ledge, ledge_samples):
+    """``featloc watch rec/ --follow`` started before the recorder: the folder appears first, its storage file
+    after, then the messages."""
+    from featloc.io.follow import follow_trace
+
+    trace, samples = ledge_samples
+    folder = tmp_path / "rec"
+    box = {}
+
+    def start():
+        box["rec"] = _recorder(folder)
+
+    sleep, clock = _polling_writer([lambda: None, folder.mkdir, lambda: None, start,
+                                    lambda: _write(box["rec"], samples), lambda: box["rec"].close()])
+    got = list(follow_trace(folder, ledge.robot, follow=True, idle_timeout=5.0, poll=0.01, sleep=sleep,
+                            clock=clock))
+    np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)
+    with pytest.raises(TraceError, match=r"never: did not appear within the idle timeout"):
+        list(follow_trace(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
+    with pytest.raises(TraceError, match=r"a topic \('/js'\) is for ROS bags, not CSV traces"):
+        list(follow_trace(tmp_path / "x.csv", ledge.robot, topic="/js"))

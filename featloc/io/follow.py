@@ -440,9 +440,10 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
 def follow_trace(path: str | Path, robot: Robot | None = None, *, topic: str | None = None, follow: bool = False,
                  idle_timeout: float = 2.0, poll: float = 0.005, sleep: Callable[[float], None] = time.sleep,
                  clock: Callable[[], float] = time.monotonic) -> Iterator[tuple[float, np.ndarray]]:
-    """:func:`follow_bag` for a ROS 2 bag (:func:`is_ros2_storage`), else :func:`follow_csv`.  A path that does not
-    exist yet and has no ``.csv`` suffix is waited for (with ``follow``, up to ``idle_timeout``): a folder is a
-    bag being recorded, a file a CSV (so ``featloc watch`` may start before ``ros2 bag record -o PATH``)."""
+    """:func:`follow_bag` for a ROS 2 bag (:func:`is_ros2_storage`, or any folder: a recorder creates the folder
+    before its storage file), else :func:`follow_csv`.  A path that does not exist yet and has no ``.csv`` suffix
+    is waited for (with ``follow``, up to ``idle_timeout``): a folder is then a bag being recorded, a file a CSV
+    (so ``featloc watch`` may start before ``ros2 bag record -o PATH``)."""
     path = Path(path)
     if follow and not path.exists() and path.suffix.lower() not in (".csv", *_STORAGE_SUFFIXES):
         since = clock()
@@ -450,7 +451,7 @@ def follow_trace(path: str | Path, robot: Robot | None = None, *, topic: str | N
             sleep(poll)
         if not path.exists():
             raise TraceError(f"{path}: did not appear within the idle timeout ({idle_timeout:g} s)")
-    if is_ros2_storage(path):
+    if path.is_dir() or is_ros2_storage(path):
         yield from follow_bag(path, robot, topic=topic, follow=follow, idle_timeout=idle_timeout, poll=poll,
                               sleep=sleep, clock=clock)
         return

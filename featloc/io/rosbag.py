@@ -15,6 +15,9 @@ Install the reader with ``pip install 'featloc[ros]'``.  See ``docs/rosbag.md``.
 * Only ``position`` is used (radians for revolute joints); velocities and efforts are ignored.
 
 Every problem raises :class:`featloc.io.files.TraceError` naming the bag, the topic and the message.
+
+:class:`Ros2BagRecorder` (and :func:`record_trace`) write a ROS 2 sqlite3 bag the way a recorder does, message by
+message, for testing a live pipeline (:func:`featloc.io.follow.follow_bag` reads a bag while it is recorded).
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from featloc.io.atomic import atomic_write_text
 from featloc.io.trace import MIN_TRACE_SAMPLES, Trace, TraceError, warn_degrees
 from featloc.util import suggest
 
@@ -237,7 +241,7 @@ _METADATA = """rosbag2_bagfile_information:
   message_count: {count}
   topics_with_message_count:
   - message_count: {count}
-    topic_metadata: {{name: {topic}, type: {type}, serialization_format: cdr, offered_qos_profiles: ''}}
+    topic_metadata: {{name: '{topic}', type: {type}, serialization_format: cdr, offered_qos_profiles: ''}}
   compression_format: ''
   compression_mode: ''
 """
@@ -255,10 +259,10 @@ class Ros2BagRecorder:
     def __init__(self, folder: str | Path, joint_names: Sequence[str], *, topic: str = "/joint_states",
                  start_ns: int = 1_700_000_000 * 1_000_000_000):
         folder = Path(folder)
-        if folder.exists():
-            raise TraceError(f"{folder}: exists already; a recorder creates a new bag folder")
+        if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
+            raise TraceError(f"{folder}: exists already and is not an empty folder; a recorder creates a new bag")
         self.store = typestore(2)
-        folder.mkdir(parents=True)
+        folder.mkdir(parents=True, exist_ok=True)
         self.folder, self.topic, self.names = folder, topic, [str(n) for n in joint_names]
         self.start_ns, self.files, self.count = int(start_ns), [], 0
         self.first_ns: int | None = None
@@ -305,7 +309,7 @@ class Ros2BagRecorder:
         last = self.last_ns if self.last_ns is not None else first
         text = _METADATA.format(files=", ".join(self.files), duration=last - first,
                                 start=first, count=self.count, topic=self.topic, type=JOINT_STATE)
-        (self.folder / "metadata.yaml").write_text(text)
+        atomic_write_text(self.folder / "metadata.yaml", text)  # its appearance says the bag is complete
 
 
 def record_trace(trace: Trace, folder: str | Path, *, realtime: bool = False,
