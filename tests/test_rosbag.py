@@ -528,3 +528,18 @@ def test_follow_trace_waits_for_a_bag_folder_and_its_storage_file(tmp_path, ledg
         list(follow_trace(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
     with pytest.raises(TraceError, match=r"a topic \('/js'\) is for ROS bags, not CSV traces"):
         list(follow_trace(tmp_path / "x.csv", ledge.robot, topic="/js"))
+
+
+def test_follow_a_sqlite3_bag_in_wal_mode(tmp_path, ledge, ledge_samples):
+    """rosbag2's "resilient" storage preset writes sqlite3 in WAL mode: read while the recorder holds it open."""
+    from featloc.io.follow import follow_bag
+
+    trace, samples = ledge_samples
+    rec = _recorder(tmp_path / "wal")
+    assert rec.conn.execute("PRAGMA journal_mode=WAL").fetchall() == [("wal",)]
+    _write(rec, samples[:40])
+    assert len(list(follow_bag(tmp_path / "wal", ledge.robot))) == 40  # the -wal file not yet checkpointed
+    _write(rec, samples[40:])
+    rec.close()
+    got = list(follow_bag(tmp_path / "wal", ledge.robot))
+    np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)
