@@ -17,11 +17,12 @@ Per trace: **compute per second of trace** (all push/finish time over the trace'
 |Δtau| and |Δposition|; and the error vs truth of both (and the offline fit's own lost / duplicate / spurious corners).
 
 With ``--through-bag`` the samples take the path of a live robot: another process records each trace into a
-ROS 2 sqlite3 bag at real speed (:func:`featloc.io.rosbag.record_trace`, every message committed) and the
+ROS 2 bag at real speed (:func:`featloc.io.rosbag.record_trace`: sqlite3, every message committed, or MCAP,
+every message a record flushed) and the
 detector is fed by :func:`featloc.io.follow.follow_bag` polling that bag, as ``featloc watch BAG --follow``
 does; the latency then includes the recorder's commit and the follower's poll (5 ms).
 
-Run:  python -m benchmarks.online [--quick] [--fast] [--through-bag] [--mismatch DIR] [--json OUT.json]
+Run:  python -m benchmarks.online [--quick] [--fast] [--through-bag [sqlite3|mcap]] [--mismatch DIR] [--json OUT.json]
 """
 
 from __future__ import annotations
@@ -75,11 +76,11 @@ from featloc.io.rosbag import record_trace, typestore
 trace = featloc.read_trace(sys.argv[1])
 typestore(2)  # built before the clock starts, as a recorder is running before the robot moves
 print(time.perf_counter(), flush=True)  # the recording starts (CLOCK_MONOTONIC: the same clock as the reader's)
-record_trace(trace, sys.argv[2], realtime=True)
+record_trace(trace, sys.argv[2], realtime=True, storage=sys.argv[3])
 """
 
 
-def replay_through_bag(detector, trace) -> tuple[list[tuple[float, object]], float]:
+def replay_through_bag(detector, trace, storage: str = "sqlite3") -> tuple[list[tuple[float, object]], float]:
     """As :func:`replay` at real speed, but through a ROS 2 bag that another process records while
     :func:`featloc.io.follow.follow_bag` follows it; wall times relative to the start of the recording."""
     import subprocess
@@ -91,7 +92,7 @@ def replay_through_bag(detector, trace) -> tuple[list[tuple[float, object]], flo
     with tempfile.TemporaryDirectory() as tmp:
         src, bag = Path(tmp) / "trace.csv", Path(tmp) / "bag"
         write_trace(src, trace)
-        rec = subprocess.Popen([sys.executable, "-c", _RECORDER, str(src), str(bag)], stdout=subprocess.PIPE,
+        rec = subprocess.Popen([sys.executable, "-c", _RECORDER, str(src), str(bag), storage], stdout=subprocess.PIPE,
                                text=True, env={**os.environ, "PYTHONPATH": str(HERE.parent)})
         try:
             wall0 = float(rec.stdout.readline())
@@ -120,7 +121,8 @@ def _match(a: np.ndarray, b: np.ndarray, tol: float) -> list[tuple[int, int]]:
     return out
 
 
-def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: float, through_bag: bool = False) -> dict:
+def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: float,
+             through_bag: str | None = None) -> dict:
     from featloc.detection.geometric import fit_geometry
     from featloc.online import OnlineDetector
 
@@ -131,7 +133,7 @@ def run_case(name: str, scenario, trace, tau_true, pos_true, fast: bool, tol: fl
     q = np.asarray(trace.reordered(scenario.robot.joint_names).q
                    if set(trace.joint_names) == set(scenario.robot.joint_names) else trace.q)
     if through_bag:
-        timed, _ = replay_through_bag(det, featloc_trace(t, q, scenario.robot.joint_names))
+        timed, _ = replay_through_bag(det, featloc_trace(t, q, scenario.robot.joint_names), through_bag)
     else:
         timed, _ = replay(det, t, q, fast)
     feats = det.features
@@ -254,8 +256,9 @@ def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer traces (noise 0.005 seed 1; 12 mismatch traces)")
     ap.add_argument("--fast", action="store_true", help="no sleeping: latency in stream time (data + compute)")
-    ap.add_argument("--through-bag", action="store_true",
-                    help="feed the detector through a ROS 2 bag that another process records at real speed")
+    ap.add_argument("--through-bag", nargs="?", const="sqlite3", default=None, choices=["sqlite3", "mcap"],
+                    help="feed the detector through a ROS 2 bag (sqlite3, the default, or mcap) that another "
+                         "process records at real speed")
     ap.add_argument("--mismatch", type=Path, default=HERE / "mismatch" / "out", help="MuJoCo trace folders")
     ap.add_argument("--no-mismatch", action="store_true", help="only featloc's simulated traces")
     ap.add_argument("--tol", type=float, default=0.02, help="matching tolerance in time (s), default 0.02")
@@ -277,7 +280,7 @@ def main(argv=None) -> int:
             print(f"{name}: {rec['n_online']}/{rec['n_true']} features, lost {rec['lost']}, spurious "
                   f"{rec['spurious']}, latency {np.round(lat, 0).tolist()} ms, compute {rec['compute_per_s']:.2f} "
                   "s per s", flush=True)
-    mode = ("real speed, through a ROS 2 bag being recorded" if args.through_bag else
+    mode = (f"real speed, through a ROS 2 {args.through_bag} bag being recorded" if args.through_bag else
             "fast (no sleeping; latency in stream time + compute)" if args.fast else "real speed")
     print(f"\n{len(records)} traces, replay at {mode}, {time.perf_counter() - start:.0f} s\n")
     print(table(records))

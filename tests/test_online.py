@@ -276,11 +276,11 @@ _BAG_WRITER = """
 import sys
 import featloc
 from featloc.io.rosbag import record_trace
-record_trace(featloc.read_trace(sys.argv[1]), sys.argv[2], realtime=True)  # committed message by message
+record_trace(featloc.read_trace(sys.argv[1]), sys.argv[2], realtime=True, storage=sys.argv[3])  # message by message
 """
 
 
-def _watch_live(tmp_path: Path, live: Path, writer: str, idle_timeout: str):
+def _watch_live(tmp_path: Path, live: Path, writer: str, idle_timeout: str, *writer_args: str):
     """``featloc watch SCENARIO LIVE --follow`` while ``writer`` (a script: source CSV, destination) writes the
     bump trace at real speed in another process; the watch's events checked against the truth."""
     name = "bump_finger3r"
@@ -297,7 +297,7 @@ def _watch_live(tmp_path: Path, live: Path, writer: str, idle_timeout: str):
         first = watch.stdout.readline()  # the watcher is ready (imports done): start writing
         assert first.startswith("watching"), first + watch.stderr.read()
         start = time.perf_counter()
-        done = subprocess.run([sys.executable, "-c", writer, str(src), str(live)], timeout=60)
+        done = subprocess.run([sys.executable, "-c", writer, str(src), str(live), *writer_args], timeout=60)
         assert done.returncode == 0
         written = time.perf_counter() - start
         rest, err = watch.communicate(timeout=60)
@@ -322,12 +322,13 @@ def test_watch_follows_a_file_written_at_real_speed(tmp_path):
 
 
 @pytest.mark.slow
-def test_watch_follows_a_ros2_bag_while_it_is_recorded(tmp_path):
-    """The same through a ROS 2 sqlite3 bag that another process records at real speed; the watch ends when
-    the recorder writes metadata.yaml, well before its idle timeout."""
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_watch_follows_a_ros2_bag_while_it_is_recorded(tmp_path, storage):
+    """The same through a ROS 2 bag that another process records at real speed; the watch ends when the
+    recorder writes metadata.yaml, well before its idle timeout."""
     pytest.importorskip("rosbags")
     start = time.perf_counter()
-    trace, truth, events, doc, _ = _watch_live(tmp_path, tmp_path / "rec", _BAG_WRITER, "30")
+    trace, truth, events, doc, _ = _watch_live(tmp_path, tmp_path / "rec", _BAG_WRITER, "30", storage)
     assert time.perf_counter() - start < 25  # it did not wait for the 30 s idle timeout
     _check_stream(events, np.asarray(truth.tau) - trace.t0, tol_ms=3.0)  # bag times start at the first message
     assert doc["stats"]["fits"] > 5 and math.isclose(doc["stats"]["duration_s"], trace.tf - trace.t0, rel_tol=1e-6)

@@ -358,39 +358,15 @@ def _cdr(t: float, names, pos, *, stamp_zero=False) -> bytes:
     return bytes(st.serialize_cdr(msg, JS))
 
 
-def _recorder(folder: Path):
+def _recorder(folder: Path, storage: str = "sqlite3"):
     from featloc.io.rosbag import Ros2BagRecorder
 
-    return Ros2BagRecorder(folder, ["joint1", "joint2", "joint3"], start_ns=T_START_NS)
+    return Ros2BagRecorder(folder, ["joint1", "joint2", "joint3"], start_ns=T_START_NS, storage=storage)
 
 
 def _write(rec, samples) -> None:
     for t, names, pos in samples:
         rec.write(t, pos, names=names)
-
-
-def _mcap_record(op: int, content: bytes) -> bytes:
-    return bytes([op]) + len(content).to_bytes(8, "little") + content
-
-
-def _mcap_str(s: str) -> bytes:
-    return len(s.encode()).to_bytes(4, "little") + s.encode()
-
-
-def _mcap_stream(samples, topic="/joint_states") -> bytes:
-    """An MCAP file as a recorder appends it, unchunked: magic, header, schema, channel, messages, data end,
-    footer, magic."""
-    magic = b"\x89MCAP0\r\n"
-    out = magic + _mcap_record(0x01, _mcap_str("ros2") + _mcap_str("test"))
-    out += _mcap_record(0x03, (1).to_bytes(2, "little") + _mcap_str(JS) + _mcap_str("ros2msg") + _mcap_str(""))
-    out += _mcap_record(0x04, (1).to_bytes(2, "little") + (1).to_bytes(2, "little") + _mcap_str(topic)
-                        + _mcap_str("cdr") + (0).to_bytes(4, "little"))
-    for i, (t, names, pos) in enumerate(samples):
-        ns = T_START_NS + int(round(t * 1e9)) + 1_000_000
-        out += _mcap_record(0x05, (1).to_bytes(2, "little") + i.to_bytes(4, "little") + ns.to_bytes(8, "little")
-                            + ns.to_bytes(8, "little") + _cdr(t, names, pos))
-    out += _mcap_record(0x0F, (0).to_bytes(4, "little"))
-    return out + _mcap_record(0x02, bytes(20)) + magic
 
 
 def _polling_writer(steps):
@@ -407,12 +383,13 @@ def _polling_writer(steps):
     return sleep, lambda: clock[0]
 
 
-def test_follow_a_sqlite3_bag_while_it_is_recorded(tmp_path, ledge, ledge_samples):
+@pytest.mark.parametrize("storage", ["sqlite3", "mcap"])
+def test_follow_a_bag_while_it_is_recorded(tmp_path, ledge, ledge_samples, storage):
     from featloc.io.follow import follow_bag, is_ros2_storage
 
     trace, samples = ledge_samples
     folder = tmp_path / "live"
-    rec = _recorder(folder)  # the tables exist, no message yet
+    rec = _recorder(folder, storage)  # the storage file exists, no message yet
     assert is_ros2_storage(folder) and not is_bag(folder)  # no metadata.yaml while recording
     batches = [samples[i:i + 17] for i in range(0, len(samples), 17)]
     steps = [lambda b=b: _write(rec, b) for b in batches]
@@ -422,19 +399,22 @@ def test_follow_a_sqlite3_bag_while_it_is_recorded(tmp_path, ledge, ledge_sample
     assert clock() < 5.0  # it stopped when the recorder closed the bag, not at the idle timeout
     np.testing.assert_allclose([t for t, _ in got], trace.t - trace.t[0], atol=1e-9)  # none lost, none twice
     np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)  # by name, the gripper ignored
-    assert is_bag(folder) and len(list(folder.glob("*.db3"))) == 2  # closed: a bag read_bag reads, split in two
+    assert is_bag(folder) and len(list(folder.glob("live_*"))) == 2  # closed: a bag read_bag reads, split in two
     whole = read_bag(folder, ledge.robot)
     np.testing.assert_array_equal(whole.q, trace.q)
 
 
-def test_follow_an_mcap_bag_byte_by_byte_chunk(tmp_path, ledge, ledge_samples):
+def test_follow_an_mcap_bag_appended_in_pieces(tmp_path, ledge, ledge_samples):
     """A record appended in pieces is held back until it is whole; the end record stops the stream."""
     from featloc.io.follow import follow_bag
 
     trace, samples = ledge_samples
+    rec = _recorder(tmp_path / "whole", "mcap")
+    _write(rec, samples)
+    rec.close()
+    data = (tmp_path / "whole" / "whole_0.mcap").read_bytes()
     folder = tmp_path / "live_mcap"
     folder.mkdir()
-    data = _mcap_stream(samples)
     path = folder / "live_mcap_0.mcap"
     cuts = list(range(0, len(data), 997)) + [len(data)]
 
@@ -444,7 +424,7 @@ def test_follow_an_mcap_bag_byte_by_byte_chunk(tmp_path, ledge, ledge_samples):
 
     sleep, clock = _polling_writer([lambda a=a, b=b: append(a, b) for a, b in itertools.pairwise(cuts)])
     got = list(follow_bag(path, ledge.robot, follow=True, idle_timeout=5.0, poll=0.01, sleep=sleep, clock=clock))
-    assert clock() < 5.0
+    assert clock() < 5.0  # no metadata.yaml in this folder: the MCAP end record ended the stream
     np.testing.assert_allclose([t for t, _ in got], trace.t - trace.t[0], atol=1e-9)
     np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)
 
@@ -495,6 +475,8 @@ def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
         list(follow_bag(tmp_path / "back", ledge.robot))
     with pytest.raises(TraceError, match=r"back: exists already and is not an empty folder"):
         _recorder(tmp_path / "back")
+    with pytest.raises(TraceError, match=r"storage must be one of sqlite3, mcap, got 'bag'"):
+        _recorder(tmp_path / "new", "bag")
     with pytest.raises(TraceError, match=r"no ROS 2 bag storage file \(\.db3 or \.mcap\) within the idle timeout"):
         list(follow_bag(tmp_path / "never", ledge.robot, follow=True, idle_timeout=0.02, poll=0.005))
     with pytest.raises(TraceError, match=r"no message on a topic '/js' within the idle timeout .*: /joint_states"):
@@ -536,7 +518,7 @@ def test_follow_a_sqlite3_bag_in_wal_mode(tmp_path, ledge, ledge_samples):
 
     trace, samples = ledge_samples
     rec = _recorder(tmp_path / "wal")
-    assert rec.conn.execute("PRAGMA journal_mode=WAL").fetchall() == [("wal",)]
+    assert rec.file.conn.execute("PRAGMA journal_mode=WAL").fetchall() == [("wal",)]
     _write(rec, samples[:40])
     assert len(list(follow_bag(tmp_path / "wal", ledge.robot))) == 40  # the -wal file not yet checkpointed
     _write(rec, samples[40:])

@@ -16,8 +16,8 @@ Install the reader with ``pip install 'featloc[ros]'``.  See ``docs/rosbag.md``.
 
 Every problem raises :class:`featloc.io.files.TraceError` naming the bag, the topic and the message.
 
-:class:`Ros2BagRecorder` (and :func:`record_trace`) write a ROS 2 sqlite3 bag the way a recorder does, message by
-message, for testing a live pipeline (:func:`featloc.io.follow.follow_bag` reads a bag while it is recorded).
+:class:`Ros2BagRecorder` (and :func:`record_trace`) write a ROS 2 bag (sqlite3 or MCAP) the way a recorder does,
+message by message, for testing a live pipeline (:func:`featloc.io.follow.follow_bag` reads a bag while it is recorded).
 """
 
 from __future__ import annotations
@@ -234,7 +234,7 @@ CREATE INDEX timestamp_idx ON messages (timestamp ASC);
 
 _METADATA = """rosbag2_bagfile_information:
   version: 5
-  storage_identifier: sqlite3
+  storage_identifier: {storage}
   relative_file_paths: [{files}]
   duration: {{nanoseconds: {duration}}}
   starting_time: {{nanoseconds_since_epoch: {start}}}
@@ -247,43 +247,108 @@ _METADATA = """rosbag2_bagfile_information:
 """
 
 
+class _Sqlite3File:
+    """One sqlite3 storage file being recorded: every message committed at once."""
+
+    suffix = ".db3"
+
+    def __init__(self, path: Path, topic: str, msgdef: str):
+        import sqlite3
+
+        self.conn = sqlite3.connect(path)
+        # rosbag2's default sqlite3 settings: no fsync per commit (with one, a commit took 1.8 ms here and a
+        # 1 kHz recording fell behind real time)
+        self.conn.executescript("PRAGMA journal_mode=MEMORY; PRAGMA synchronous=OFF;" + _SQLITE_SCHEMA)
+        self.conn.execute("INSERT INTO topics VALUES (1, ?, ?, 'cdr', '')", (topic, JOINT_STATE))
+        self.conn.commit()
+
+    def write(self, ns: int, data: bytes) -> None:
+        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)", (ns, data))
+        self.conn.commit()
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def _mcap_record(op: int, *fields: bytes) -> bytes:
+    content = b"".join(fields)
+    return bytes([op]) + len(content).to_bytes(8, "little") + content
+
+
+def _mcap_str(text: str) -> bytes:
+    raw = text.encode()
+    return len(raw).to_bytes(4, "little") + raw
+
+
+class _McapFile:
+    """One MCAP storage file being recorded, unchunked (as rosbag2's MCAP plugin with ``noChunking: true``): the
+    header, schema and channel first, then each message as its own record, flushed; the data end and footer at
+    close (no summary section: readers scan the data)."""
+
+    suffix = ".mcap"
+    MAGIC = b"\x89MCAP0\r\n"
+
+    def __init__(self, path: Path, topic: str, msgdef: str):
+        self.fh = open(path, "wb")  # noqa: SIM115 - kept open while recording, closed by close()
+        self.seq = 0
+        self.fh.write(self.MAGIC + _mcap_record(0x01, _mcap_str("ros2"), _mcap_str("featloc"))
+                      + _mcap_record(0x03, (1).to_bytes(2, "little"), _mcap_str(JOINT_STATE), _mcap_str("ros2msg"),
+                                     _mcap_str(msgdef))
+                      + _mcap_record(0x04, (1).to_bytes(2, "little"), (1).to_bytes(2, "little"), _mcap_str(topic),
+                                     _mcap_str("cdr"), (0).to_bytes(4, "little")))
+        self.fh.flush()
+
+    def write(self, ns: int, data: bytes) -> None:
+        self.fh.write(_mcap_record(0x05, (1).to_bytes(2, "little"), self.seq.to_bytes(4, "little"),
+                                   ns.to_bytes(8, "little"), ns.to_bytes(8, "little"), data))
+        self.fh.flush()
+        self.seq += 1
+
+    def close(self) -> None:
+        # DataEnd (no data CRC), Footer (no summary: offsets and CRC zero), closing magic
+        self.fh.write(_mcap_record(0x0F, (0).to_bytes(4, "little")) + _mcap_record(0x02, bytes(20)) + self.MAGIC)
+        self.fh.close()
+
+
+_STORAGE_WRITERS = {"sqlite3": _Sqlite3File, "mcap": _McapFile}
+
+
 class Ros2BagRecorder:
-    """Writes ``sensor_msgs/JointState`` messages to a ROS 2 sqlite3 bag the way ``ros2 bag record`` does while
-    recording: the folder and its storage file at once, each :meth:`write` committed so that a reader sees it
-    (as with ``--max-cache-size 0``), :meth:`split` to go on in the next storage file, and ``metadata.yaml``
-    only at :meth:`close`.  Stamps are ``start_ns`` plus the sample time; the receive time is the same.
+    """Writes ``sensor_msgs/JointState`` messages to a ROS 2 bag the way ``ros2 bag record`` does while recording:
+    the folder and its storage file at once (``storage``: ``"sqlite3"``, each :meth:`write` committed so that a
+    reader sees it, as with ``--max-cache-size 0``; or ``"mcap"``, each message a record flushed at once, as with
+    the MCAP plugin's ``noChunking: true``), :meth:`split` to go on in the next storage file, and
+    ``metadata.yaml`` only at :meth:`close`.  Stamps are ``start_ns`` plus the sample time; the receive time is
+    the same.
 
     For testing a live pipeline (``featloc watch BAG --follow``) without ROS; a finished bag reads back with
     :func:`read_bag`."""
 
     def __init__(self, folder: str | Path, joint_names: Sequence[str], *, topic: str = "/joint_states",
-                 start_ns: int = 1_700_000_000 * 1_000_000_000):
+                 start_ns: int = 1_700_000_000 * 1_000_000_000, storage: str = "sqlite3"):
         folder = Path(folder)
+        if storage not in _STORAGE_WRITERS:
+            raise TraceError(f"{folder}: storage must be one of {', '.join(_STORAGE_WRITERS)}, got {storage!r}")
         if folder.exists() and (not folder.is_dir() or any(folder.iterdir())):
             raise TraceError(f"{folder}: exists already and is not an empty folder; a recorder creates a new bag")
         self.store = typestore(2)
+        self.msgdef = self.store.generate_msgdef(JOINT_STATE, ros_version=2)[0]
         folder.mkdir(parents=True, exist_ok=True)
         self.folder, self.topic, self.names = folder, topic, [str(n) for n in joint_names]
+        self.storage, self.writer = storage, _STORAGE_WRITERS[storage]
         self.start_ns, self.files, self.count = int(start_ns), [], 0
         self.first_ns: int | None = None
         self.last_ns: int | None = None
-        self.conn = None
+        self.file = None
         self.split()
 
     def split(self) -> None:
-        """Close the current storage file and go on in the next one (``<folder>_<k>.db3``)."""
-        import sqlite3
-
-        if self.conn is not None:
-            self.conn.close()
-        name = f"{self.folder.name}_{len(self.files)}.db3"
+        """Close the current storage file and go on in the next one (``<folder>_<k>.db3`` / ``.mcap``)."""
+        if self.file is not None:
+            self.file.close()
+        name = f"{self.folder.name}_{len(self.files)}{self.writer.suffix}"
         self.files.append(name)
-        self.conn = sqlite3.connect(self.folder / name)
-        # rosbag2's default sqlite3 settings: no fsync per commit (with one, a commit took 1.8 ms here and a
-        # 1 kHz recording fell behind real time)
-        self.conn.executescript("PRAGMA journal_mode=MEMORY; PRAGMA synchronous=OFF;" + _SQLITE_SCHEMA)
-        self.conn.execute("INSERT INTO topics VALUES (1, ?, ?, 'cdr', '')", (self.topic, JOINT_STATE))
-        self.conn.commit()
+        self.file = self.writer(self.folder / name, self.topic, self.msgdef)
 
     def write(self, t: float, q: Sequence[float] | np.ndarray, names: Sequence[str] | None = None) -> None:
         """One message: joint positions ``q`` at sample time ``t`` (s), in ``joint_names`` order or, given, in
@@ -295,31 +360,29 @@ class Ros2BagRecorder:
                                     name=self.names if names is None else [str(n) for n in names],
                                     position=np.asarray(q, float).ravel(),
                                     velocity=np.zeros(0), effort=np.zeros(0))
-        self.conn.execute("INSERT INTO messages (topic_id, timestamp, data) VALUES (1, ?, ?)",
-                          (ns, bytes(st.serialize_cdr(msg, JOINT_STATE))))
-        self.conn.commit()
+        self.file.write(ns, bytes(st.serialize_cdr(msg, JOINT_STATE)))
         self.count += 1
         self.first_ns = ns if self.first_ns is None else self.first_ns
         self.last_ns = ns
 
     def close(self) -> None:
         """Close the storage and write ``metadata.yaml``: the bag is complete."""
-        self.conn.close()
+        self.file.close()
         first = self.first_ns if self.first_ns is not None else self.start_ns
         last = self.last_ns if self.last_ns is not None else first
-        text = _METADATA.format(files=", ".join(self.files), duration=last - first,
+        text = _METADATA.format(storage=self.storage, files=", ".join(self.files), duration=last - first,
                                 start=first, count=self.count, topic=self.topic, type=JOINT_STATE)
         atomic_write_text(self.folder / "metadata.yaml", text)  # its appearance says the bag is complete
 
 
-def record_trace(trace: Trace, folder: str | Path, *, realtime: bool = False,
-                 topic: str = "/joint_states") -> Path:
-    """Write ``trace`` to a new ROS 2 bag ``folder`` with :class:`Ros2BagRecorder`, message by message; with
-    ``realtime`` each message when the wall clock reaches its time, as a robot's recorder would.  Returns
-    the folder."""
+def record_trace(trace: Trace, folder: str | Path, *, realtime: bool = False, topic: str = "/joint_states",
+                 storage: str = "sqlite3") -> Path:
+    """Write ``trace`` to a new ROS 2 bag ``folder`` with :class:`Ros2BagRecorder` (``storage``: ``"sqlite3"`` or
+    ``"mcap"``), message by message; with ``realtime`` each message when the wall clock reaches its time, as a
+    robot's recorder would.  Returns the folder."""
     import time
 
-    rec = Ros2BagRecorder(folder, trace.joint_names, topic=topic)
+    rec = Ros2BagRecorder(folder, trace.joint_names, topic=topic, storage=storage)
     w0, t0 = time.perf_counter(), float(trace.t[0])
     for t, q in zip(trace.t, trace.q, strict=True):
         if realtime:
