@@ -31,6 +31,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from featloc.io.files import parse_csv_header
+from featloc.io.rosbag import MCAP_MAGIC
 from featloc.io.trace import TraceError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -150,7 +151,6 @@ def _row(s: str, header: list[str], idx: list[int], where: str, line_no: int) ->
 # --------------------------------------------------------------------------------------------------------
 
 _STORAGE_SUFFIXES = (".db3", ".mcap")
-_MCAP_MAGIC = b"\x89MCAP0\r\n"
 
 
 def is_ros2_storage(path: str | Path) -> bool:
@@ -254,11 +254,11 @@ class _McapStorage(_Storage):
                 return []
         self.buf += self.handle.read()
         if not self.magic:
-            if len(self.buf) < len(_MCAP_MAGIC):
+            if len(self.buf) < len(MCAP_MAGIC):
                 return []
-            if not self.buf.startswith(_MCAP_MAGIC):
+            if not self.buf.startswith(MCAP_MAGIC):
                 raise TraceError(f"{self.path}: not an MCAP file (its first bytes are not the MCAP magic)")
-            self.buf, self.magic = self.buf[len(_MCAP_MAGIC):], True
+            self.buf, self.magic = self.buf[len(MCAP_MAGIC):], True
         out: list[tuple[str, int, bytes]] = []
         view, pos = memoryview(self.buf), 0
         while not self.complete and len(view) - pos >= 9:

@@ -36,10 +36,12 @@ from featloc.util import suggest
 if TYPE_CHECKING:  # pragma: no cover
     from featloc.model.robot import Robot
 
-__all__ = ["JOINT_STATE", "Ros2BagRecorder", "bag_topics", "choose_topic", "is_bag", "joint_row", "read_bag",
-           "record_trace", "typestore"]
+__all__ = ["JOINT_STATE", "MCAP_MAGIC", "Ros2BagRecorder", "bag_topics", "choose_topic", "is_bag", "joint_row",
+           "read_bag", "record_trace", "typestore"]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+"""The first (and last) bytes of an MCAP file."""
 _ROS2_FILES = (".db3", ".mcap")
 
 
@@ -252,7 +254,7 @@ class _Sqlite3File:
 
     suffix = ".db3"
 
-    def __init__(self, path: Path, topic: str, msgdef: str):
+    def __init__(self, path: Path, topic: str, msgdef: str):  # msgdef: Humble's schema keeps none
         import sqlite3
 
         self.conn = sqlite3.connect(path)
@@ -286,12 +288,11 @@ class _McapFile:
     close (no summary section: readers scan the data)."""
 
     suffix = ".mcap"
-    MAGIC = b"\x89MCAP0\r\n"
 
     def __init__(self, path: Path, topic: str, msgdef: str):
         self.fh = open(path, "wb")  # noqa: SIM115 - kept open while recording, closed by close()
         self.seq = 0
-        self.fh.write(self.MAGIC + _mcap_record(0x01, _mcap_str("ros2"), _mcap_str("featloc"))
+        self.fh.write(MCAP_MAGIC + _mcap_record(0x01, _mcap_str("ros2"), _mcap_str("featloc"))
                       + _mcap_record(0x03, (1).to_bytes(2, "little"), _mcap_str(JOINT_STATE), _mcap_str("ros2msg"),
                                      _mcap_str(msgdef))
                       + _mcap_record(0x04, (1).to_bytes(2, "little"), (1).to_bytes(2, "little"), _mcap_str(topic),
@@ -306,7 +307,7 @@ class _McapFile:
 
     def close(self) -> None:
         # DataEnd (no data CRC), Footer (no summary: offsets and CRC zero), closing magic
-        self.fh.write(_mcap_record(0x0F, (0).to_bytes(4, "little")) + _mcap_record(0x02, bytes(20)) + self.MAGIC)
+        self.fh.write(_mcap_record(0x0F, (0).to_bytes(4, "little")) + _mcap_record(0x02, bytes(20)) + MCAP_MAGIC)
         self.fh.close()
 
 
