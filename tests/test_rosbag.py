@@ -341,18 +341,13 @@ def test_batch_topic_needs_a_bag(tmp_path, capsys):
 # following a ROS 2 bag while it is recorded (featloc watch --follow)
 # ------------------------------------------------------------------------------------------------------------
 
-_STORE2 = None
-
-
-def _cdr(t: float, names, pos, *, stamp_zero=False) -> bytes:
+def _cdr(t: float, names, pos) -> bytes:
     """One JointState message, serialized as ROS 2 records it."""
-    global _STORE2
-    if _STORE2 is None:
-        _STORE2 = get_typestore(Stores.ROS2_HUMBLE)
-    st = _STORE2
+    from featloc.io.rosbag import typestore
+
+    st = typestore(2)
     ns = T_START_NS + int(round(t * 1e9))
-    stamp = st.types["builtin_interfaces/msg/Time"](sec=0 if stamp_zero else ns // 10**9,
-                                                    nanosec=0 if stamp_zero else ns % 10**9)
+    stamp = st.types["builtin_interfaces/msg/Time"](sec=ns // 10**9, nanosec=ns % 10**9)
     msg = st.types[JS](header=st.types["std_msgs/msg/Header"](stamp=stamp, frame_id=""), name=list(names),
                        position=np.asarray(pos, float), velocity=np.zeros(0), effort=np.zeros(0))
     return bytes(st.serialize_cdr(msg, JS))
@@ -525,3 +520,13 @@ def test_follow_a_sqlite3_bag_in_wal_mode(tmp_path, ledge, ledge_samples):
     rec.close()
     got = list(follow_bag(tmp_path / "wal", ledge.robot))
     np.testing.assert_array_equal(np.vstack([q for _, q in got]), trace.q)
+
+
+def test_follow_bag_zero_stamps_fall_back_to_bag_time_as_read_bag(tmp_path, ledge):
+    from featloc.io.follow import follow_bag
+
+    names = ["joint1", "joint2", "joint3"]
+    bag = write_bag(tmp_path / "z", 2, [(0.001 * i, names, [0.1, 0.2, 0.3]) for i in range(5)], stamp_zero=True)
+    got = [t for t, _ in follow_bag(bag, ledge.robot)]
+    np.testing.assert_allclose(got, read_bag(bag, ledge.robot).t, atol=1e-12)
+    np.testing.assert_allclose(got, 0.008 * np.arange(5), atol=1e-9)  # the bag times, not the zero stamps

@@ -23,6 +23,7 @@ by :func:`featloc.io.files.read_trace`.
 from __future__ import annotations
 
 import math
+import sqlite3
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -31,7 +32,15 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from featloc.io.files import parse_csv_header
-from featloc.io.rosbag import MCAP_MAGIC
+from featloc.io.rosbag import (
+    JOINT_STATE,
+    MCAP_MAGIC,
+    ROS2_STORAGE_SUFFIXES,
+    choose_topic,
+    joint_row,
+    time_order_error,
+    typestore,
+)
 from featloc.io.trace import TraceError
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -150,14 +159,12 @@ def _row(s: str, header: list[str], idx: list[int], where: str, line_no: int) ->
 # ROS 2 bags being recorded
 # --------------------------------------------------------------------------------------------------------
 
-_STORAGE_SUFFIXES = (".db3", ".mcap")
-
 
 def is_ros2_storage(path: str | Path) -> bool:
     """Whether ``path`` can be followed as a ROS 2 bag being recorded: a ``.db3`` / ``.mcap`` file (there or not
     yet), or a folder with ``metadata.yaml`` or with such storage files in it."""
     path = Path(path)
-    if path.suffix.lower() in _STORAGE_SUFFIXES:
+    if path.suffix.lower() in ROS2_STORAGE_SUFFIXES:
         return True
     return path.is_dir() and ((path / "metadata.yaml").is_file() or bool(_storage_files(path)))
 
@@ -168,7 +175,7 @@ def _storage_files(folder: Path) -> list[Path]:
         tail = p.stem.rsplit("_", 1)[-1]
         return (int(tail) if tail.isdigit() else -1, p.name)
 
-    return sorted((p for p in folder.iterdir() if p.suffix.lower() in _STORAGE_SUFFIXES and p.is_file()), key=index)
+    return sorted((p for p in folder.iterdir() if p.suffix.lower() in ROS2_STORAGE_SUFFIXES and p.is_file()), key=index)
 
 
 class _Storage:
@@ -200,14 +207,10 @@ class _Sqlite3Storage(_Storage):
     created tables are "nothing new yet"."""
 
     def __init__(self, path: Path):
-        import sqlite3
-
         super().__init__(path)
-        self.sqlite3 = sqlite3
         self.last_id = 0
 
     def poll(self, wanted: Callable[[str, str], bool]) -> list[tuple[str, int, bytes]]:
-        sqlite3 = self.sqlite3
         try:
             if self.handle is None:
                 self.handle = sqlite3.connect(f"file:{self.path}?mode=ro", uri=True, timeout=0.0)
@@ -338,14 +341,12 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
     joints).  ``topic``: the ``JointState`` topic; with none, the bag's only one when its first message
     arrives.  ``follow``, ``idle_timeout``, ``poll``: as :func:`follow_csv`.  Raises :class:`TraceError`
     naming the bag, the topic and the message, as :func:`featloc.io.rosbag.read_bag`."""
-    from featloc.io.rosbag import JOINT_STATE, choose_topic, joint_row, typestore
-
     path = Path(path)
     where = str(path)
     if not (math.isfinite(idle_timeout) and idle_timeout >= 0):
         raise TraceError(f"{where}: idle timeout must be a duration >= 0 (s), got {idle_timeout!r}")
     store = typestore(2)
-    folder = path.parent if path.suffix.lower() in _STORAGE_SUFFIXES else path
+    folder = path.parent if path.suffix.lower() in ROS2_STORAGE_SUFFIXES else path
     names: tuple[str, ...] | None = tuple(robot.joint_names) if robot is not None else None
     storages: list[_Storage] = []  # opened in order; the last one is being read
     chosen: str | None = None
@@ -361,7 +362,7 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
         return {t: ty for st in storages for t, (ty, _) in st.topic_types().items()}
 
     def next_file() -> Path | None:
-        if path.suffix.lower() in _STORAGE_SUFFIXES:
+        if path.suffix.lower() in ROS2_STORAGE_SUFFIXES:
             return path if not storages and path.is_file() else None
         if not path.is_dir():
             return None
@@ -406,10 +407,7 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
                 if first is None:
                     first = ns
                 elif ns <= last_ns:
-                    kind = "duplicate time" if ns == last_ns else "time goes backwards"
-                    source = "header.stamp" if use_stamps else "bag time"
-                    raise TraceError(f"{label}: {kind}: {source} {ns * 1e-9:.9f} s after {last_ns * 1e-9:.9f} s "
-                                     "(times must be strictly increasing)")
+                    raise time_order_error(label, "header.stamp" if use_stamps else "bag time", ns, last_ns)
                 last_ns = ns
                 last_new = clock()
                 yield (ns - first) * 1e-9, row
@@ -445,7 +443,7 @@ def follow_trace(path: str | Path, robot: Robot | None = None, *, topic: str | N
     is waited for (with ``follow``, up to ``idle_timeout``): a folder is then a bag being recorded, a file a CSV
     (so ``featloc watch`` may start before ``ros2 bag record -o PATH``)."""
     path = Path(path)
-    if follow and not path.exists() and path.suffix.lower() not in (".csv", *_STORAGE_SUFFIXES):
+    if follow and not path.exists() and path.suffix.lower() not in (".csv", *ROS2_STORAGE_SUFFIXES):
         since = clock()
         while not path.exists() and clock() - since <= idle_timeout:
             sleep(poll)

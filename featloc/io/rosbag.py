@@ -23,6 +23,7 @@ message by message, for testing a live pipeline (:func:`featloc.io.follow.follow
 from __future__ import annotations
 
 import functools
+import sqlite3
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -36,13 +37,14 @@ from featloc.util import suggest
 if TYPE_CHECKING:  # pragma: no cover
     from featloc.model.robot import Robot
 
-__all__ = ["JOINT_STATE", "MCAP_MAGIC", "Ros2BagRecorder", "bag_topics", "choose_topic", "is_bag", "joint_row",
-           "read_bag", "record_trace", "typestore"]
+__all__ = ["JOINT_STATE", "MCAP_MAGIC", "ROS2_STORAGE_SUFFIXES", "Ros2BagRecorder", "bag_topics", "choose_topic",
+           "is_bag", "joint_row", "read_bag", "record_trace", "time_order_error", "typestore"]
 
 JOINT_STATE = "sensor_msgs/msg/JointState"
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 """The first (and last) bytes of an MCAP file."""
-_ROS2_FILES = (".db3", ".mcap")
+ROS2_STORAGE_SUFFIXES = (".db3", ".mcap")
+"""The suffixes of a ROS 2 bag's storage files (sqlite3, MCAP)."""
 
 
 def _bag_root(path: Path) -> tuple[Path, int] | None:
@@ -51,7 +53,7 @@ def _bag_root(path: Path) -> tuple[Path, int] | None:
         return path, 1
     if path.is_dir() and (path / "metadata.yaml").is_file():
         return path, 2
-    if path.suffix.lower() in _ROS2_FILES and (path.parent / "metadata.yaml").is_file():
+    if path.suffix.lower() in ROS2_STORAGE_SUFFIXES and (path.parent / "metadata.yaml").is_file():
         return path.parent, 2
     return None
 
@@ -164,6 +166,14 @@ def joint_row(msg, names: Sequence[str] | None, label: str) -> tuple[tuple[str, 
     return tuple(names), row, int(stamp.sec) * 1_000_000_000 + int(stamp.nanosec)
 
 
+def time_order_error(label: str, source: str, ns: int, last_ns: int) -> TraceError:
+    """The error for a message whose time ``ns`` does not come after the previous one's ``last_ns`` (both in ns,
+    from ``source``: ``"header.stamp"`` or ``"bag time"``); ``label`` names the bag, topic and message."""
+    kind = "duplicate time" if ns == last_ns else "time goes backwards"
+    return TraceError(f"{label}: {kind}: {source} {ns * 1e-9:.9f} s after {last_ns * 1e-9:.9f} s (times must be "
+                      "strictly increasing)")
+
+
 def _collect(reader, where: str, topic: str, expected: Sequence[str] | None):
     conns = [c for c in reader.connections if c.topic == topic]
     names: tuple[str, ...] | None = tuple(expected) if expected is not None else None
@@ -213,9 +223,7 @@ def read_bag(path: str | Path, robot: Robot | None = None, *, topic: str | None 
     bad = np.flatnonzero(d <= 0)
     if bad.size:
         i = int(bad[0]) + 1
-        kind = "duplicate time" if d[i - 1] == 0 else "time goes backwards"
-        raise TraceError(f"{here}: message {i + 1}: {kind}: {source} {ns[i] * 1e-9:.9f} s after "
-                         f"{ns[i - 1] * 1e-9:.9f} s (times must be strictly increasing)")
+        raise time_order_error(f"{here}: message {i + 1}", source, int(ns[i]), int(ns[i - 1]))
     t = (ns - ns[0]).astype(float) * 1e-9
     q = np.vstack(rows)
     warn_degrees(q, here)
@@ -255,8 +263,6 @@ class _Sqlite3File:
     suffix = ".db3"
 
     def __init__(self, path: Path, topic: str, msgdef: str):  # msgdef: Humble's schema keeps none
-        import sqlite3
-
         self.conn = sqlite3.connect(path)
         # rosbag2's default sqlite3 settings: no fsync per commit (with one, a commit took 1.8 ms here and a
         # 1 kHz recording fell behind real time)
