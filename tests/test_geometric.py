@@ -215,7 +215,9 @@ def test_penetration_uncertainty_widens_the_standard_errors_not_the_estimates(fi
 
     plain, soft = (detect(x, trace, sequence=x.sequence).localization.features for x in (finger_ledge, sc))
     for a, b in zip(plain, soft, strict=True):
-        assert b.time == a.time and np.array_equal(b.position, a.position)
+        # to rounding: detect weighs the times by tau_std^2 - tau_std_shared^2, a difference of squares
+        assert b.time == pytest.approx(a.time, rel=1e-12, abs=0)
+        np.testing.assert_allclose(b.position, a.position, rtol=1e-12, atol=0)
         assert b.time_std > a.time_std and np.all(b.position_std > a.position_std)
     with pytest.raises(GeometricError, match="penetration_std"):
         fit_geometry(finger_ledge, trace, sequence="scenario", penetration_std=-1.0)

@@ -107,6 +107,7 @@ _ANGLE_TOL = 1e-9  # rad: mode angles closer than this are one geometric class
 _LOCAL_WINDOW = 20  # samples of the local line fits of the noise estimate
 _HELD_FRACTION = 0.5  # of a minimum segment's path at the median speed: less is a tip held still (_held)
 _MISASSIGNED_Z = 3.0  # standard errors by which a segment's own line must be nearer another class (_misassigned)
+_EXCURSION_RATIO = 0.3  # a face between its corners shorter than this share of the path along it is none (_excursion)
 
 
 class GeometricError(ValueError):
@@ -200,6 +201,9 @@ class GeometricResult:
             corner is; ``None`` otherwise.
         unseen: transitions of the given sequence that geometry cannot see (same angle: friction changes).
         elapsed: wall time of the fit (s).
+        excursions: ``(t_start, t_end)`` (s) of each stretch where the path left the surface and came back (no
+            sequence given): a segment found between two parallel faces that no face can join (a hop off the
+            surface, a jolt).  Those faces are one segment, fitted without the stretch's samples.
     """
 
     sequence: tuple[str, ...]
@@ -226,6 +230,7 @@ class GeometricResult:
     transitions: tuple[int, ...] | None
     unseen: tuple[int, ...]
     elapsed: float
+    excursions: tuple[tuple[float, float], ...] = ()
 
     @property
     def n_corners(self) -> int:
@@ -255,7 +260,8 @@ class GeometricResult:
             "joint_noise": self.joint_noise.tolist(), "smoothing_sigma": self.smoothing_sigma,
             "guard": self.guard, "min_segment": self.min_segment, "angles": self.angles,
             "transitions": None if self.transitions is None else list(self.transitions),
-            "unseen": list(self.unseen), "elapsed": self.elapsed,
+            "unseen": list(self.unseen), "excursions": [list(e) for e in self.excursions],
+            "elapsed": self.elapsed,
         }
 
 
@@ -590,6 +596,40 @@ def _held(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None
         s = path[bounds[k]:bounds[k + 1]] @ np.array([math.cos(ang), math.sin(ang)])
         if s.size and float(s.max() - s.min()) < _HELD_FRACTION * min_seg * ds:
             out.append(k)
+    return out
+
+
+def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+               end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> int | None:
+    """The inner segment between two of one angle whose face, between its corners with them, is shorter than
+    ``ratio`` of the path its samples trace along it (or runs backwards), the most so; ``None`` if none is.
+
+    Two parallel faces joined by a single third one are as far apart as that face is long times the sine of
+    its turn: where the neighbours are (nearly) one line, the path between them left the surface and came back
+    to it (a hop off the face, a jolt as stick-slip lets go: the MuJoCo benchmark's tips rose 1-10 mm for
+    15-60 ms) instead of tracing a face.  The lines are the centre lines fitted without the samples ``off``."""
+    worst, out = ratio, None
+    lines = []
+    for k in range(len(bounds) - 1):
+        if angles[k] is None:
+            return None
+        lo, hi = (int(x) for x in _fit_bounds(bounds[k], bounds[k + 1], n, guard, end_guard))
+        keep = ~off[lo:hi]
+        if np.count_nonzero(keep) < 2:
+            return None
+        ang, c_off = _fit_line(path[lo:hi][keep], angles[k])[:2]
+        lines.append((ang, c_off))
+    for k in range(1, len(lines) - 1):
+        if abs(lines[k - 1][0] - lines[k + 1][0]) > _ANGLE_TOL:
+            continue
+        u = np.array([math.cos(lines[k][0]), math.sin(lines[k][0])])
+        if u @ (path[bounds[k + 2] - 1] - path[bounds[k - 1]]) < 0:  # along the travel (a path towards -x)
+            u = -u
+        face = float((_intersect(lines[k], lines[k + 1]) - _intersect(lines[k - 1], lines[k])) @ u)
+        s = path[bounds[k]:bounds[k + 1]] @ u
+        extent = float(s.max() - s.min())
+        if extent > 0 and face / extent < worst:
+            worst, out = face / extent, k
     return out
 
 
@@ -983,6 +1023,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         if not math.isfinite(pen) or pen < 0:
             raise GeometricError(f"penalty must be 'bic' or a number >= 0, got {penalty!r}")
 
+    off = np.zeros(N, dtype=bool)  # samples of the path off the surface (no sequence: _excursion)
+    excursions: list[tuple[float, float]] = []
     if seq is not None:
         cuts, cost = _dp_sequence(pr, seg_angles)
         bic = cost + pen * len(seg_labels)
@@ -1039,6 +1081,16 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             # a tip held still (a start from rest, the controller settling at the end) is a cluster of jitter
             # that a line of any class fits: it is no face; its neighbours take its samples (once)
             cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i not in held])
+        while angles == "scenario" and len(cls) > 2:
+            # a segment that cannot be a face between its two parallel neighbours is the tip off the surface:
+            # the neighbours are one face, fitted without its samples
+            k = _excursion(path, [0, *cuts, N], fit_angles, N, g, end_g, off)
+            if k is None:
+                break
+            a_k, b_k = ([0, *cuts, N][k], [0, *cuts, N][k + 1])
+            off[a_k:b_k] = True
+            excursions.append((float(t[a_k]), float(t[b_k - 1])))
+            cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i != k])
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
@@ -1049,8 +1101,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     for k in range(len(labels)):
         a, b = bounds[k], bounds[k + 1]
         lo, hi = (int(x) for x in _fit_bounds(a, b, N, g, end_g))
-        ang, c_off, cen, d, ss = _fit_line(path[lo:hi], fit_angles[k])
-        m = hi - lo
+        on = path[lo:hi][~off[lo:hi]]
+        ang, c_off, cen, d, ss = _fit_line(on, fit_angles[k])
+        m = on.shape[0]
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
         if fit_angles[k] is not None:
             # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's
@@ -1115,7 +1168,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         lines=tuple(lines), change_indices=np.asarray(cuts, dtype=int), bic=float(bic), cost=float(cost),
         penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
         min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,
-        unseen=tuple(unseen), elapsed=time.perf_counter() - t_start)
+        unseen=tuple(unseen), excursions=tuple(excursions), elapsed=time.perf_counter() - t_start)
 
 
 def _non_negative(value, message: str) -> float:
