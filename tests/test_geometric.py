@@ -620,3 +620,36 @@ def test_a_tip_held_still_is_no_face(finger_ledge):
     res = fit_geometry(finger_ledge.replace(sequence=None), trace)
     assert [finger_ledge.modes[m].angle for m in res.sequence] == [0.0, math.radians(30.0), 0.0], res.sequence
     np.testing.assert_allclose(res.tau, tau + dt * n_hold, atol=1e-3)
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
+    """On the ledge's top face the tip hops: it rises 2 mm for 8 mm of travel (50 ms) and lands back on the same
+    face (seen on the MuJoCo benchmark: a tip rose 1-10 mm for 15-60 ms as stick-slip let go).  With no sequence
+    the penalized fit explained the hop as two more faces (ledge: flat-slope-flat-slope-flat).  A face between
+    two parallel ones is as long as their offset over the sine of its turn: here they are one line, so the
+    segment is the tip off the surface.  The trace is the ledge alone, the hop an excursion, and the top face's
+    line is fitted without it: the corners within 10 um of the hop-free fit's (the hop's feet, below the 0.2 mm
+    resolution, stay in the fit)."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.014, 0.012, 0.032], r, roll=False)
+    s = centre[:, 0] - (corners[1][0] + 0.010)  # along the top face, from 10 mm after its corner
+    hop = np.where((s > 0) & (s < 0.008), 0.002 * np.sin(np.pi * np.clip(s, 0, 0.008) / 0.008), 0.0)
+    hopped = centre + np.column_stack([np.zeros_like(hop), hop])
+    sc = finger_ledge.replace(sequence=None)
+    res = fit_geometry(sc, trace_of_path(finger_ledge, t, hopped, noise=noise, seed=5))
+    assert [finger_ledge.modes[m].angle for m in res.sequence] == [0.0, math.radians(30.0), 0.0], res.sequence
+    assert len(res.excursions) == 1
+    t_hop = t[hop > 0]
+    (a, b), = res.excursions
+    assert a <= t_hop[0] + 0.01 and b >= t_hop[-1] - 0.01 and b - a < 0.1
+    plain = fit_geometry(sc, trace_of_path(finger_ledge, t, centre, noise=noise, seed=5))
+    assert plain.excursions == ()
+    tol = 1e-5 if noise == 0 else 3 * float(np.max(plain.position_std))
+    np.testing.assert_allclose(res.positions, plain.positions, atol=tol)
+    np.testing.assert_allclose(res.tau, tau, atol=1e-4 if noise == 0 else 3 * float(np.max(plain.tau_std)))
+    # the same trace with its sequence given: exactly that sequence, nothing taken out
+    given = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, hopped, noise=noise, seed=5),
+                         sequence="scenario")
+    assert given.excursions == () and len(given.tau) == 2

@@ -59,6 +59,7 @@ give no path at all: that is the dynamics' ground (``featloc.relaxation`` / ``fe
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -316,12 +317,18 @@ class _Moments:
     """Prefix sums of a (centred) path: any window's moments in O(1).  Free angle: 1, x, z, x², xz, z²; a
     fixed angle: the distance along its normal and its square (cached per angle)."""
 
-    def __init__(self, p: np.ndarray):
-        self.p = p
-        x, z = p[:, 0], p[:, 1]
+    def __init__(self, p: np.ndarray, on: np.ndarray | None = None):
+        # on: the samples that count (None: all); the others add nothing to any window's moments
+        self.p = p if on is None else p * on[:, None]
+        x, z = self.p[:, 0], self.p[:, 1]
         cols = np.stack([x, z, x * x, x * z, z * z])
         self.S = np.concatenate([np.zeros((5, 1)), np.cumsum(cols, axis=1)], axis=1)
+        self.count = None if on is None else np.concatenate([[0], np.cumsum(on, dtype=int)])
         self._fixed: dict[float, tuple[np.ndarray, np.ndarray]] = {}
+
+    def counted(self, win: _Windows) -> np.ndarray:
+        """Samples that count in each window of ``win``."""
+        return win.m if self.count is None else np.maximum(win.diff(self.count), 1)
 
     def cost_fixed(self, win: _Windows, angle: float) -> np.ndarray:
         """Σ (n·p - mean)² over each window of ``win`` for the normal n of ``angle``."""
@@ -330,12 +337,12 @@ class _Moments:
             self._fixed[angle] = (np.concatenate([[0.0], np.cumsum(d)]), np.concatenate([[0.0], np.cumsum(d * d)]))
         s1, s2 = self._fixed[angle]
         sd = win.diff(s1)
-        return np.maximum(win.diff(s2) - sd * sd / win.m, 0.0)
+        return np.maximum(win.diff(s2) - sd * sd / self.counted(win), 0.0)
 
     def cost_free(self, win: _Windows) -> np.ndarray:
         """Smallest eigenvalue of each window's scatter matrix (total least squares)."""
         sx, sz, sxx, sxz, szz = (win.diff(S) for S in self.S)
-        m = win.m
+        m = self.counted(win)
         a = sxx - sx * sx / m
         b = sxz - sx * sz / m
         d = szz - sz * sz / m
@@ -408,9 +415,13 @@ class _Problem:
         return _Windows(a, b, self.n, self.guard, self.end_guard, self.min_seg, self.excluded_cost)
 
     def costs(self, win: _Windows, angle: float | None) -> np.ndarray:
-        """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short."""
+        """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short.  Samples that do
+        not count (off the surface) are charged as excluded ones, whatever the segment holding them."""
         c = self.mom.cost_free(win) if angle is None else self.mom.cost_fixed(win, angle)
-        return np.where(win.ok, c * self.scale + win.extra, np.inf)
+        if self.mom.count is None:
+            return np.where(win.ok, c * self.scale + win.extra, np.inf)
+        m = self.mom.counted(win)
+        return np.where(win.ok & (m >= 2), c * self.scale + win.extra + (win.m - m) * self.excluded_cost, np.inf)
 
 
 def _chunks(pr: _Problem, start: int):
@@ -631,6 +642,32 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
         if extent > 0 and face / extent < worst:
             worst, out = face / extent, k
     return out
+
+
+def _off_face(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], a: int, b: int,
+              off: np.ndarray, threshold: float) -> tuple[int, int]:
+    """The excursion ``[a, b)`` (a segment left out) as the stretch where the tip was off the face: from the
+    first to the last sample more than ``threshold`` above the centre line of the segment that now holds it
+    (fitted without the samples ``off``), grown over its neighbours while they stay above.  The cuts around
+    the segment left out were where the fit chose, not where the tip left the face.  Updates ``off``."""
+    k = int(np.searchsorted(bounds, a, side="right")) - 1
+    lo, hi = bounds[k], bounds[k + 1]
+    keep = ~off[lo:hi]
+    if angles[k] is None or np.count_nonzero(keep) < 2:
+        return a, b
+    ang, c_off = _fit_line(path[lo:hi][keep], angles[k])[:2]
+    above = path @ np.array([-math.sin(ang), math.cos(ang)]) - c_off > threshold
+    inside = a + np.flatnonzero(above[a:b])
+    if inside.size == 0:
+        return a, b
+    off[a:b] = False
+    a, b = int(inside[0]), int(inside[-1]) + 1
+    while a > lo and above[a - 1]:
+        a -= 1
+    while b < hi and above[b]:
+        b += 1
+    off[a:b] = True
+    return a, b
 
 
 def _largest_turn(angles: Sequence[float], cls: Sequence[int]) -> float:
@@ -1060,12 +1097,17 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             fit_angles = [None] * (len(cuts) + 1)
             labels = [f"free{i}" for i in range(len(cuts) + 1)]
 
-        def placed(classes: list[int]):
+        def on_surface(off: np.ndarray) -> _Problem:
+            """The cuts' problem without the samples ``off``."""
+            return dataclasses.replace(pr, mom=_Moments(path - centre, ~off))
+
+        def placed(classes: list[int], problem: _Problem = pr):
             """Equal neighbours merged and the cuts placed again on the samples: (classes, angles, cuts, cost,
             labels)."""
             merged = [c for i, c in enumerate(classes) if i == 0 or c != classes[i - 1]]
             fit = [all_angles[c] for c in merged]
-            return (merged, fit, *_dp_sequence(pr, fit), _label_classes(scenario, merged, all_angles, class_names))
+            return (merged, fit, *_dp_sequence(problem, fit),
+                    _label_classes(scenario, merged, all_angles, class_names))
 
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
@@ -1089,8 +1131,14 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                 break
             a_k, b_k = ([0, *cuts, N][k], [0, *cuts, N][k + 1])
             off[a_k:b_k] = True
+            cls = [c for i, c in enumerate(cls) if i != k]
+            # the cuts placed again with the samples off the surface charged as excluded ones wherever they
+            # fall (counted, they would pull a cut into the next face); once more when the stretch has grown
+            cls, fit_angles, cuts, cost, labels = placed(cls, on_surface(off))
+            a_k, b_k = _off_face(path, [0, *cuts, N], fit_angles, a_k, b_k, off,
+                                 max(3.0 * noise * math.sqrt(w2), resolution))
             excursions.append((float(t[a_k]), float(t[b_k - 1])))
-            cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i != k])
+            cls, fit_angles, cuts, cost, labels = placed(cls, on_surface(off))
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
