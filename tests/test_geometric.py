@@ -644,12 +644,14 @@ def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
     t_hop = t[hop > 0]
     (a, b), = res.excursions
     assert a <= t_hop[0] + 0.01 and b >= t_hop[-1] - 0.01 and b - a < 0.1
+    assert json.loads(json.dumps(res.to_dict()))["excursions"] == [[a, b]]
     plain = fit_geometry(sc, trace_of_path(finger_ledge, t, centre, noise=noise, seed=5))
     assert plain.excursions == ()
     tol = 1e-5 if noise == 0 else 3 * float(np.max(plain.position_std))
     np.testing.assert_allclose(res.positions, plain.positions, atol=tol)
     np.testing.assert_allclose(res.tau, tau, atol=1e-4 if noise == 0 else 3 * float(np.max(plain.tau_std)))
-    # the same trace with its sequence given: exactly that sequence, nothing taken out
+    # the same trace with its sequence given: exactly that sequence, nothing taken out (leaving the penalized
+    # fit's excursions out of a given sequence's fit was measured and not kept: docs/geometric.md)
     given = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, hopped, noise=noise, seed=5),
                          sequence="scenario")
     assert given.excursions == () and len(given.tau) == 2

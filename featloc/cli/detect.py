@@ -28,6 +28,8 @@ def cmd_detect(args) -> int:
     if geo is not None:
         print(f"geometric stage: {len(geo.lines)} segments, {len(geo.tau)} corners ({geo.elapsed:.2f} s), path noise "
               f"{geo.noise_sigma * 1e3:.3g} mm, smoothing {geo.smoothing_sigma:g} samples")
+        for a, b in geo.excursions:
+            print(f"  the tip left the surface from t = {a:.3f} to {b:.3f} s (a hop, no feature)")
     if res.friction is not None:
         sel = res.friction
         ranked = sorted(sel.candidates, key=lambda c: c.bic)

@@ -358,6 +358,10 @@ def plot_detection(result, path):
         geo = result.geometry
         fig, ax = plt.subplots(figsize=(7, 4))
         ax.plot(1e3 * geo.path[:, 1], 1e3 * geo.path[:, 2], lw=1, color="0.5", label="tip centre (measured, FK)")
+        for j, (a, b) in enumerate(geo.excursions):
+            sel = (geo.path[:, 0] >= a) & (geo.path[:, 0] <= b)
+            ax.plot(1e3 * geo.path[sel, 1], 1e3 * geo.path[sel, 2], lw=1.5, color="tab:orange",
+                    label="off the surface (no feature)" if j == 0 else None)
         surf = geo.surface_polyline()
         ax.plot(1e3 * surf[:, 0], 1e3 * surf[:, 1], "k-", lw=1.5, label="reconstructed surface")
         if len(geo.positions):
