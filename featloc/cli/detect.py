@@ -29,7 +29,8 @@ def cmd_detect(args) -> int:
         print(f"geometric stage: {len(geo.lines)} segments, {len(geo.tau)} corners ({geo.elapsed:.2f} s), path noise "
               f"{geo.noise_sigma * 1e3:.3g} mm, smoothing {geo.smoothing_sigma:g} samples")
         for a, b in geo.excursions:
-            print(f"  the tip left the surface from t = {a:.3f} to {b:.3f} s (a hop, no feature)")
+            print(f"  excursion from t = {a:.3f} to {b:.3f} s: the path left the face and came back, no face fits "
+                  "it (a hop off the surface, or a feature it does not resolve); no feature reported there")
     if res.friction is not None:
         sel = res.friction
         ranked = sorted(sel.candidates, key=lambda c: c.bic)

@@ -16,8 +16,11 @@ No dynamics, no initial guess.  The steps (issue 15):
    counts as its share of a median step: a start from rest, creep or stick-slip puts many samples on a short
    stretch whose contact-mechanics wobble would otherwise pay for a segment), and the cuts of the chosen
    segments are then placed on the samples themselves; a segment that spans less than half the path a
-   minimum segment covers at the median speed is a tip held still, no face, and goes to its neighbours; with
-   a sequence, exactly that sequence is fitted (labels fixed in order).
+   minimum segment covers at the median speed is a tip held still, no face, and goes to its neighbours; a
+   segment between two parallel faces that are (nearly) one line is no face either (a face joining them would
+   be as long as their offset over the sine of its turn): the path left the face there and came back (a hop,
+   or a feature it does not resolve), the two are one face fitted without that stretch, reported as an
+   *excursion*; with a sequence, exactly that sequence is fitted (labels fixed in order).
 3. **Corners.**  A corner is the intersection of adjacent *contact* lines (the centre lines moved by the tip
    radius ``r`` against their normals, i.e. onto the surface); its time ``tau`` is when the centre path
    crosses the corner's bisector (the line through the corner along ``n1 + n2``).  These are the definitions
@@ -202,9 +205,11 @@ class GeometricResult:
             corner is; ``None`` otherwise.
         unseen: transitions of the given sequence that geometry cannot see (same angle: friction changes).
         elapsed: wall time of the fit (s).
-        excursions: ``(t_start, t_end)`` (s) of each stretch where the path left the surface and came back (no
-            sequence given): a segment found between two parallel faces that no face can join (a hop off the
-            surface, a jolt).  Those faces are one segment, fitted without the stretch's samples.
+        excursions: ``(t_start, t_end)`` (s) of each stretch where the path left a face and came back to it (no
+            sequence given): a segment found between two parallel faces that no face can join.  Those faces are
+            one segment, fitted without the stretch's samples, and no feature is reported in it.  Mostly the tip
+            off the surface (a hop, a jolt as stick-slip lets go); on the MuJoCo benchmark also a bump or hole
+            whose other flank the path does not resolve (flown over, or lost in noise).
     """
 
     sequence: tuple[str, ...]
@@ -1124,8 +1129,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             # that a line of any class fits: it is no face; its neighbours take its samples (once)
             cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i not in held])
         while angles == "scenario" and len(cls) > 2:
-            # a segment that cannot be a face between its two parallel neighbours is the tip off the surface:
-            # the neighbours are one face, fitted without its samples
+            # a segment that cannot be a face between its two parallel neighbours: the path left the face (the
+            # tip off the surface, mostly); the neighbours are one face, fitted without the stretch off it
             k = _excursion(path, [0, *cuts, N], fit_angles, N, g, end_g, off)
             if k is None:
                 break

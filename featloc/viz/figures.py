@@ -361,7 +361,7 @@ def plot_detection(result, path):
         for j, (a, b) in enumerate(geo.excursions):
             sel = (geo.path[:, 0] >= a) & (geo.path[:, 0] <= b)
             ax.plot(1e3 * geo.path[sel, 1], 1e3 * geo.path[sel, 2], lw=1.5, color="tab:orange",
-                    label="off the surface (no feature)" if j == 0 else None)
+                    label="excursion: off the face (no feature)" if j == 0 else None)
         surf = geo.surface_polyline()
         ax.plot(1e3 * surf[:, 0], 1e3 * surf[:, 1], "k-", lw=1.5, label="reconstructed surface")
         if len(geo.positions):
