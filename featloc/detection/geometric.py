@@ -623,7 +623,9 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
     Two parallel faces joined by a single third one are as far apart as that face is long times the sine of
     its turn: where the neighbours are (nearly) one line, the path between them left the surface and came back
     to it (a hop off the face, a jolt as stick-slip lets go: the MuJoCo benchmark's tips rose 1-10 mm for
-    15-60 ms) instead of tracing a face.  The lines are the centre lines fitted without the samples ``off``."""
+    15-60 ms) instead of tracing a face.  Only a segment mostly above the two (on the air side) is taken: one
+    inside the material is part of a feature the fit missed.  The lines are the centre lines fitted without the
+    samples ``off``."""
     worst, out = ratio, None
     lines = []
     for k in range(len(bounds) - 1):
@@ -642,9 +644,14 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
         if u @ (path[bounds[k + 2] - 1] - path[bounds[k - 1]]) < 0:  # along the travel (a path towards -x)
             u = -u
         face = float((_intersect(lines[k], lines[k + 1]) - _intersect(lines[k - 1], lines[k])) @ u)
-        s = path[bounds[k]:bounds[k + 1]] @ u
+        seg = path[bounds[k]:bounds[k + 1]]
+        s = seg @ u
         extent = float(s.max() - s.min())
-        if extent > 0 and face / extent < worst:
+        # off the face is above it: a segment mostly inside the material is a feature the fit missed (a hole's
+        # other flank), not the tip off the surface
+        a = lines[k - 1][0]
+        above = np.mean(seg @ np.array([-math.sin(a), math.cos(a)]) > 0.5 * (lines[k - 1][1] + lines[k + 1][1]))
+        if extent > 0 and face / extent < worst and above >= 0.5:
             worst, out = face / extent, k
     return out
 
