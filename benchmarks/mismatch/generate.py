@@ -576,7 +576,11 @@ smoothing_sigma = {5 if noise > 0 else 0}
     return {"truth": truth, "toml": toml, "qd": qd_text + "\n", "trace": trace_text, "urdf": rb.urdf_text}
 
 
-def generate(out: Path, seed: int, indices, max_attempts: int = 20, verbose: bool = True) -> list[str]:
+def generate(out: Path, seed: int, indices, max_attempts: int = 100, verbose: bool = True) -> list[str]:
+    """Write traces ``indices`` of ``seed`` under ``out``.  Each attempt of a trace has a generator of its own
+    (``[seed, i, attempt]``), so the attempts allowed change no trace that an earlier one gave: at 20, seed 5's
+    trace 53 (an Omni in a hole, whose tip must reach the last corner in time) found no valid draw; attempt 28 is
+    valid."""
     out.mkdir(parents=True, exist_ok=True)
     ids = []
     for i in indices:
@@ -589,7 +593,7 @@ def generate(out: Path, seed: int, indices, max_attempts: int = 20, verbose: boo
             except RejectedDrawError as exc:
                 rejected.append(str(exc))
         else:
-            raise RuntimeError(f"trace {i}: no valid draw in {max_attempts} attempts: {rejected}")
+            raise RuntimeError(f"trace {i}: no valid draw in {max_attempts} attempts; the last ones: {rejected[-3:]}")
         res["truth"]["rejected_draws"] = rejected
         d = out / res["truth"]["id"]
         if d.exists():
