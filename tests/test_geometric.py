@@ -630,7 +630,7 @@ def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
     two parallel ones is as long as their offset over the sine of its turn: here they are one line, so the
     segment is the tip off the surface.  The trace is the ledge alone, the hop an excursion, and the top face's
     line is fitted without it: the corners within 10 um of the hop-free fit's (the hop's feet, below the 0.2 mm
-    resolution, stay in the fit)."""
+    resolution, stay in the fit).  The same shape into the material is no excursion."""
     r = finger_ledge.robot.tip_radius
     start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
     t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.014, 0.012, 0.032], r, roll=False)
@@ -650,6 +650,11 @@ def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
     tol = 1e-5 if noise == 0 else 3 * float(np.max(plain.position_std))
     np.testing.assert_allclose(res.positions, plain.positions, atol=tol)
     np.testing.assert_allclose(res.tau, tau, atol=1e-4 if noise == 0 else 3 * float(np.max(plain.tau_std)))
+    # the same stretch into the material (a dip) is no excursion: the tip cannot be there off the surface, so the
+    # segments the fit found there stay (taken out, the dip would have become part of the flat)
+    dipped = centre - np.column_stack([np.zeros_like(hop), hop])
+    dip = fit_geometry(sc, trace_of_path(finger_ledge, t, dipped, noise=noise, seed=5))
+    assert dip.excursions == () and len(dip.sequence) > 3, dip.sequence
     # the same trace with its sequence given: exactly that sequence, nothing taken out (leaving the penalized
     # fit's excursions out of a given sequence's fit was measured and not kept: docs/geometric.md)
     given = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, hopped, noise=noise, seed=5),
