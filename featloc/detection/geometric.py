@@ -1162,6 +1162,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         a, b = bounds[k], bounds[k + 1]
         lo, hi = (int(x) for x in _fit_bounds(a, b, N, g, end_g))
         on = path[lo:hi][~off[lo:hi]]
+        if on.shape[0] < 2:  # a fit window all off the surface (the cuts placed again around an excursion)
+            on = path[lo:hi]
         ang, c_off, cen, d, ss = _fit_line(on, fit_angles[k])
         m = on.shape[0]
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
