@@ -1121,6 +1121,45 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             return (merged, fit, *_dp_sequence(problem, fit),
                     _label_classes(scenario, merged, all_angles, class_names))
 
+        def completion(cls: list[int], k: int):
+            """The segments ``cls`` with the face(s) that bring segment ``k`` back to its neighbours' line inserted
+            (a bump's or hole's other flank, with or without a top), when the best such completion explains the
+            data better than an excursion there: by the cost in units of the misfit, each segment charged the
+            penalty, and the excursion's samples charged as outliers spread evenly over its height (``2 ln(H /
+            (u sqrt(2 pi)))`` each against a sample on a face, u the misfit unit) plus one penalty.  ``None``: the
+            excursion (also when no mode turns back, as on a ledge)."""
+            unit = dataclasses.replace(on_surface(off), scale=1.0 / misfit_unit**2)
+            a, x = all_angles[cls[k - 1]], all_angles[cls[k]]
+            best, best_j = None, math.inf
+            for y in range(len(all_angles)):
+                if (all_angles[y] - a) * (x - a) >= 0:
+                    continue
+                for ins in ([y], [cls[k - 1], y]):
+                    cand = placed(cls[:k + 1] + ins + cls[k + 1:], unit)
+                    if _excursion(path, [0, *cand[2], N], cand[1], N, g, end_g, off) is not None:
+                        continue  # no better: still a segment no face can join
+                    j = cand[3] + pen * len(cand[0])
+                    if j < best_j:
+                        best, best_j = cand, j
+            if best is None:
+                return None
+            trial = off.copy()
+            bounds = [0, *cuts, N]
+            trial[bounds[k]:bounds[k + 1]] = True
+            out = [c for i, c in enumerate(cls) if i != k]
+            _, fa, cu, _, _ = placed(out, on_surface(trial))
+            a_t, b_t = _off_face(path, [0, *cu, N], fa, bounds[k], bounds[k + 1], trial,
+                                 max(3.0 * noise * math.sqrt(w2), resolution))
+            exc = placed(out, dataclasses.replace(on_surface(trial), scale=1.0 / misfit_unit**2))
+            j_seg = int(np.searchsorted(exc[2], a_t, side="right"))
+            nrm = np.array([-math.sin(exc[1][j_seg]), math.cos(exc[1][j_seg])])
+            lo, hi = ([0, *exc[2], N][j_seg], [0, *exc[2], N][j_seg + 1])
+            c_line = _fit_line(path[lo:hi][~trial[lo:hi]], exc[1][j_seg])[1]
+            height = float(np.max(path[a_t:b_t] @ nrm - c_line))
+            per = max(0.0, 2.0 * math.log(max(height, 1e-12) / (misfit_unit * math.sqrt(2.0 * math.pi))))
+            j_exc = exc[3] + pen * (len(exc[0]) + 1) + per * (b_t - a_t)
+            return best if best_j < j_exc else None
+
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
             bad = _misassigned(path, cuts, N, g, end_g, noise, w2, cls, all_angles) \
@@ -1141,6 +1180,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             k = _excursion(path, [0, *cuts, N], fit_angles, N, g, end_g, off)
             if k is None:
                 break
+            completed = completion(cls, k)
+            if completed is not None:
+                cls, fit_angles, cuts, cost, labels = completed
+                continue
             a_k, b_k = ([0, *cuts, N][k], [0, *cuts, N][k + 1])
             off[a_k:b_k] = True
             cls = [c for i, c in enumerate(cls) if i != k]
