@@ -660,3 +660,48 @@ def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
     given = fit_geometry(finger_ledge, trace_of_path(finger_ledge, t, hopped, noise=noise, seed=5),
                          sequence="scenario")
     assert given.excursions == () and len(given.tau) == 2
+
+
+def _polyline_path(points, speed: float = 0.16, dt: float = 0.001):
+    """(t, centre) at constant ``speed`` along the polyline ``points`` of the tip centre."""
+    pts = np.asarray(points, float)
+    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pts, axis=0), axis=1))])
+    t = 0.0004 + dt * np.arange(int(s[-1] / speed / dt))
+    return t, np.column_stack([np.interp(speed * t, s, pts[:, 0]), np.interp(speed * t, s, pts[:, 1])])
+
+
+@pytest.mark.parametrize("noise", [0.0, 0.002])
+def test_a_bump_whose_far_edge_the_tip_overshoots_is_completed(noise):
+    """The tip climbs a bump's 30° flank, crosses its top, rises 1 mm off the far edge and drops to the base at
+    -95° (backwards a little) without touching the down flank (the MuJoCo benchmark's Omni did so).  The
+    penalized fit had found flat-up-flat; its up flank then lies between two faces of one line, which no face
+    can join.  Taken out as an excursion it would leave a flat; the scenario's down mode closes the surface
+    instead, at less cost than an excursion as large as the bump, so the trace is the bump."""
+    sc = _scenario("bump", "finger3r")
+    p0 = sc.robot.tip_position(sc.simulation_q0)[[0, 2]]
+    up, steep = math.radians(30.0), math.radians(80.0)
+    q1 = p0 + np.array([0.015, 0.0])
+    q2 = q1 + np.array([0.003 / math.tan(up), 0.003])
+    q3 = q2 + np.array([0.008, 0.0])
+    q4 = q3 + np.array([0.001 / math.tan(steep), 0.001])
+    q5 = q4 + np.array([-0.004 * math.tan(math.radians(5.0)), -0.004])
+    t, centre = _polyline_path([p0, q1, q2, q3, q4, q5, q5 + np.array([0.020, 0.0])])
+    res = fit_geometry(sc.replace(sequence=None), trace_of_path(sc, t, centre, noise=noise, seed=5))
+    assert [sc.modes[m].angle for m in res.sequence] == [0.0, up, 0.0, -up, 0.0], res.sequence
+    assert res.excursions == ()
+
+
+def test_a_spike_no_mode_can_make_is_an_excursion():
+    """On the bump scenario (modes at 0 and ±30°) the tip jumps 3 mm at 80° and back, 1 mm across: the closing
+    flanks the modes allow make no surface of it (their faces come out shorter than the path along them), so
+    it is an excursion and the trace one flat."""
+    sc = _scenario("bump", "finger3r")
+    p0 = sc.robot.tip_position(sc.simulation_q0)[[0, 2]]
+    run = 0.003 / math.tan(math.radians(80.0))
+    pts = [p0, p0 + [0.020, 0.0], p0 + [0.020 + run, 0.003], p0 + [0.021 + run, 0.003], p0 + [0.021 + 2 * run, 0.0],
+           p0 + [0.045, 0.0]]
+    t, centre = _polyline_path(pts)
+    res = fit_geometry(sc.replace(sequence=None), trace_of_path(sc, t, centre))
+    assert res.sequence == ("flat",) and len(res.excursions) == 1, res.sequence
+    (a, b), = res.excursions
+    assert 0.11 < a < b < 0.18  # the spike is at 125-150 ms

@@ -615,18 +615,12 @@ def _held(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None
     return out
 
 
-def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
-               end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> int | None:
-    """The inner segment between two of one angle whose face, between its corners with them, is shorter than
-    ``ratio`` of the path its samples trace along it (or runs backwards), the most so; ``None`` if none is.
-
-    Two parallel faces joined by a single third one are as far apart as that face is long times the sine of
-    its turn: where the neighbours are (nearly) one line, the path between them left the surface and came back
-    to it (a hop off the face, a jolt as stick-slip lets go: the MuJoCo benchmark's tips rose 1-10 mm for
-    15-60 ms) instead of tracing a face.  Only a segment mostly above the two (on the air side) is taken: one
-    inside the material is part of a feature the fit missed.  The lines are the centre lines fitted without the
-    samples ``off``."""
-    worst, out = ratio, None
+def _faces(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+           end_guard: int, off: np.ndarray) -> list[tuple[int, float, bool, bool]] | None:
+    """For each inner segment k: (k, its face's length between its corners with its neighbours over the path its
+    samples trace along it, whether its neighbours are of one angle, whether most of its samples lie above them
+    then).  The lines are the centre lines fitted without the samples ``off``; ``None`` when a segment has no
+    scenario angle or too few samples for its line."""
     lines = []
     for k in range(len(bounds) - 1):
         if angles[k] is None:
@@ -637,9 +631,8 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
             return None
         ang, c_off = _fit_line(path[lo:hi][keep], angles[k])[:2]
         lines.append((ang, c_off))
+    out = []
     for k in range(1, len(lines) - 1):
-        if abs(lines[k - 1][0] - lines[k + 1][0]) > _ANGLE_TOL:
-            continue
         u = np.array([math.cos(lines[k][0]), math.sin(lines[k][0])])
         if u @ (path[bounds[k + 2] - 1] - path[bounds[k - 1]]) < 0:  # along the travel (a path towards -x)
             u = -u
@@ -647,13 +640,38 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
         seg = path[bounds[k]:bounds[k + 1]]
         s = seg @ u
         extent = float(s.max() - s.min())
-        # off the face is above it: a segment mostly inside the material is a feature the fit missed (a hole's
-        # other flank), not the tip off the surface
+        same = abs(lines[k - 1][0] - lines[k + 1][0]) <= _ANGLE_TOL
         a = lines[k - 1][0]
-        above = np.mean(seg @ np.array([-math.sin(a), math.cos(a)]) > 0.5 * (lines[k - 1][1] + lines[k + 1][1]))
-        if extent > 0 and face / extent < worst and above >= 0.5:
-            worst, out = face / extent, k
+        above = same and bool(np.mean(seg @ np.array([-math.sin(a), math.cos(a)])
+                                      > 0.5 * (lines[k - 1][1] + lines[k + 1][1])) >= 0.5)
+        out.append((k, face / extent if extent > 0 else math.inf, same, above))
     return out
+
+
+def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+               end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> int | None:
+    """The inner segment between two of one angle whose face, between its corners with them, is shorter than
+    ``ratio`` of the path its samples trace along it (or runs backwards), the most so; ``None`` if none is.
+
+    Two parallel faces joined by a single third one are as far apart as that face is long times the sine of
+    its turn: where the neighbours are (nearly) one line, the path between them left the surface and came back
+    to it (a hop off the face, a jolt as stick-slip lets go: the MuJoCo benchmark's tips rose 1-10 mm for
+    15-60 ms) instead of tracing a face.  Only a segment mostly above the two (on the air side) is taken: one
+    inside the material is part of a feature the fit missed."""
+    faces = _faces(path, bounds, angles, n, guard, end_guard, off) or []
+    worst, out = ratio, None
+    for k, r, same, above in faces:
+        if same and above and r < worst:
+            worst, out = r, k
+    return out
+
+
+def _consistent(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+                end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> bool:
+    """Whether every inner segment's face, between its corners, is at least ``ratio`` of the path its samples
+    trace along it (in order): the segments can be faces of one surface."""
+    faces = _faces(path, bounds, angles, n, guard, end_guard, off)
+    return faces is not None and all(r >= ratio for _, r, _, _ in faces)
 
 
 def _off_face(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], a: int, b: int,
@@ -1136,8 +1154,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                     continue
                 for ins in ([y], [cls[k - 1], y]):
                     cand = placed(cls[:k + 1] + ins + cls[k + 1:], unit)
-                    if _excursion(path, [0, *cand[2], N], cand[1], N, g, end_g, off) is not None:
-                        continue  # no better: still a segment no face can join
+                    if not _consistent(path, [0, *cand[2], N], cand[1], N, g, end_g, off):
+                        continue  # no surface: a face shorter than the path along it, or reversed
                     j = cand[3] + pen * len(cand[0])
                     if j < best_j:
                         best, best_j = cand, j
