@@ -17,10 +17,11 @@ No dynamics, no initial guess.  The steps (issue 15):
    stretch whose contact-mechanics wobble would otherwise pay for a segment), and the cuts of the chosen
    segments are then placed on the samples themselves; a segment that spans less than half the path a
    minimum segment covers at the median speed is a tip held still, no face, and goes to its neighbours; a
-   segment between two parallel faces that are (nearly) one line is no face either (a face joining them would
-   be as long as their offset over the sine of its turn): the path left the face there and came back (a hop,
-   or a feature it does not resolve), the two are one face fitted without that stretch, reported as an
-   *excursion*; with a sequence, exactly that sequence is fitted (labels fixed in order).
+   segment between two parallel faces that are (nearly) one line, and above them, is no surface either (a face
+   joining them would be as long as their offset over the sine of its turn): where the scenario's modes can
+   close the surface at less cost (a bump's far flank the tip overshot), the closing face is inserted, else the
+   path left the face there and came back (a hop) and the two are one face fitted without that stretch,
+   reported as an *excursion*; with a sequence, exactly that sequence is fitted (labels fixed in order).
 3. **Corners.**  A corner is the intersection of adjacent *contact* lines (the centre lines moved by the tip
    radius ``r`` against their normals, i.e. onto the surface); its time ``tau`` is when the centre path
    crosses the corner's bisector (the line through the corner along ``n1 + n2``).  These are the definitions
@@ -1193,8 +1194,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             # that a line of any class fits: it is no face; its neighbours take its samples (once)
             cls, fit_angles, cuts, cost, labels = placed([c for i, c in enumerate(cls) if i not in held])
         while angles == "scenario" and len(cls) > 2:
-            # a segment that cannot be a face between its two parallel neighbours: the path left the face (the
-            # tip off the surface, mostly); the neighbours are one face, fitted without the stretch off it
+            # a segment that cannot be a face between its two parallel neighbours: a face the fit missed (closed
+            # by the modes where that costs less), else the path off the face (a hop): the neighbours are one
+            # face, fitted without the stretch off it
             k = _excursion(path, [0, *cuts, N], fit_angles, N, g, end_g, off)
             if k is None:
                 break
