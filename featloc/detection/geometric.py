@@ -1140,13 +1140,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             return (merged, fit, *_dp_sequence(problem, fit),
                     _label_classes(scenario, merged, all_angles, class_names))
 
-        def completion(cls: list[int], k: int):
-            """The segments ``cls`` with the face(s) that bring segment ``k`` back to its neighbours' line inserted
-            (a bump's or hole's other flank, with or without a top), when the best such completion explains the
-            data better than an excursion there: by the cost in units of the misfit, each segment charged the
-            penalty, and the excursion's samples charged as outliers spread evenly over its height (``2 ln(H /
-            (u sqrt(2 pi)))`` each against a sample on a face, u the misfit unit) plus one penalty.  ``None``: the
-            excursion (also when no mode turns back, as on a ledge)."""
+        def completion(cls: list[int], cuts: list[int], k: int) -> list[int] | None:
+            """The classes ``cls`` (cut at ``cuts``) with the face(s) that bring segment ``k`` back to its
+            neighbours' line inserted (a bump's or hole's other flank, with or without a top), when the best such
+            completion explains the data better than an excursion there: by the cost in units of the misfit, each
+            segment charged the penalty, and the excursion's samples charged as outliers spread evenly over its
+            height (``2 ln(H / (u sqrt(2 pi)))`` each against a sample on a face, u the misfit unit) plus one
+            penalty.  ``None``: the excursion (also when no mode turns back, as on a ledge)."""
             unit = dataclasses.replace(on_surface(off), scale=1.0 / misfit_unit**2)
             a, x = all_angles[cls[k - 1]], all_angles[cls[k]]
             best, best_j = None, math.inf
@@ -1173,11 +1173,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             j_seg = int(np.searchsorted(exc[2], a_t, side="right"))
             nrm = np.array([-math.sin(exc[1][j_seg]), math.cos(exc[1][j_seg])])
             lo, hi = ([0, *exc[2], N][j_seg], [0, *exc[2], N][j_seg + 1])
-            c_line = _fit_line(path[lo:hi][~trial[lo:hi]], exc[1][j_seg])[1]
+            face = path[lo:hi][~trial[lo:hi]]
+            c_line = _fit_line(face if face.shape[0] >= 2 else path[lo:hi], exc[1][j_seg])[1]
             height = float(np.max(path[a_t:b_t] @ nrm - c_line))
             per = max(0.0, 2.0 * math.log(max(height, 1e-12) / (misfit_unit * math.sqrt(2.0 * math.pi))))
             j_exc = exc[3] + pen * (len(exc[0]) + 1) + per * (b_t - a_t)
-            return best if best_j < j_exc else None
+            return best[0] if best_j < j_exc else None
 
         if pr_select is not pr:  # the chosen segments' cuts and cost, with the noise
             cuts, cost = _dp_sequence(pr, fit_angles)
@@ -1200,9 +1201,9 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             k = _excursion(path, [0, *cuts, N], fit_angles, N, g, end_g, off)
             if k is None:
                 break
-            completed = completion(cls, k)
-            if completed is not None:
-                cls, fit_angles, cuts, cost, labels = completed
+            completed = completion(cls, cuts, k)
+            if completed is not None:  # consistent, so no segment of it is one to take out: the loop ends
+                cls, fit_angles, cuts, cost, labels = placed(completed, on_surface(off))
                 continue
             a_k, b_k = ([0, *cuts, N][k], [0, *cuts, N][k + 1])
             off[a_k:b_k] = True
