@@ -546,6 +546,15 @@ def _fit_line(p: np.ndarray, angle: float | None):
     return angle, float(nrm @ cen), cen, d, float(s @ s)
 
 
+def _fit_face(p: np.ndarray, off: np.ndarray, angle: float | None):
+    """:func:`_fit_line` of the samples ``p`` that are not ``off`` (all of them when fewer than 2 are left: a
+    fit window all off the surface, the cuts placed again around an excursion), and how many entered it."""
+    on = p[~off]
+    if on.shape[0] < 2:
+        on = p
+    return _fit_line(on, angle), on.shape[0]
+
+
 def _line_variances(d: np.ndarray, ss: float, free: bool, noise: float, w2: float) -> tuple[float, float]:
     """(variance of the normal shift at the centroid, variance of the angle) of a line fitted to ``m``
     smoothed samples with residuals ``d`` (in path order) and tangential spread ``ss = Σ s²``.  The smoothed
@@ -616,16 +625,14 @@ def _held(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None
     return out
 
 
-def _faces(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+def _faces(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float], n: int, guard: int,
            end_guard: int, off: np.ndarray) -> list[tuple[int, float, bool, bool]] | None:
     """For each inner segment k: (k, its face's length between its corners with its neighbours over the path its
     samples trace along it, whether its neighbours are of one angle, whether most of its samples lie above them
-    then).  The lines are the centre lines fitted without the samples ``off``; ``None`` when a segment has no
-    scenario angle or too few samples for its line."""
+    then).  The lines are the centre lines, of the scenario's ``angles``, fitted without the samples ``off``;
+    ``None`` when a segment has too few samples for its line."""
     lines = []
     for k in range(len(bounds) - 1):
-        if angles[k] is None:
-            return None
         lo, hi = (int(x) for x in _fit_bounds(bounds[k], bounds[k + 1], n, guard, end_guard))
         keep = ~off[lo:hi]
         if np.count_nonzero(keep) < 2:
@@ -649,7 +656,7 @@ def _faces(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | Non
     return out
 
 
-def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float], n: int, guard: int,
                end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> int | None:
     """The inner segment between two of one angle whose face, between its corners with them, is shorter than
     ``ratio`` of the path its samples trace along it (or runs backwards), the most so; ``None`` if none is.
@@ -667,7 +674,7 @@ def _excursion(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float |
     return out
 
 
-def _consistent(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], n: int, guard: int,
+def _consistent(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float], n: int, guard: int,
                 end_guard: int, off: np.ndarray, ratio: float = _EXCURSION_RATIO) -> bool:
     """Whether every inner segment's face, between its corners, is at least ``ratio`` of the path its samples
     trace along it (in order): the segments can be faces of one surface."""
@@ -675,7 +682,7 @@ def _consistent(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float 
     return faces is not None and all(r >= ratio for _, r, _, _ in faces)
 
 
-def _off_face(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], a: int, b: int,
+def _off_face(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float], a: int, b: int,
               off: np.ndarray, threshold: float) -> tuple[int, int]:
     """The excursion ``[a, b)`` (a segment left out) as the stretch where the tip was off the face: from the
     first to the last sample more than ``threshold`` above the centre line of the segment that now holds it
@@ -684,7 +691,7 @@ def _off_face(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | 
     k = int(np.searchsorted(bounds, a, side="right")) - 1
     lo, hi = bounds[k], bounds[k + 1]
     keep = ~off[lo:hi]
-    if angles[k] is None or np.count_nonzero(keep) < 2:
+    if np.count_nonzero(keep) < 2:
         return a, b
     ang, c_off = _fit_line(path[lo:hi][keep], angles[k])[:2]
     above = path @ np.array([-math.sin(ang), math.cos(ang)]) - c_off > threshold
@@ -1140,6 +1147,24 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             return (merged, fit, *_dp_sequence(problem, fit),
                     _label_classes(scenario, merged, all_angles, class_names))
 
+        def in_misfit_units(off: np.ndarray) -> _Problem:
+            """:func:`on_surface` with the misfit counted in units of the resolution (the segment count's)."""
+            return dataclasses.replace(on_surface(off), scale=1.0 / misfit_unit**2)
+
+        def left_out(cls: list[int], cuts: list[int], k: int, off: np.ndarray, final=on_surface):
+            """Segment ``k`` of ``cls`` (cut at ``cuts``) taken out as an excursion: its samples marked in ``off``,
+            the cuts placed again with them charged as excluded ones wherever they fall (counted, they would
+            pull a cut into the next face), the stretch grown to where the tip was off the joined face
+            (:func:`_off_face`), and the cuts placed once more on ``final(off)``.  Returns (that placement,
+            (first sample, end sample) of the stretch)."""
+            bounds = [0, *cuts, N]
+            off[bounds[k]:bounds[k + 1]] = True
+            out = [c for i, c in enumerate(cls) if i != k]
+            _, fa, cu, _, _ = placed(out, on_surface(off))
+            a, b = _off_face(path, [0, *cu, N], fa, bounds[k], bounds[k + 1], off,
+                             max(3.0 * noise * math.sqrt(w2), resolution))
+            return placed(out, final(off)), (a, b)
+
         def completion(cls: list[int], cuts: list[int], k: int) -> list[int] | None:
             """The classes ``cls`` (cut at ``cuts``) with the face(s) that bring segment ``k`` back to its
             neighbours' line inserted (a bump's or hole's other flank, with or without a top), when the best such
@@ -1147,12 +1172,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             segment charged the penalty, and the excursion's samples charged as outliers spread evenly over its
             height (``2 ln(H / (u sqrt(2 pi)))`` each against a sample on a face, u the misfit unit) plus one
             penalty.  ``None``: the excursion (also when no mode turns back, as on a ledge)."""
-            unit = dataclasses.replace(on_surface(off), scale=1.0 / misfit_unit**2)
             a, x = all_angles[cls[k - 1]], all_angles[cls[k]]
+            back = [y for y in range(len(all_angles)) if (all_angles[y] - a) * (x - a) < 0]
+            if not back:
+                return None
+            unit = in_misfit_units(off)
             best, best_j = None, math.inf
-            for y in range(len(all_angles)):
-                if (all_angles[y] - a) * (x - a) >= 0:
-                    continue
+            for y in back:
                 for ins in ([y], [cls[k - 1], y]):
                     cand = placed(cls[:k + 1] + ins + cls[k + 1:], unit)
                     if not _consistent(path, [0, *cand[2], N], cand[1], N, g, end_g, off):
@@ -1163,18 +1189,11 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             if best is None:
                 return None
             trial = off.copy()
-            bounds = [0, *cuts, N]
-            trial[bounds[k]:bounds[k + 1]] = True
-            out = [c for i, c in enumerate(cls) if i != k]
-            _, fa, cu, _, _ = placed(out, on_surface(trial))
-            a_t, b_t = _off_face(path, [0, *cu, N], fa, bounds[k], bounds[k + 1], trial,
-                                 max(3.0 * noise * math.sqrt(w2), resolution))
-            exc = placed(out, dataclasses.replace(on_surface(trial), scale=1.0 / misfit_unit**2))
+            exc, (a_t, b_t) = left_out(cls, cuts, k, trial, in_misfit_units)
             j_seg = int(np.searchsorted(exc[2], a_t, side="right"))
             nrm = np.array([-math.sin(exc[1][j_seg]), math.cos(exc[1][j_seg])])
             lo, hi = ([0, *exc[2], N][j_seg], [0, *exc[2], N][j_seg + 1])
-            face = path[lo:hi][~trial[lo:hi]]
-            c_line = _fit_line(face if face.shape[0] >= 2 else path[lo:hi], exc[1][j_seg])[1]
+            c_line = _fit_face(path[lo:hi], trial[lo:hi], exc[1][j_seg])[0][1]
             height = float(np.max(path[a_t:b_t] @ nrm - c_line))
             per = max(0.0, 2.0 * math.log(max(height, 1e-12) / (misfit_unit * math.sqrt(2.0 * math.pi))))
             j_exc = exc[3] + pen * (len(exc[0]) + 1) + per * (b_t - a_t)
@@ -1205,16 +1224,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             if completed is not None:  # consistent, so no segment of it is one to take out: the loop ends
                 cls, fit_angles, cuts, cost, labels = placed(completed, on_surface(off))
                 continue
-            a_k, b_k = ([0, *cuts, N][k], [0, *cuts, N][k + 1])
-            off[a_k:b_k] = True
-            cls = [c for i, c in enumerate(cls) if i != k]
-            # the cuts placed again with the samples off the surface charged as excluded ones wherever they
-            # fall (counted, they would pull a cut into the next face); once more when the stretch has grown
-            cls, fit_angles, cuts, cost, labels = placed(cls, on_surface(off))
-            a_k, b_k = _off_face(path, [0, *cuts, N], fit_angles, a_k, b_k, off,
-                                 max(3.0 * noise * math.sqrt(w2), resolution))
+            (cls, fit_angles, cuts, cost, labels), (a_k, b_k) = left_out(cls, cuts, k, off)
             excursions.append((float(t[a_k]), float(t[b_k - 1])))
-            cls, fit_angles, cuts, cost, labels = placed(cls, on_surface(off))
         bic = cost + pen * len(labels)
         trans, unseen = None, []
 
@@ -1225,11 +1236,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     for k in range(len(labels)):
         a, b = bounds[k], bounds[k + 1]
         lo, hi = (int(x) for x in _fit_bounds(a, b, N, g, end_g))
-        on = path[lo:hi][~off[lo:hi]]
-        if on.shape[0] < 2:  # a fit window all off the surface (the cuts placed again around an excursion)
-            on = path[lo:hi]
-        ang, c_off, cen, d, ss = _fit_line(on, fit_angles[k])
-        m = on.shape[0]
+        (ang, c_off, cen, d, ss), m = _fit_face(path[lo:hi], off[lo:hi], fit_angles[k])
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
         if fit_angles[k] is not None:
             # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's
