@@ -482,6 +482,15 @@ def test_follow_bag_errors_name_bag_topic_and_message(tmp_path, ledge):
     (tmp_path / "junk.db3").write_bytes(b"this is not sqlite, " * 100)
     with pytest.raises(TraceError, match=r"junk\.db3: not a ROS 2 sqlite3 bag"):
         list(follow_bag(tmp_path / "junk.db3", ledge.robot))
+    # an uncompressed chunk whose one record says it is longer than the chunk
+    from featloc.io.rosbag import MCAP_MAGIC
+
+    inner = bytes([0x05]) + (100).to_bytes(8, "little") + b"abc"
+    chunk = (bytes(16) + len(inner).to_bytes(8, "little") + bytes(4) + (0).to_bytes(4, "little")
+             + len(inner).to_bytes(8, "little") + inner)
+    (tmp_path / "cut.mcap").write_bytes(MCAP_MAGIC + bytes([0x06]) + len(chunk).to_bytes(8, "little") + chunk)
+    with pytest.raises(TraceError, match=r"cut\.mcap: corrupt MCAP chunk \(a record runs past its end\)"):
+        list(follow_bag(tmp_path / "cut.mcap", ledge.robot))
 
 
 def test_follow_trace_waits_for_a_bag_folder_and_its_storage_file(tmp_path, ledge, ledge_samples):

@@ -49,6 +49,11 @@ if TYPE_CHECKING:  # pragma: no cover
 __all__ = ["follow_bag", "follow_csv", "follow_trace", "is_ros2_storage"]
 
 
+def _check_idle_timeout(where: str, idle_timeout: float) -> None:
+    if not (math.isfinite(idle_timeout) and idle_timeout >= 0):
+        raise TraceError(f"{where}: idle timeout must be a duration >= 0 (s), got {idle_timeout!r}")
+
+
 def follow_csv(path: str | Path, robot: Robot | None = None, *, follow: bool = False, idle_timeout: float = 2.0,
                poll: float = 0.005, sleep: Callable[[float], None] = time.sleep,
                clock: Callable[[], float] = time.monotonic) -> Iterator[tuple[float, np.ndarray]]:
@@ -64,8 +69,7 @@ def follow_csv(path: str | Path, robot: Robot | None = None, *, follow: bool = F
     path = Path(path)
     where = str(path)
     expected = tuple(robot.joint_names) if robot is not None else None
-    if not (math.isfinite(idle_timeout) and idle_timeout >= 0):
-        raise TraceError(f"{where}: idle timeout must be a duration >= 0 (s), got {idle_timeout!r}")
+    _check_idle_timeout(where, idle_timeout)
     fh = None
     pending = b""
     line_no = 0
@@ -263,14 +267,13 @@ class _McapStorage(_Storage):
                 raise TraceError(f"{self.path}: not an MCAP file (its first bytes are not the MCAP magic)")
             self.buf, self.magic = self.buf[len(MCAP_MAGIC):], True
         out: list[tuple[str, int, bytes]] = []
-        view, pos = memoryview(self.buf), 0
-        while not self.complete and len(view) - pos >= 9:
-            op, length = view[pos], int.from_bytes(view[pos + 1:pos + 9], "little")
-            if len(view) - pos - 9 < length:
-                break  # the record is still being written
-            self._record(op, bytes(view[pos + 9:pos + 9 + length]), out, wanted)
-            pos += 9 + length
-        self.buf = bytes(view[pos:])
+        pos = 0
+        for op, content, end in _mcap_records(self.buf):  # a record still being written is left for later
+            self._record(op, content, out, wanted)
+            pos = end
+            if self.complete:
+                break
+        self.buf = self.buf[pos:]
         return out
 
     def _record(self, op: int, content: bytes, out: list, wanted: Callable[[str, str], bool]) -> None:
@@ -291,12 +294,12 @@ class _McapStorage(_Storage):
             size = int.from_bytes(content[16:24], "little")
             compression, at = _mcap_string(content, 28)
             n = int.from_bytes(content[at:at + 8], "little")
-            records = self._decompress(content[at + 8:at + 8 + n], compression, size)
-            pos = 0
-            while pos + 9 <= len(records):
-                length = int.from_bytes(records[pos + 1:pos + 9], "little")
-                self._record(records[pos], records[pos + 9:pos + 9 + length], out, wanted)
-                pos += 9 + length
+            records, used = self._decompress(content[at + 8:at + 8 + n], compression, size), 0
+            for sub_op, sub, stop in _mcap_records(records):
+                self._record(sub_op, sub, out, wanted)
+                used = stop
+            if used != len(records):  # a chunk is written whole: a record cut short in it is corruption
+                raise TraceError(f"{self.path}: corrupt MCAP chunk (a record runs past its end)")
         elif op in (0x0F, 0x02):  # DataEnd, Footer: the recorder closed the file
             self.complete = True
 
@@ -324,6 +327,18 @@ class _McapStorage(_Storage):
         return raw
 
 
+def _mcap_records(buf: bytes) -> Iterator[tuple[int, bytes, int]]:
+    """``(opcode, content, end offset)`` of each whole record of ``buf`` (opcode, 8-byte length, content), in
+    order; a record cut short at the end of ``buf`` is not yielded."""
+    view, pos = memoryview(buf), 0
+    while len(view) - pos >= 9:
+        length = int.from_bytes(view[pos + 1:pos + 9], "little")
+        if len(view) - pos - 9 < length:
+            return
+        yield view[pos], bytes(view[pos + 9:pos + 9 + length]), pos + 9 + length
+        pos += 9 + length
+
+
 def _mcap_string(buf: bytes, at: int) -> tuple[str, int]:
     n = int.from_bytes(buf[at:at + 4], "little")
     return bytes(buf[at + 4:at + 4 + n]).decode("utf-8", errors="replace"), at + 4 + n
@@ -343,8 +358,7 @@ def follow_bag(path: str | Path, robot: Robot | None = None, *, topic: str | Non
     naming the bag, the topic and the message, as :func:`featloc.io.rosbag.read_bag`."""
     path = Path(path)
     where = str(path)
-    if not (math.isfinite(idle_timeout) and idle_timeout >= 0):
-        raise TraceError(f"{where}: idle timeout must be a duration >= 0 (s), got {idle_timeout!r}")
+    _check_idle_timeout(where, idle_timeout)
     store = typestore(2)
     folder = path.parent if path.suffix.lower() in ROS2_STORAGE_SUFFIXES else path
     names: tuple[str, ...] | None = tuple(robot.joint_names) if robot is not None else None

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import functools
 import sqlite3
+import time
 from collections.abc import Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -387,8 +388,6 @@ def record_trace(trace: Trace, folder: str | Path, *, realtime: bool = False, to
     """Write ``trace`` to a new ROS 2 bag ``folder`` with :class:`Ros2BagRecorder` (``storage``: ``"sqlite3"`` or
     ``"mcap"``), message by message; with ``realtime`` each message when the wall clock reaches its time, as a
     robot's recorder would.  Returns the folder."""
-    import time
-
     rec = Ros2BagRecorder(folder, trace.joint_names, topic=topic, storage=storage)
     w0, t0 = time.perf_counter(), float(trace.t[0])
     for t, q in zip(trace.t, trace.q, strict=True):
