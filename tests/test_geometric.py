@@ -601,6 +601,29 @@ def test_the_guard_is_that_of_the_turns_found():
     assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])
 
 
+def test_a_face_between_a_turning_back_pair_is_looked_for_with_its_guard():
+    """A MuJoCo trace of the benchmark (``--seed 7``, mm048: the 2R arm, a 4.5 mm tip, noise-free, a 6.9 mm hole
+    bottom between a -31° and a 13° flank).  With no sequence the first fit, with the guard of the largest turn
+    between any two modes (44°, down to up), went from the down flank straight to the up one: that guard, 14
+    samples each side of the cut, hid most of the bottom, and the fit's own turn needs that guard, so the guard
+    loop kept it.  A mode (the flat) lies between that pair's angles: the fit is redone with the guard of the
+    turns left once it is inserted (31°), and kept since its own turns need no more.  The hole is found, with the
+    given sequence's guard and times."""
+    d = Path(__file__).parent / "data" / "mismatch_seed7_mm048"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    truth = json.loads((d / "truth.json").read_text())
+    trace = featloc.read_trace(d / "trace.csv")
+    given = fit_geometry(sc, trace, sequence="scenario")
+    one_pass = fit_geometry(sc.replace(sequence=None), trace, guard_turn="modes")
+    assert [sc.modes[m].angle for m in one_pass.sequence] == [sc.modes[m].angle for m in
+                                                              ("flat", "down", "up", "flat")]
+    found = fit_geometry(sc.replace(sequence=None), trace)
+    assert [sc.modes[m].angle for m in found.sequence] == [sc.modes[m].angle for m in truth["sequence"]]
+    assert found.guard == given.guard < one_pass.guard
+    np.testing.assert_allclose(found.tau, given.tau, atol=1e-9)
+    assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])
+
+
 def test_a_tip_held_still_is_no_face(finger_ledge):
     """The tip rests for 100 ms before it moves (a start from rest), jittering up to 0.5 mm along 30°, the ledge's
     flank angle: a 30° line fits that cluster so much better than the flat that it paid for a segment of its own,

@@ -64,6 +64,7 @@ give no path at all: that is the dynamics' ground (``featloc.relaxation`` / ``fe
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import math
 import time
 from collections.abc import Sequence
@@ -713,6 +714,19 @@ def _largest_turn(angles: Sequence[float], cls: Sequence[int]) -> float:
     return max((abs(angles[c1] - angles[c0]) for c0, c1 in zip(cls[:-1], cls[1:], strict=True)), default=0.0)
 
 
+def _bridged_turn(angles: Sequence[float], cls: Sequence[int]) -> float | None:
+    """Largest turn (rad) of ``cls`` once every adjacent pair that some mode's angle lies strictly between (a
+    bump's up flank straight into its down flank) has that face inserted, the one that leaves the smaller turns;
+    ``None`` when no pair has one."""
+    turns, any_between = [], False
+    for c0, c1 in itertools.pairwise(cls):
+        a0, a1 = angles[c0], angles[c1]
+        inner = [max(abs(y - a0), abs(a1 - y)) for y in angles if min(a0, a1) < y < max(a0, a1)]
+        any_between |= bool(inner)
+        turns.append(min(inner) if inner else abs(a1 - a0))
+    return max(turns) if any_between else None
+
+
 def _slow_resampled(path: np.ndarray) -> np.ndarray:
     """``path`` with its slow stretches resampled by arc length: a sample counts as its step of arc length in
     median steps, at most one, and the path is interpolated at whole counts.  Where the tip is slow (a start
@@ -1125,6 +1139,18 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                 if guards(turn2)[1] <= g_dp2:
                     g, g_dp, pr, pr_select, cuts, cls, cost = g2, g_dp2, pr2, select2, cuts2, cls2, cost2
                 turn = turn2
+            # A pair that turns back (a bump's up flank into its down flank) needs the guard of its whole turn, and
+            # that guard can hide the face between (the top, 14 samples each side of a hole's down-up cut on the
+            # MuJoCo benchmark), so the loop above keeps it.  Where a mode lies between the pair's angles, the fit
+            # is tried once more with the guard of the turns left were it inserted, and kept if its own turns need
+            # no more (docs/geometric.md).
+            bridged = _bridged_turn(all_angles, cls)
+            if guard_turn == "found" and bridged is not None and guards(bridged)[1] < g_dp:
+                g2, g_dp2 = guards(bridged)
+                pr2, select2 = problems(g_dp2)
+                cuts2, cls2, cost2 = _dp_classes(select2, all_angles, pen)
+                if guards(_largest_turn(all_angles, cls2))[1] <= g_dp2:
+                    g, g_dp, pr, pr_select, cuts, cls, cost = g2, g_dp2, pr2, select2, cuts2, cls2, cost2
             fit_angles = [all_angles[c] for c in cls]
             labels = _label_classes(scenario, cls, all_angles, class_names)
         else:
