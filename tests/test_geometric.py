@@ -605,10 +605,10 @@ def test_a_face_between_a_turning_back_pair_is_looked_for_with_its_guard():
     """A MuJoCo trace of the benchmark (``--seed 7``, mm048: the 2R arm, a 4.5 mm tip, noise-free, a 6.9 mm hole
     bottom between a -31° and a 13° flank).  With no sequence the first fit, with the guard of the largest turn
     between any two modes (44°, down to up), went from the down flank straight to the up one: that guard, 14
-    samples each side of the cut, hid most of the bottom, and the fit's own turn needs that guard, so the guard
-    loop kept it.  A mode (the flat) lies between that pair's angles: the fit is redone with the guard of the
-    turns left once it is inserted (31°), and kept since its own turns need no more.  The hole is found, with the
-    given sequence's guard and times."""
+    samples each side of the cut, hid 28 of the bottom's 62 samples, and the fit's own turn needs that guard, so
+    the guard loop kept it.  A mode (the flat) lies between that pair's angles: the fit is redone with the guard
+    of the turns left once it is inserted (31°), and kept since its own turns need no more.  The hole is found,
+    with the given sequence's guard and times."""
     d = Path(__file__).parent / "data" / "mismatch_seed7_mm048"
     sc = featloc.load_scenario(d / "scenario.toml")
     truth = json.loads((d / "truth.json").read_text())

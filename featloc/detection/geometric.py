@@ -1140,10 +1140,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                     g, g_dp, pr, pr_select, cuts, cls, cost = g2, g_dp2, pr2, select2, cuts2, cls2, cost2
                 turn = turn2
             # A pair that turns back (a bump's up flank into its down flank) needs the guard of its whole turn, and
-            # that guard can hide the face between (the top, 14 samples each side of a hole's down-up cut on the
-            # MuJoCo benchmark), so the loop above keeps it.  Where a mode lies between the pair's angles, the fit
-            # is tried once more with the guard of the turns left were it inserted, and kept if its own turns need
-            # no more (docs/geometric.md).
+            # that guard can hide the face between (on the MuJoCo benchmark 14 samples each side of a hole's
+            # down-up cut, 28 of the bottom's 62), so the loop above keeps it.  Where a mode lies between
+            # the pair's angles, the fit is tried once more with the guard of the turns left were it inserted, and
+            # kept if its own turns need no more (docs/geometric.md).
             bridged = _bridged_turn(all_angles, cls)
             if guard_turn == "found" and bridged is not None and guards(bridged)[1] < g_dp:
                 g2, g_dp2 = guards(bridged)
