@@ -3,8 +3,9 @@
 The hot path of a localization is a few thousand small Pinocchio calls per sweep; from Python each costs more in
 glue than in dynamics.  ``cpp/`` ports :mod:`featloc.model.dynamics` (mode vector fields and their first and
 second derivatives), the inner loop of :func:`featloc.model.hybrid.simulate` and the backward sweep and state
-transitions of :func:`featloc.estimation.adjoints.sensitivities` line by line; the Python code remains the reference and
-the fallback, and ``tests/test_native.py`` checks that both agree to rounding.
+transitions of :func:`featloc.estimation.adjoints.sensitivities`, formula by formula (where fewer Pinocchio passes give
+the same quantity, docs/architecture.md lists it); the Python code remains the reference and the fallback, and
+``tests/test_native.py`` checks that both agree to rounding.
 
 The library is compiled at first use with the system's C++ compiler (its translation units in parallel, a line
 on stderr as each starts and ends and at least every ``HEARTBEAT_S`` s), against the headers and libraries that

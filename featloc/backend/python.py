@@ -3,7 +3,7 @@
 Every algorithm that integrates (the hybrid simulation, the linearization along a trajectory, the backward
 psi/Omega sweep, the state transitions) calls one :class:`featloc.backend.base.Backend`; this is the one that
 runs anywhere, with any :class:`~featloc.model.dynamics.ModeDynamics` subclass and any loss.  The native
-backend (:mod:`featloc.backend.native`) ports it line by line and is held to it by ``tests/test_native.py``.
+backend (:mod:`featloc.backend.native`) ports it formula by formula and is held to it by ``tests/test_native.py``.
 """
 
 from __future__ import annotations

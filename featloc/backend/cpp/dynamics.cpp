@@ -56,14 +56,18 @@ void mass_factor(const Robot& r, Work& w, const Vec& q) {
   w.llt.compute(w.Minv);
 }
 
-// The KKT solution (a, lambda) given tau, h, the tip kinematics and M's factor; fills w.a0, w.b, w.a.
-double kkt(const Mode& md, Work& w, const Vec& h, const Vec3& vel, const Vec3& gamma, double s, Vec& Jn) {
+// The KKT solution (a, lambda) given tau, h, the tip kinematics and M's factor; fills w.Jn, w.a0, w.b, w.a.
+// In place in w's buffers: the kernels call it at every RK4 stage, where a heap allocation costs as much as
+// an Eigen product on these sizes.
+double kkt(const Mode& md, Work& w, const Vec& h, const Vec3& vel, const Vec3& gamma, double s) {
   const Vec3 wd = md.nrm - md.mu * s * md.t;
-  Jn = w.J.transpose() * md.nrm;
-  w.a0 = w.llt.solve(w.tau - h);
-  w.b = w.llt.solve(w.J.transpose() * wd);
-  w.denom = Jn.dot(w.b);
-  const double lam = -(md.nrm.dot(gamma) + md.beta * md.nrm.dot(vel) + Jn.dot(w.a0)) / w.denom;
+  w.Jn.noalias() = w.J.transpose() * md.nrm;
+  w.a0 = w.tau - h;
+  w.llt.solveInPlace(w.a0);
+  w.b.noalias() = w.J.transpose() * wd;
+  w.llt.solveInPlace(w.b);
+  w.denom = w.Jn.dot(w.b);
+  const double lam = -(md.nrm.dot(gamma) + md.beta * md.nrm.dot(vel) + w.Jn.dot(w.a0)) / w.denom;
   w.a = w.a0 + lam * w.b;
   return lam;
 }
@@ -80,8 +84,7 @@ void accel(const Robot& r, const Mode& md, Work& w, const Vec& q, const Vec& v, 
   tip_kinematics(r, w, q, v, vel, gamma);
   mass_factor(r, w, q);
   const Vec& h = bias(r, md, w, q, v);
-  Vec Jn;
-  kkt(md, w, h, vel, gamma, std::tanh(md.t.dot(vel) / md.eps), Jn);
+  kkt(md, w, h, vel, gamma, std::tanh(md.t.dot(vel) / md.eps));
 }
 
 // d(J e_j)/dq for every j: the point-velocity derivative for the unit velocity e_j, by one kinematics-derivative
@@ -187,12 +190,24 @@ void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, cons
     return;
   }
   if (!reuse) configuration_terms(r, w, q);
-  Vec3 vel, gamma;
-  tip_kinematics(r, w, q, v, vel, gamma);
+  // One kinematics-derivative pass at zero acceleration gives the tip's Jacobian, velocity and acceleration
+  // drift gamma, and their derivatives.  The classical acceleration J a + gamma is linear in a, so its
+  // derivative in q at a is gamma's plus sum_j a_j d(J e_j)/dq (from configuration_terms) and its derivative in
+  // v is gamma's: the pass need not wait for a, and the KKT solve reads it too (a kinematics pass fewer).
+  const auto& frame = r.model.frames[r.fid];
+  pinocchio::computeForwardKinematicsDerivatives(r.model, w.data, q, v, w.zero);
+  w.J6.setZero();
+  pinocchio::getFrameJacobian(r.model, w.data, r.fid, LWA, w.J6);
+  w.J = w.J6.topRows<3>();
+  const Vec3 vel = pinocchio::getFrameVelocity(r.model, w.data, r.fid, LWA).linear();
+  const Vec3 gamma = pinocchio::getFrameClassicalAcceleration(r.model, w.data, r.fid, LWA).linear();
+  w.v_dq.setZero(); w.a_dq.setZero(); w.a_dv.setZero(); w.a_da.setZero();
+  pinocchio::getPointClassicAccelerationDerivatives(r.model, w.data, frame.parentJoint, frame.placement, LWA,
+                                                    w.v_dq, w.a_dq, w.a_dv, w.a_da);
   const double s = std::tanh(md.t.dot(vel) / md.eps);
   const Vec3 wd = md.nrm - md.mu * s * md.t;
-  Vec Jn;
-  const double lam = kkt(md, w, bias(r, md, w, q, v), vel, gamma, s, Jn);
+  const double lam = kkt(md, w, bias(r, md, w, q, v), vel, gamma, s);
+  for (int j = 0; j < n; ++j) w.a_dq += w.a[j] * w.dJ[j];
   // d(M a + h)/dx at fixed a (gravity-free when compensated: the controller's g cancels it), then the
   // controller and damping
   if (md.gravity) {
@@ -206,30 +221,32 @@ void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, cons
   }
   w.dR_dv.diagonal() += md.gain;
   w.dR_dq.diagonal() += md.kp;
-  // the tip's point classical acceleration and velocity derivatives
-  const auto& frame = r.model.frames[r.fid];
-  pinocchio::computeForwardKinematicsDerivatives(r.model, w.data, q, v, w.a);
-  w.v_dq.setZero(); w.a_dq.setZero(); w.a_dv.setZero(); w.a_da.setZero();
-  pinocchio::getPointClassicAccelerationDerivatives(r.model, w.data, frame.parentJoint, frame.placement, LWA,
-                                                    w.v_dq, w.a_dq, w.a_dv, w.a_da);
   for (int j = 0; j < n; ++j) w.dJTw.row(j) = wd.transpose() * w.dJ[j];  // d(J^T w)/dq at fixed w
-  // friction direction varies with the tangential velocity: dw = -mu s'(v_t) dv_t t
+  // friction direction varies with the tangential velocity: dw = -mu s'(v_t) dv_t t, with dv_t/dv = J^T t
   const double ds = (1.0 - s * s) / md.eps;
-  const Vec dvt_dq = w.v_dq.transpose() * md.t, dvt_dv = w.J.transpose() * md.t;
-  const Vec JTt = w.J.transpose() * md.t;
+  w.dvt_dq.noalias() = w.v_dq.transpose() * md.t;
+  w.JTt.noalias() = w.J.transpose() * md.t;
   const double coef = lam * md.mu * ds;
-  w.dR_dq -= lam * w.dJTw - coef * JTt * dvt_dq.transpose();
-  w.dR_dv += coef * JTt * dvt_dv.transpose();
+  w.dR_dq -= lam * w.dJTw;
+  for (int k = 0; k < n; ++k) {  // the rank-one terms column by column: no temporary
+    w.dR_dq.col(k) += (coef * w.dvt_dq[k]) * w.JTt;
+    w.dR_dv.col(k) += (coef * w.JTt[k]) * w.JTt;
+  }
   // constraint row c = n.(J a + gamma) + beta n.(J v); implicit differentiation by the Schur complement
   w.R.leftCols(n) = w.dR_dq;
   w.R.middleCols(n, n) = w.dR_dv;
   w.R.col(2 * n) = -md.kp.cwiseProduct(qdd);
-  w.dc.head(n) = (w.a_dq + md.beta * w.v_dq).transpose() * md.nrm;
-  w.dc.segment(n, n) = (w.a_dv + md.beta * w.J).transpose() * md.nrm;
+  w.dc.head(n).noalias() = w.a_dq.transpose() * md.nrm;
+  w.dc.head(n).noalias() += md.beta * (w.v_dq.transpose() * md.nrm);
+  w.dc.segment(n, n).noalias() = w.a_dv.transpose() * md.nrm;
+  w.dc.segment(n, n) += md.beta * w.Jn;  // J^T n
   w.dc[2 * n] = 0.0;
   w.MinvR.noalias() = w.Minv * w.R;
-  const Eigen::RowVectorXd coefs = (Jn.transpose() * w.MinvR - w.dc.transpose()) / w.denom;
-  w.sol = w.b * coefs - w.MinvR;
+  w.coefs.noalias() = w.Jn.transpose() * w.MinvR;
+  w.coefs -= w.dc.transpose();
+  w.coefs /= w.denom;
+  w.sol = -w.MinvR;
+  w.sol.noalias() += w.b * w.coefs;
   da_dq = w.sol.leftCols(n);
   da_dv = w.sol.middleCols(n, n);
   da_dt = w.sol.col(2 * n);
@@ -239,8 +256,9 @@ void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, cons
 void linearize_point(const Robot& r, const Mode& md, Work& w, const double* x, const double* qd,
                      const double* qd_dot, double* A, double* ft, Mat& dq, Mat& dv, Vec& dt) {
   const int n = r.n, nx = 2 * n;
-  const Vec q = CMapV(x, n), v = CMapV(x + n, n);
-  accel_jacobians(r, md, w, q, v, qd, qd_dot, dq, dv, dt);
+  w.q = CMapV(x, n);
+  w.v = CMapV(x + n, n);
+  accel_jacobians(r, md, w, w.q, w.v, qd, qd_dot, dq, dv, dt);
   MapR Am(A, nx, nx);
   Am.setZero();
   Am.topRightCorner(n, n).setIdentity();
@@ -270,11 +288,14 @@ void second_derivative(const Robot& r, const Mode& md, Work& w, const double* x,
     const double hk = (central ? fd_step : fd_step * 0.3) * std::max(1.0, std::abs(x[k]));
     xp = CMapV(x, nx);
     xp[k] += hk;
-    accel_jacobians(r, md, w, xp.head(n), xp.tail(n), qd, qd_dot, dqp, dvp, dt, reuse);
+    w.q = xp.head(n);
+    w.v = xp.tail(n);
+    accel_jacobians(r, md, w, w.q, w.v, qd, qd_dot, dqp, dvp, dt, reuse);
     if (central) {
-      Vec xm = CMapV(x, nx);
-      xm[k] -= hk;
-      accel_jacobians(r, md, w, xm.head(n), xm.tail(n), qd, qd_dot, dqm, dvm, dt, reuse);
+      xp[k] = x[k] - hk;
+      w.q = xp.head(n);
+      w.v = xp.tail(n);
+      accel_jacobians(r, md, w, w.q, w.v, qd, qd_dot, dqm, dvm, dt, reuse);
       for (int j = 0; j < n; ++j)
         for (int l = 0; l < n; ++l) {
           T(j, l, k) = (dqp(j, l) - dqm(j, l)) / (2 * hk);
@@ -355,10 +376,12 @@ FL_API int fl_simulate(void* hp, const double* mode, long m, const double* nodes
     const Mode& md = c.md;
     Work& w = c.w;
     MapR Xm(X, m, nx), Fm(F, m, nx);
-    Vec x = CMapV(x0, nx), k1(nx), k2(nx), k3(nx), k4(nx);
+    Vec x = CMapV(x0, nx), k1(nx), k2(nx), k3(nx), k4(nx), x2(nx), x3(nx), x4(nx);
     auto field = [&](const Vec& s, const double* qd, Vec& out) {
-      accel(r, md, w, s.head(n), s.tail(n), qd);
-      out.head(n) = s.tail(n);
+      w.q = s.head(n);
+      w.v = s.tail(n);
+      accel(r, md, w, w.q, w.v, qd);
+      out.head(n) = w.v;
       out.tail(n) = w.a;
     };
     const bool cost = xr_nodes != nullptr;
@@ -369,17 +392,16 @@ FL_API int fl_simulate(void* hp, const double* mode, long m, const double* nodes
       const double hk = nodes[k + 1] - nodes[k];
       const double* qm = qd_mid + k * n;
       field(x, qd_nodes + k * n, k1);
-      const Vec x2 = x + 0.5 * hk * k1;
+      x2 = x + 0.5 * hk * k1;
       field(x2, qm, k2);
-      const Vec x3 = x + 0.5 * hk * k2;
+      x3 = x + 0.5 * hk * k2;
       field(x3, qm, k3);
-      const Vec x4 = x + hk * k3;
+      x4 = x + hk * k3;
       field(x4, qd_nodes + (k + 1) * n, k4);
       if (cost) {
         const CMapV r1(xr_nodes + k * nx, nx), rm(xr_mid + k * nx, nx), r4(xr_nodes + (k + 1) * nx, nx);
-        const Vec e1 = x - r1, e2 = x2 - rm, e3 = x3 - rm, e4 = x4 - r4;
-        const double jk = hk / 12.0 * (Qv.dot(e1.cwiseAbs2()) + 2 * Qv.dot(e2.cwiseAbs2()) +
-                                       2 * Qv.dot(e3.cwiseAbs2()) + Qv.dot(e4.cwiseAbs2()));
+        const double jk = hk / 12.0 * (Qv.dot((x - r1).cwiseAbs2()) + 2 * Qv.dot((x2 - rm).cwiseAbs2()) +
+                                       2 * Qv.dot((x3 - rm).cwiseAbs2()) + Qv.dot((x4 - r4).cwiseAbs2()));
         Jsum += jk;
         if (Jsteps) Jsteps[k] = jk;
       }
