@@ -362,3 +362,41 @@ def test_auto_hessian_ends_on_the_exact_hessian(ledge, ledge_trace):
     pb = res.problem
     exact = sensitivities(pb.system, res.trajectory, pb.reference, pb.loss, True, initial_state=pb.estimate_x0)
     np.testing.assert_allclose(res.hessian, exact.hess, rtol=1e-10, atol=0)
+
+
+def test_auto_hessian_switches_when_tau_and_delta_settle_whatever_x0(ledge, monkeypatch):
+    """"auto" takes the exact Hessian at the first iteration whose Newton step is under AUTO_SWITCH standard
+    errors in every impulse time and impulse, even while a fitted x0 still moves by more: Gauss-Newton approaches
+    x0 linearly (the Section III ledge at sigma = 0.05, seed 0: x0 then still moves by about 4 standard errors)."""
+    import featloc.estimation.solver as solver
+    from featloc.detection.geometric import fit_geometry
+    from featloc.simulation.simulate import simulate_trace
+
+    scn = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
+    trace, _ = simulate_trace(scn, scn.simulation.tau, noise=0.05, seed=0)
+    steps = []  # (max |z| / se over tau and delta, over x0, positive definite) of each Newton step computed
+    newton_step = solver._newton_step
+
+    def recording(H, g, J, dof, threshold, replacement):
+        z, pd, se = newton_step(H, g, J, dof, threshold, replacement)
+        r = np.abs(z) / se if se is not None else np.full(z.size, np.inf)
+        steps.append((float(np.max(r[:n_td[0]])), float(np.max(r[n_td[0]:])), pd))
+        return z, pd, se
+
+    n_td = [0]
+    build = solver.optimize
+
+    def optimize(problem, *args, **kwargs):
+        n_td[0] = problem.n_tau_delta
+        return build(problem, *args, **kwargs)
+
+    monkeypatch.setattr(solver, "_newton_step", recording)
+    monkeypatch.setattr("featloc.estimation.localization.optimize", optimize)
+    res = localize(scn, trace, fit_geometry(scn, trace, sequence="scenario").tau)
+    assert res.converged, res.reason
+    assert res.problem.estimate_x0 and n_td[0] < res.problem.n_params
+    i = res.history["hessian"].index("exact")  # the iteration whose step was the first exact one
+    assert all(td >= solver.AUTO_SWITCH or not pd for td, _, pd in steps[:i]), steps[:i]
+    td, x0, pd = steps[i]  # the Gauss-Newton step that triggered the switch (steps[i + 1] is its exact redo)
+    assert pd and td < solver.AUTO_SWITCH
+    assert x0 > solver.AUTO_SWITCH, "this trace no longer exercises the rule: x0 had settled too"

@@ -70,7 +70,8 @@ def localize(scenario, trace, tau0, delta0=None, *, reference=None, sequence=Non
     ``hessian_model``: ``"exact"`` (Theorems 1-3), ``"gauss-newton"`` (Omega without its ``psi . D1^2 f``
     term, :func:`featloc.estimation.adjoints.sensitivities`: cheaper iterations, more of them, and standard
     errors from that Hessian, the usual least-squares approximation) or ``"auto"`` (default): Gauss-Newton
-    while the Newton step is longer than one standard error, then exact for the last steps and the standard
+    while the Newton step in an impulse time or impulse is longer than one standard error (a fitted x0 does
+    not count: :data:`featloc.estimation.solver.AUTO_SWITCH`), then exact for the last steps and the standard
     errors.  Measured on 54 traces (9 shipped scenarios, noise 0 / 0.005 / 0.02 rad, 2 seeds, tau0 = truth +
     5 ms): 37 % less CPU than "exact", the same iterations (490 against 497), the same errors (median 1.81 ms,
     p95 17.7 against 17.6 ms), converged 52/54 against 48/54.

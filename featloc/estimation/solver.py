@@ -30,7 +30,10 @@ def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float
 
 AUTO_SWITCH = 1.0
 """``hessian_model="auto"`` switches from the Gauss-Newton Omega to the exact Hessian once the Newton step is
-shorter than this many standard errors in every parameter (benchmarks/localize.py (g))."""
+shorter than this many standard errors in every impulse time and impulse (benchmarks/localize.py (g)).  A fitted
+initial state does not hold the switch back: Gauss-Newton approaches it linearly, and on the Section III ledge at
+sigma = 0.05 it crawled there for six iterations at 0.5-3 of its standard errors after tau and delta had settled
+(10 seeds: 105 -> 94 iterations, the same estimates)."""
 
 
 def _newton_step(H: np.ndarray, g: np.ndarray, J: float, dof: int, eig_threshold: float,
@@ -102,8 +105,8 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     if not np.all(np.isfinite(delta0)):
         raise LocalizationError("delta0 contains non-finite values")
     ws = problem.system.workspace(backend)  # one per call tree: it also keeps the first segment's flow
-    # "auto": the Gauss-Newton Omega while the Newton step is more than AUTO_SWITCH standard errors long, then
-    # the exact Hessian for the last Newton steps (and the standard errors at the result)
+    # "auto": the Gauss-Newton Omega while the Newton step in tau or delta is more than AUTO_SWITCH standard
+    # errors long, then the exact Hessian for the last Newton steps (and the standard errors at the result)
     auto = problem.hessian_model == "auto"
     if auto:
         problem = dataclasses.replace(problem, hessian_model="gauss-newton")
@@ -159,8 +162,9 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 hist["method"].append("stalled")
                 break
             z_newton, pd, se = _newton_step(res.hess, g, J, dof, eig_threshold, eig_replacement)
+            # (a fit of x0 alone, with no impulse, switches on x0's step)
             if auto and problem.hessian_model == "gauss-newton" and se is not None and pd and \
-                    float(np.max(np.abs(z_newton) / se)) < AUTO_SWITCH:
+                    float(np.max((np.abs(z_newton) / se)[:problem.n_tau_delta or None])) < AUTO_SWITCH:
                 problem = dataclasses.replace(problem, hessian_model="exact")
                 traj, res = problem.derivatives(p, hessian=True, ws=ws, traj=traj)
                 z_newton, pd, se = _newton_step(res.hess, g, J, dof, eig_threshold, eig_replacement)
