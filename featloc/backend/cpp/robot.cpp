@@ -22,7 +22,7 @@ Work::Work(const Robot& r)
       dJv(3, r.n), Minv(r.n, r.n), dR_dq(r.n, r.n), dR_dv(r.n, r.n), dJTw(r.n, r.n),
       R(r.n, 2 * r.n + 1), MinvR(r.n, 2 * r.n + 1), sol(r.n, 2 * r.n + 1), G(r.n, r.n), dc(2 * r.n + 1),
       ej(Vec::Zero(r.n)), dJ(r.n, Eigen::Matrix<double, 3, Eigen::Dynamic>(3, r.n)), llt(r.n), H(6, r.n, r.n),
-      Jp(3, r.n), q(r.n), v(r.n), Jn(r.n), dvt_dq(r.n), dvt_dv(r.n), JTt(r.n), coefs(2 * r.n + 1) {}
+      Jp(3, r.n), q(r.n), v(r.n), Jn(r.n), dvt_dq(r.n), JTt(r.n), coefs(2 * r.n + 1) {}
 
 Work& work(Handle* h, int t) {
   while (static_cast<int>(h->works.size()) <= t) h->works.emplace_back(h->robot);

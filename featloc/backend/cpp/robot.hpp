@@ -42,9 +42,9 @@ struct Work {
   Eigen::LLT<Mat> llt;
   pinocchio::Data::Tensor3x H;
   Eigen::Matrix<double, 3, Eigen::Dynamic> Jp;
-  // accel_jacobians' temporaries, here so that a call allocates nothing: the state, the KKT's Jn and the
-  // friction-direction terms, and the Schur complement's row
-  Vec q, v, Jn, dvt_dq, dvt_dv, JTt;
+  // the kernels' temporaries, here so that a call allocates nothing: the state (q, v) a kernel passes on, the
+  // KKT's Jn, accel_jacobians' friction-direction terms and its Schur complement's row
+  Vec q, v, Jn, dvt_dq, JTt;
   Eigen::RowVectorXd coefs;
   double denom = 1.0;
   explicit Work(const Robot& r);  // robot.cpp
