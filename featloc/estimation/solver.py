@@ -32,7 +32,7 @@ AUTO_SWITCH = 1.0
 """``hessian_model="auto"`` switches from the Gauss-Newton Omega to the exact Hessian once the Newton step is
 shorter than this many standard errors in every impulse time and impulse (benchmarks/localize.py (g)).  A fitted
 initial state does not hold the switch back: Gauss-Newton approaches it linearly, and on the Section III ledge at
-sigma = 0.05 it crawled there for six iterations at 0.5-3 of its standard errors after tau and delta had settled
+sigma = 0.05 it crawled there for six iterations at 1-4 of its standard errors after tau and delta had settled
 (10 seeds: 105 -> 94 iterations, the same estimates)."""
 
 
