@@ -37,16 +37,22 @@ const Vec& bias(const Robot& r, const Mode& md, Work& w, const Vec& q, const Vec
                     : pinocchio::nonLinearEffects(r.model, w.data, q, v);
 }
 
-// Tip Jacobian, velocity and classical-acceleration drift at (q, v) (dynamics.py: _solve's first lines), from one
-// kinematics pass: the joint Jacobians reuse its placements.
-void tip_kinematics(const Robot& r, Work& w, const Vec& q, const Vec& v, Vec3& vel, Vec3& gamma) {
-  pinocchio::forwardKinematics(r.model, w.data, q, v, w.zero);
-  pinocchio::computeJointJacobians(r.model, w.data);
+// The tip's Jacobian (into w.J), velocity and classical-acceleration drift, read from a kinematics pass at zero
+// acceleration that left w.data's placements, joint Jacobians, velocities and accelerations.
+void tip_quantities(const Robot& r, Work& w, Vec3& vel, Vec3& gamma) {
   w.J6.setZero();
   pinocchio::getFrameJacobian(r.model, w.data, r.fid, LWA, w.J6);
   w.J = w.J6.topRows<3>();
   vel = pinocchio::getFrameVelocity(r.model, w.data, r.fid, LWA).linear();
   gamma = pinocchio::getFrameClassicalAcceleration(r.model, w.data, r.fid, LWA).linear();
+}
+
+// Tip Jacobian, velocity and classical-acceleration drift at (q, v) (dynamics.py: _solve's first lines), from one
+// kinematics pass: the joint Jacobians reuse its placements.
+void tip_kinematics(const Robot& r, Work& w, const Vec& q, const Vec& v, Vec3& vel, Vec3& gamma) {
+  pinocchio::forwardKinematics(r.model, w.data, q, v, w.zero);
+  pinocchio::computeJointJacobians(r.model, w.data);
+  tip_quantities(r, w, vel, gamma);
 }
 
 // M(q)^-1 through the Cholesky factor of CRBA's M (n is small: the solves cost less than a second ABA).
@@ -196,11 +202,8 @@ void accel_jacobians(const Robot& r, const Mode& md, Work& w, const Vec& q, cons
   // v is gamma's: the pass need not wait for a, and the KKT solve reads it too (a kinematics pass fewer).
   const auto& frame = r.model.frames[r.fid];
   pinocchio::computeForwardKinematicsDerivatives(r.model, w.data, q, v, w.zero);
-  w.J6.setZero();
-  pinocchio::getFrameJacobian(r.model, w.data, r.fid, LWA, w.J6);
-  w.J = w.J6.topRows<3>();
-  const Vec3 vel = pinocchio::getFrameVelocity(r.model, w.data, r.fid, LWA).linear();
-  const Vec3 gamma = pinocchio::getFrameClassicalAcceleration(r.model, w.data, r.fid, LWA).linear();
+  Vec3 vel, gamma;
+  tip_quantities(r, w, vel, gamma);
   w.v_dq.setZero(); w.a_dq.setZero(); w.a_dv.setZero(); w.a_da.setZero();
   pinocchio::getPointClassicAccelerationDerivatives(r.model, w.data, frame.parentJoint, frame.placement, LWA,
                                                     w.v_dq, w.a_dq, w.a_dv, w.a_da);
