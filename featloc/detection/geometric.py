@@ -1129,22 +1129,21 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             # guard than it had (the guard a given sequence of those segments gets); the last such fit is kept.
             # One segment has no inner end, so no guard.
             def refit(turn: float):
-                """The segments chosen with the guard of ``turn``: (g, g_dp, pr, pr_select, cuts, cls, cost) and
-                whether the fit's own turns need no more guard than that."""
+                """The segments chosen with the guard of ``turn``: (g, g_dp, pr, pr_select, cuts, cls, cost), the
+                largest turn of that fit, and whether that turn needs no more guard than it had."""
                 g2, g_dp2 = guards(turn)
                 pr2, select2 = problems(g_dp2)
                 cuts2, cls2, cost2 = _dp_classes(select2, all_angles, pen)
-                own = guards(_largest_turn(all_angles, cls2))[1] <= g_dp2
-                return (g2, g_dp2, pr2, select2, cuts2, cls2, cost2), own
+                turn2 = _largest_turn(all_angles, cls2)
+                return (g2, g_dp2, pr2, select2, cuts2, cls2, cost2), turn2, guards(turn2)[1] <= g_dp2
 
             tried = {dtheta}
             turn = _largest_turn(all_angles, cls)
             while guard_turn == "found" and len(cls) > 1 and turn not in tried and guards(turn)[1] < g_dp:
                 tried.add(turn)
-                state, own = refit(turn)
+                state, turn, own = refit(turn)
                 if own:
                     g, g_dp, pr, pr_select, cuts, cls, cost = state
-                turn = _largest_turn(all_angles, state[5])
             # A pair that turns back (a bump's up flank into its down flank) needs the guard of its whole turn, and
             # that guard can hide the face between (on the MuJoCo benchmark 14 samples each side of a hole's
             # down-up cut, 28 of the bottom's 62), so the loop above keeps it.  Where a mode lies between
@@ -1152,7 +1151,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             # kept if its own turns need no more (docs/geometric.md).
             bridged = _bridged_turn(all_angles, cls)
             if guard_turn == "found" and bridged is not None and guards(bridged)[1] < g_dp:
-                state, own = refit(bridged)
+                state, _, own = refit(bridged)
                 if own:
                     g, g_dp, pr, pr_select, cuts, cls, cost = state
             fit_angles = [all_angles[c] for c in cls]
