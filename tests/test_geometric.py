@@ -589,7 +589,14 @@ def test_the_guard_is_that_of_the_turns_found():
     to up), 48 samples at each inner end: the flat's end guard took in the whole down flank and the up flank's
     start guard the bottom, so the hole counted as one 36° step.  The fit is redone with the guard of the turns
     found, until its own turns need no longer one: then the hole is found, as when its sequence is given."""
-    d = Path(__file__).parent / "data" / "mismatch_seed0_mm028"
+    _found_as_given("mismatch_seed0_mm028")
+
+
+def _found_as_given(case: str):
+    """A MuJoCo trace of tests/data fitted with no sequence: it must find the true sequence (by angle), with the
+    guard and times the given sequence gets, and those within 3 ms of the truth.  Returns (scenario, trace, given
+    fit, found fit)."""
+    d = Path(__file__).parent / "data" / case
     sc = featloc.load_scenario(d / "scenario.toml")
     truth = json.loads((d / "truth.json").read_text())
     trace = featloc.read_trace(d / "trace.csv")
@@ -599,6 +606,7 @@ def test_the_guard_is_that_of_the_turns_found():
     assert found.guard == given.guard
     np.testing.assert_allclose(found.tau, given.tau, atol=1e-9)
     assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])
+    return sc, trace, given, found
 
 
 def test_a_face_between_a_turning_back_pair_is_looked_for_with_its_guard():
@@ -609,19 +617,11 @@ def test_a_face_between_a_turning_back_pair_is_looked_for_with_its_guard():
     the guard loop kept it.  A mode (the flat) lies between that pair's angles: the fit is redone with the guard
     of the turns left once it is inserted (31°), and kept since its own turns need no more.  The hole is found,
     with the given sequence's guard and times."""
-    d = Path(__file__).parent / "data" / "mismatch_seed7_mm048"
-    sc = featloc.load_scenario(d / "scenario.toml")
-    truth = json.loads((d / "truth.json").read_text())
-    trace = featloc.read_trace(d / "trace.csv")
-    given = fit_geometry(sc, trace, sequence="scenario")
+    sc, trace, given, found = _found_as_given("mismatch_seed7_mm048")
     one_pass = fit_geometry(sc.replace(sequence=None), trace, guard_turn="modes")
     assert [sc.modes[m].angle for m in one_pass.sequence] == [sc.modes[m].angle for m in
                                                               ("flat", "down", "up", "flat")]
-    found = fit_geometry(sc.replace(sequence=None), trace)
-    assert [sc.modes[m].angle for m in found.sequence] == [sc.modes[m].angle for m in truth["sequence"]]
-    assert found.guard == given.guard < one_pass.guard
-    np.testing.assert_allclose(found.tau, given.tau, atol=1e-9)
-    assert np.all(np.abs(found.tau - np.array(truth["tau"])) < 3e-3), found.tau - np.array(truth["tau"])
+    assert found.guard < one_pass.guard
 
 
 def test_a_tip_held_still_is_no_face(finger_ledge):

@@ -374,29 +374,22 @@ def test_auto_hessian_switches_when_tau_and_delta_settle_whatever_x0(ledge, monk
 
     scn = ledge.replace(measurement=MeasurementSpec(smoothing_sigma=5.0))
     trace, _ = simulate_trace(scn, scn.simulation.tau, noise=0.05, seed=0)
-    steps = []  # (max |z| / se over tau and delta, over x0, positive definite) of each Newton step computed
+    steps = []  # (|z| / se per parameter, positive definite) of each Newton step computed
     newton_step = solver._newton_step
 
     def recording(H, g, J, dof, threshold, replacement):
         z, pd, se = newton_step(H, g, J, dof, threshold, replacement)
-        r = np.abs(z) / se if se is not None else np.full(z.size, np.inf)
-        steps.append((float(np.max(r[:n_td[0]])), float(np.max(r[n_td[0]:])), pd))
+        steps.append((np.abs(z) / se if se is not None else np.full(z.size, np.inf), pd))
         return z, pd, se
 
-    n_td = [0]
-    build = solver.optimize
-
-    def optimize(problem, *args, **kwargs):
-        n_td[0] = problem.n_tau_delta
-        return build(problem, *args, **kwargs)
-
     monkeypatch.setattr(solver, "_newton_step", recording)
-    monkeypatch.setattr("featloc.estimation.localization.optimize", optimize)
     res = localize(scn, trace, fit_geometry(scn, trace, sequence="scenario").tau)
     assert res.converged, res.reason
-    assert res.problem.estimate_x0 and n_td[0] < res.problem.n_params
+    n_td = res.problem.n_tau_delta
+    assert res.problem.estimate_x0 and n_td < res.problem.n_params
     i = res.history["hessian"].index("exact")  # the iteration whose step was the first exact one
-    assert all(td >= solver.AUTO_SWITCH or not pd for td, _, pd in steps[:i]), steps[:i]
-    td, x0, pd = steps[i]  # the Gauss-Newton step that triggered the switch (steps[i + 1] is its exact redo)
+    assert all(np.max(r[:n_td]) >= solver.AUTO_SWITCH or not pd for r, pd in steps[:i]), steps[:i]
+    r, pd = steps[i]  # the Gauss-Newton step that triggered the switch (steps[i + 1] is its exact redo)
+    td, x0 = np.max(r[:n_td]), np.max(r[n_td:])
     assert pd and td < solver.AUTO_SWITCH
     assert x0 > solver.AUTO_SWITCH, "this trace no longer exercises the rule: x0 had settled too"
