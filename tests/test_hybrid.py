@@ -57,3 +57,31 @@ def test_rk4_converges_at_fourth_order(ledge, ledge_trace):
     e4 = np.linalg.norm(ends[2] - ends[-1])
     assert e1 / e2 > 10 and e2 / e4 > 10  # ~16 for a 4th-order method
     assert system.n_impulses == 2
+
+
+def test_simulate_many_on_the_python_path_runs_in_the_callers_thread(ledge, ledge_trace, monkeypatch):
+    """The Python path holds the GIL, so simulate_many runs its cases one by one in the caller's thread (no
+    pool), each what a lone simulate gives, a rejected case's exception in its place."""
+    import threading
+
+    from featloc.model import hybrid
+
+    trace, truth = ledge_trace
+    system = hybrid_system(ledge, ledge.sequence)
+    grid = trace.t[:121]
+    cases = [(np.array([0.05, 0.09]), None), (np.array([0.09, 0.05]), None), (np.array([0.06, 0.1]), truth.delta)]
+    lone, seen = hybrid.simulate, set()
+
+    def recorded(*args, **kwargs):
+        seen.add(threading.get_ident())
+        return lone(*args, **kwargs)
+
+    monkeypatch.setenv("FEATLOC_THREADS", "2")
+    monkeypatch.setattr(hybrid, "simulate", recorded)
+    out = hybrid.simulate_many(system, truth.x0, cases, grid, backend="python")
+    assert seen == {threading.get_ident()}
+    assert isinstance(out[1], ValueError)
+    for i in (0, 2):
+        want = lone(system, truth.x0, cases[i][0], cases[i][1], grid, ws=system.workspace("python"))
+        assert np.array_equal(out[i].segments[-1].x, want.segments[-1].x)
+        assert np.array_equal(out[i].x_plus, want.x_plus)

@@ -168,6 +168,39 @@ def test_first_segment_reuse_is_exact(problem_pair):
     assert pbx.trajectory(q, ws).cost != pb.trajectory(p, ws).cost
 
 
+def test_simulate_many_is_each_lone_simulation_on_two_threads(problem_pair, monkeypatch):
+    """Independent simulations spread over two threads (the first guesses of detection): each result is what a
+    lone simulate in a fresh workspace gives, bit for bit, in the order asked, with a rejected case's exception
+    in its place, and both threads ran some."""
+    import threading
+
+    from featloc.model import hybrid
+
+    pb, p = problem_pair
+    tau, delta = pb.split(p)
+    cases = [(tau + d, None) for d in (0.0, 0.003, -0.012, 0.021, 0.0004)] + [(tau, delta), (tau[::-1], None),
+                                                                                (tau + 0.006, delta * 0.9)]
+    lone = hybrid.simulate
+    threads = set()
+
+    def recorded(*args, **kwargs):
+        threads.add(threading.get_ident())
+        return lone(*args, **kwargs)
+
+    monkeypatch.setenv("FEATLOC_THREADS", "2")
+    monkeypatch.setattr(hybrid, "simulate", recorded)
+    out = hybrid.simulate_many(pb.system, pb.x0, cases, pb.grid, pb.reference, pb.loss)
+    assert len(threads) == 2 and len(out) == len(cases)
+    for (t, d), got in zip(cases, out, strict=True):
+        if np.any(np.diff(t) <= 0):
+            assert isinstance(got, ValueError) and "strictly increasing" in str(got)
+            continue
+        want = lone(pb.system, pb.x0, t, d, pb.grid, pb.reference, pb.loss, pb.system.workspace())
+        assert got.cost == want.cost and np.array_equal(got.delta, want.delta)
+        for sa, sb in zip(got.segments, want.segments, strict=True):
+            assert np.array_equal(sa.x, sb.x) and np.array_equal(sa.t, sb.t)
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("accurate", [False, True])
 def test_gradient_and_hessian_match_python(problem_pair, monkeypatch, accurate):

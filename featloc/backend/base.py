@@ -19,6 +19,11 @@ class Backend(Protocol):
 
     name: str
 
+    def concurrency(self) -> int:
+        """How many independent simulations are worth running at once, each on a thread and workspace of its own
+        (:func:`featloc.model.hybrid.simulate_many`): the kernels release the GIL, the Python path holds it."""
+        ...
+
     def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True
               ) -> tuple[np.ndarray, np.ndarray | None]:
         """The vector field f and (when ``derivatives``) D1f at one state (the relaxation's Heun steps)."""

@@ -562,6 +562,10 @@ class NativeBackend:
 
     name = "native"
 
+    def concurrency(self) -> int:
+        """:func:`threads`: a simulation runs in the kernels with the GIL released, so threads overlap."""
+        return threads()
+
     def __init__(self, lib, robot) -> None:
         self.lib = lib
         self.robot = NativeRobot(lib, robot)

@@ -23,6 +23,10 @@ class PythonBackend:
 
     name = "python"
 
+    def concurrency(self) -> int:
+        """1: the Python path holds the GIL, so threads would only take turns."""
+        return 1
+
     def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True):
         """``(f, A)`` at one state: the vector field and, when ``derivatives``, D1f (else None)."""
         if not derivatives:

@@ -9,6 +9,7 @@ carries the same 4th-order accuracy as the trajectory and the adjoint derivative
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -189,6 +190,44 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     deltas = np.empty((K, system.impulse.m)) if plastic else delta
     J = _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments, ws)
     return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
+
+
+def simulate_many(system: HybridSystem, x0: np.ndarray, cases, grid: np.ndarray, reference=None,
+                  weights: np.ndarray | Loss | None = None, backend: str | None = None
+                  ) -> list[HybridTrajectory | ValueError | FloatingPointError]:
+    """:func:`simulate` of independent ``cases``, each a ``(tau, delta)`` pair (``delta`` None: plastic impacts),
+    spread over the backend's threads (:meth:`featloc.backend.base.Backend.concurrency`), each thread with a
+    workspace of its own.  The results are in the order of ``cases`` and each is what a lone :func:`simulate`
+    gives, bit for bit; a case it rejects gives that exception in its place (``ValueError``: times out of order
+    or outside the horizon; ``FloatingPointError``: the trajectory diverged).
+
+    Why: the first guesses of detection are scored by one simulation each, dozens to hundreds per trace, and the
+    kernels run a simulation with the GIL released (``featloc detect`` on the MuJoCo friction traces)."""
+    cases = list(cases)
+    first = system.workspace(backend)
+    n = max(1, min(backend_of(first.dynamics).concurrency(), len(cases)))
+
+    def run(ws: HybridWorkspace, share: range) -> list:
+        out = []
+        for i in share:
+            tau, delta = cases[i]
+            try:
+                out.append(simulate(system, x0, tau, delta, grid, reference, weights, ws))
+            except (ValueError, FloatingPointError) as exc:
+                out.append(exc)
+        return out
+
+    if n == 1:
+        return run(first, range(len(cases)))
+    shares = [range(t, len(cases), n) for t in range(n)]
+    spaces = [first] + [system.workspace(backend) for _ in range(n - 1)]
+    with ThreadPoolExecutor(n) as pool:
+        parts = list(pool.map(run, spaces, shares))
+    results: list = [None] * len(cases)
+    for share, part in zip(shares, parts, strict=True):
+        for i, r in zip(share, part, strict=True):
+            results[i] = r
+    return results
 
 
 def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments,
