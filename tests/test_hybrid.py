@@ -78,7 +78,7 @@ def test_simulate_many_on_the_python_path_runs_in_the_callers_thread(ledge, ledg
 
     monkeypatch.setenv("FEATLOC_THREADS", "2")
     monkeypatch.setattr(hybrid, "simulate", recorded)
-    out = hybrid.simulate_many(system, truth.x0, cases, grid, backend="python")
+    out = hybrid.simulate_many(system, [(truth.x0, t, d) for t, d in cases], grid, backend="python")
     assert seen == {threading.get_ident()}
     assert isinstance(out[1], ValueError)
     for i in (0, 2):

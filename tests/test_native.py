@@ -189,7 +189,7 @@ def test_simulate_many_is_each_lone_simulation_on_two_threads(problem_pair, monk
 
     monkeypatch.setenv("FEATLOC_THREADS", "2")
     monkeypatch.setattr(hybrid, "simulate", recorded)
-    out = hybrid.simulate_many(pb.system, pb.x0, cases, pb.grid, pb.reference, pb.loss)
+    out = hybrid.simulate_many(pb.system, [(pb.x0, t, d) for t, d in cases], pb.grid, pb.reference, pb.loss)
     assert len(threads) == 2 and len(out) == len(cases)
     for (t, d), got in zip(cases, out, strict=True):
         if np.any(np.diff(t) <= 0):

@@ -328,7 +328,7 @@ def start_costs(scenario, reference, sequence, starts: dict) -> dict[str, tuple[
             feasible[name] = tau
     # one workspace per thread for all guesses: the robot is loaded into the kernels once, and the cached flow of
     # the first mode serves every guess of the same tau_1 (bit for bit)
-    trajs = simulate_many(problem.system, problem.x0, [(tau, None) for tau in feasible.values()], problem.grid,
+    trajs = simulate_many(problem.system, [(problem.x0, tau, None) for tau in feasible.values()], problem.grid,
                           problem.reference, problem.weights)
     out = {}
     for (name, tau), traj in zip(feasible.items(), trajs, strict=True):

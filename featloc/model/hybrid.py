@@ -192,25 +192,28 @@ def simulate(system: HybridSystem, x0: np.ndarray, tau, delta, grid: np.ndarray,
     return HybridTrajectory(tau, deltas, segments, float(J), x_minus, x_plus)
 
 
-def simulate_many(system: HybridSystem, x0: np.ndarray, cases, grid: np.ndarray, reference=None,
+def simulate_many(system: HybridSystem, cases, grid: np.ndarray, reference=None,
                   weights: np.ndarray | Loss | None = None, backend: str | None = None
                   ) -> list[HybridTrajectory | ValueError | FloatingPointError]:
-    """:func:`simulate` of independent ``cases``, each a ``(tau, delta)`` pair (``delta`` None: plastic impacts),
-    spread over the backend's threads (:meth:`featloc.backend.base.Backend.concurrency`), each thread with a
+    """:func:`simulate` of independent ``cases``, each an ``(x0, tau, delta)`` triple (``delta`` None: plastic
+    impacts), spread over the backend's threads (:meth:`~featloc.backend.base.Backend.concurrency`), each with a
     workspace of its own.  The results are in the order of ``cases`` and each is what a lone :func:`simulate`
     gives, bit for bit; a case it rejects gives that exception in its place (``ValueError``: times out of order
-    or outside the horizon; ``FloatingPointError``: the trajectory diverged).
+    or outside the horizon; ``FloatingPointError``: it diverged).
 
-    Why: the first guesses of detection are scored by one simulation each, dozens to hundreds per trace, and the
-    kernels run a simulation with the GIL released (``featloc detect`` on the MuJoCo friction traces)."""
+    Why: detection scores its first guesses by one simulation each, dozens to hundreds per trace, and the kernels
+    run a simulation with the GIL released.  (Not the line search's trials: from the cached first-segment flow a
+    trial is short, its Python part then takes turns for the GIL, and a pair of trials took longer than two in
+    turn.)"""
     cases = list(cases)
     first = system.workspace(backend)
     n = max(1, min(backend_of(first.dynamics).concurrency(), len(cases)))
+    spaces = [first] + [system.workspace(backend) for _ in range(n - 1)]
 
     def run(ws: HybridWorkspace, share: range) -> list:
         out = []
         for i in share:
-            tau, delta = cases[i]
+            x0, tau, delta = cases[i]
             try:
                 out.append(simulate(system, x0, tau, delta, grid, reference, weights, ws))
             except (ValueError, FloatingPointError) as exc:
@@ -220,7 +223,6 @@ def simulate_many(system: HybridSystem, x0: np.ndarray, cases, grid: np.ndarray,
     if n == 1:
         return run(first, range(len(cases)))
     shares = [range(t, len(cases), n) for t in range(n)]
-    spaces = [first] + [system.workspace(backend) for _ in range(n - 1)]
     with ThreadPoolExecutor(n) as pool:
         parts = list(pool.map(run, spaces, shares))
     results: list = [None] * len(cases)
