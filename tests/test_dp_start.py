@@ -131,3 +131,22 @@ def test_fit_starts_keeps_the_fit_of_least_cost_and_tries_on_while_it_has_not_co
     result.start, result.start_tau0 = "dynamic programming, refined per feature", np.array([1.0])
     detector._fit_starts(result, fit, None, None, ("x", "y"), starts, None)
     assert fitted == ["dynamic programming", "a"] and result.localization.cost == 0.5
+
+
+def test_dp_start_and_start_costs_on_two_threads_are_what_one_gives(blind_ledge, monkeypatch):
+    """Each switch's flows of the recursion, and the first guesses' simulations, run on the backend's threads,
+    each with a workspace (and its kernels' handle) of its own: the schedule, its cost and every guess's cost are
+    those of one thread, bit for bit."""
+    sc, ref, truth = blind_ledge
+    guesses = {f"+{d}": truth.tau + d for d in (-0.02, -0.004, 0.0, 0.003, 0.011, 0.03)}
+    out = {}
+    for threads in ("1", "2"):
+        monkeypatch.setenv("FEATLOC_THREADS", threads)
+        out[threads] = (dp_start(sc, ref, sc.sequence, step=0.005, min_segment=0.02),
+                        start_costs(sc, ref, sc.sequence, guesses))
+    (c1, t1), g1 = out["1"]
+    (c2, t2), g2 = out["2"]
+    assert c1 == c2 and np.array_equal(t1, t2)
+    assert list(g1) == list(g2) == list(guesses)
+    for name in guesses:
+        assert g1[name][0] == g2[name][0] and np.array_equal(g1[name][2], g2[name][2]), name

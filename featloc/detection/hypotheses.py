@@ -8,6 +8,7 @@ from scipy.signal import find_peaks
 
 from featloc.detection.relaxation import RelaxationResult
 from featloc.detection.results import DetectionError, DetectionResult
+from featloc.util import map_on_threads
 
 
 def mode_segments(t: np.ndarray, weights: np.ndarray, modes, *, smoothing_window: float = 0.01,
@@ -380,6 +381,8 @@ def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segmen
     t0, tf = float(grid[0]), float(grid[-1])
     ws = system.workspace()
     backend = backend_of(ws.dynamics)
+    # a level's flows are independent: one workspace per thread (the kernels release the GIL)
+    spaces = [ws.dynamics] + [system.workspace().dynamics for _ in range(backend.concurrency() - 1)]
     loss = problem.loss
     mids = grid[:-1] + 0.5 * np.diff(grid)
     xr_nodes, xr_mid = np.asarray(reference(grid)), np.asarray(reference(mids))
@@ -390,11 +393,11 @@ def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segmen
     if cand.size < K:
         raise DetectionError(f"dp_start: {cand.size} candidate times for {K} switches on {t0:g} .. {tf:g} s")
 
-    def flow(i: int, a: int, x: np.ndarray, b: int):
+    def flow(i: int, a: int, x: np.ndarray, b: int, dyn=ws.dynamics):
         """Mode i from grid node a (state x) to node b: states at the nodes and the cost to each."""
         steps = np.empty(b - a)
-        X, _, _ = backend.segment(system.modes[i], i, grid[a:b + 1], x, ws.dynamics, xr_nodes[a:b + 1],
-                                  xr_mid[a:b], loss, steps)
+        X, _, _ = backend_of(dyn).segment(system.modes[i], i, grid[a:b + 1], x, dyn, xr_nodes[a:b + 1], xr_mid[a:b],
+                                          loss, steps)  # the workspace's own backend: its kernels' handle
         return X, np.concatenate(([0.0], np.cumsum(steps)))
 
     C = cand.size
@@ -407,31 +410,47 @@ def dp_start(scenario, reference, sequence, *, step: float = DP_STEP, min_segmen
     except FloatingPointError:
         pass
     sep = min_segment - 1e-12
+
+    def switch_flow(dyn, job):
+        """Mode k from its switch at candidate c (the plastic impact first): its cost to the end when it is the
+        last mode, else the states and costs at the later candidates; None when it diverged."""
+        k, c, x_minus, later = job
+        x = system.impulse.apply(x_minus, plastic_impulse(system.modes[k], x_minus, dyn))
+        end = grid.size - 1 if later is None else int(cand[later[-1]])
+        try:
+            X, cum = flow(k, int(cand[c]), x, end, dyn)
+        except FloatingPointError:
+            return None
+        if later is None:
+            return None, cum[-1:]
+        rows = cand[later] - cand[c]
+        return X[rows], cum[rows]
+
     for k in range(1, K + 1):  # the mode between switch k and k+1 is mode k; k == K: the last mode to tf
         last = k == K
         A_next = np.full(C, np.inf)
         X_next = np.full((C, system.nx), np.nan)
         arg = np.full(C, -1)
         room = tf - (K - k + 1) * sep  # the switches after the k-th and the last mode need min_segment each
+        jobs = []  # (k, candidate of switch k, the state just before it, the later candidates it reaches)
         for c in np.flatnonzero(np.isfinite(A) & (tc <= room)):
             later = None if last else np.flatnonzero((np.arange(C) > c) & (tc >= tc[c] + sep))
-            if not last and later.size == 0:
+            if last or later.size:
+                jobs.append((k, int(c), Xm[c], later))
+
+        # the flows on threads, merged in the candidates' order (ties go to the earlier, as one by one)
+        for (_, c, _, later), got in zip(jobs, map_on_threads(switch_flow, jobs, spaces), strict=True):
+            if got is None:
                 continue
-            end = grid.size - 1 if last else int(cand[later[-1]])
-            x = system.impulse.apply(Xm[c], plastic_impulse(system.modes[k], Xm[c], ws.dynamics))
-            try:
-                X, cum = flow(k, int(cand[c]), x, end)
-            except FloatingPointError:
-                continue
+            X_rows, cum = got
             if last:
                 if A[c] + cum[-1] < A_next[0]:
                     A_next[0], arg[0] = A[c] + cum[-1], c
                 continue
-            rows = cand[later] - cand[c]
-            total = A[c] + cum[rows]
+            total = A[c] + cum
             better = total < A_next[later]
             A_next[later[better]] = total[better]
-            X_next[later[better]] = X[rows[better]]
+            X_next[later[better]] = X_rows[better]
             arg[later[better]] = c
         back.append(arg)
         A, Xm = A_next, X_next

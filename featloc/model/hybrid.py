@@ -9,7 +9,6 @@ carries the same 4th-order accuracy as the trajectory and the adjoint derivative
 
 from __future__ import annotations
 
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -17,6 +16,7 @@ import numpy as np
 from featloc.backend.select import backend_of
 from featloc.estimation.loss import Loss, as_loss
 from featloc.model.dynamics import DynamicsWorkspace, ModeDynamics
+from featloc.util import map_on_threads
 
 
 @dataclass(frozen=True, eq=False)
@@ -208,28 +208,15 @@ def simulate_many(system: HybridSystem, cases, grid: np.ndarray, reference=None,
     cases = list(cases)
     first = system.workspace(backend)
     n = max(1, min(backend_of(first.dynamics).concurrency(), len(cases)))
-    spaces = [first] + [system.workspace(backend) for _ in range(n - 1)]
 
-    def run(ws: HybridWorkspace, share: range) -> list:
-        out = []
-        for i in share:
-            x0, tau, delta = cases[i]
-            try:
-                out.append(simulate(system, x0, tau, delta, grid, reference, weights, ws))
-            except (ValueError, FloatingPointError) as exc:
-                out.append(exc)
-        return out
+    def run(ws: HybridWorkspace, case):
+        x0, tau, delta = case
+        try:
+            return simulate(system, x0, tau, delta, grid, reference, weights, ws)
+        except (ValueError, FloatingPointError) as exc:
+            return exc
 
-    if n == 1:
-        return run(first, range(len(cases)))
-    shares = [range(t, len(cases), n) for t in range(n)]
-    with ThreadPoolExecutor(n) as pool:
-        parts = list(pool.map(run, spaces, shares))
-    results: list = [None] * len(cases)
-    for share, part in zip(shares, parts, strict=True):
-        for i, r in zip(share, part, strict=True):
-            results[i] = r
-    return results
+    return map_on_threads(run, cases, [first] + [system.workspace(backend) for _ in range(n - 1)])
 
 
 def _integrate(system, x, bounds, grid, reference, loss, plastic, deltas, x_minus, x_plus, segments,
