@@ -248,33 +248,6 @@ def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_t
     assert np.all(np.isfinite(p)) and info["history"]["cost"][-1] < info["history"]["cost"][0]
 
 
-def test_min_progress_stops_a_fit_whose_last_iterations_moved_the_likelihood_by_less(ledge, ledge_trace):
-    """The rule measures the likelihood ratio dof ln(J_before / J) over the last PROGRESS_WINDOW iterations: with a
-    threshold no progress can reach, the fit stops right after that many iterations, not converged, with the
-    ratio it saw; without the rule the same fit goes on; a threshold that is no ratio is refused."""
-    from featloc.estimation import solver
-    from featloc.estimation.problem import build_problem
-    from featloc.estimation.reference import make_reference
-
-    trace, truth = ledge_trace
-    pb = build_problem(ledge, make_reference(trace, ledge.robot), substeps=1)
-    w = solver.PROGRESS_WINDOW
-    # steepest descent only, from a far start: slow enough to outlast the window
-    opts = dict(steepest_descent_iterations=100, max_iter=w + 3)
-    p, info = solver.optimize(pb, [0.27, 0.35], truth.delta, min_progress=1e12, **opts)
-    J = info["history"]["cost"]
-    assert not info["converged"] and info["iterations"] == w and info["history"]["method"][-1] == "slow"
-    assert J[-1] < J[0] and info["reason"].startswith("no significant progress")
-    dof = int(np.count_nonzero(pb.weights)) * trace.t.size - p.size  # every weighted residual
-    assert f"{dof * np.log(J[0] / J[-1]):.2g} < min_progress" in info["reason"], info["reason"]
-    _, free = solver.optimize(pb, [0.27, 0.35], truth.delta, min_progress=None, **opts)
-    assert free["iterations"] > w and "no significant progress" not in free["reason"]
-    assert free["history"]["cost"][:w + 1] == J
-    for bad in (0.0, -1.0, float("nan"), "1"):
-        with pytest.raises(LocalizationError, match="min_progress"):
-            solver.optimize(pb, [0.27, 0.35], truth.delta, min_progress=bad, max_iter=1)
-
-
 def _stress_case(ledge, seed: int):
     """A trace of the stress study (examples/stress_study.py): sigma = 0.1 rad, smoothed with sigma_G = 5."""
     from featloc.model.scenario import MeasurementSpec

@@ -28,10 +28,6 @@ def modified_hessian(H: np.ndarray, threshold: float = 1e-12, replacement: float
     return (P * lam_star) @ P.T, not bool(np.any(bad))
 
 
-PROGRESS_WINDOW = 10
-"""Iterations over which ``optimize``'s ``min_progress`` rule measures the fit's progress."""
-
-
 AUTO_SWITCH = 1.0
 """``hessian_model="auto"`` switches from the Gauss-Newton Omega to the exact Hessian once the Newton step is
 shorter than this many standard errors in every impulse time and impulse (benchmarks/localize.py (g)).  A fitted
@@ -77,8 +73,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
              eig_threshold: float = 1e-12, eig_replacement: float | str = "abs", max_backtracks: int = 40,
              max_tau_step: float | None = None, max_delta_step: float = 1.0, min_gap: float | None = None,
              stall_iterations: int = 3, stall_rtol: float = 1e-12, step_tol: float | None = 0.01,
-             min_progress: float | None = 1.0, callback=None, backend: str | None = None
-             ) -> tuple[np.ndarray, dict]:
+             callback=None, backend: str | None = None) -> tuple[np.ndarray, dict]:
     """Steepest descent then Newton (Section II-B-2) from ``(tau0, delta0)``.
 
     ``steepest_descent_iterations=None`` chooses automatically at every iteration: the Newton step on the
@@ -95,21 +90,13 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
     data can resolve, while the gradient may sit above ``tol`` at its integration-error floor, where the line
     search would only backtrack (seen on noisy traces: 14-31 simulations per iteration there).  The line search
     also stops halving once the trial step is below ``step_tol`` standard errors in every parameter.  ``None``:
-    the gradient test only, and ``max_backtracks`` halvings.  ``min_progress``: stop, not converged, when the
-    last ``PROGRESS_WINDOW`` iterations lowered J so little that the likelihood ratio ``dof ln(J_before / J)``
-    is below this (a Gaussian fit's -2 log L changes by that much; ``dof`` counts every residual as
-    independent, so the rule errs towards going on): a fit crawling so slowly cannot move the data's evidence,
-    and it had cost up to 60 iterations of 3-20 simulations each (seen with only a robot's base joint measured,
-    where steepest descent crawled at 1e-5 of J per iteration).  ``None``: no such rule.  Returns ``(p, info)``
-    with the history and the last adjoint result.
+    the gradient test only, and ``max_backtracks`` halvings.  Returns ``(p, info)`` with the history and the
+    last adjoint result.
     """
     t0, tf = float(problem.grid[0]), float(problem.grid[-1])
     K = problem.K
     if step_tol is not None and not (isinstance(step_tol, (int, float)) and np.isfinite(step_tol) and step_tol > 0):
         raise LocalizationError(f"step_tol must be a fraction of a standard error > 0, or None, got {step_tol!r}")
-    if min_progress is not None and not (isinstance(min_progress, (int, float)) and np.isfinite(min_progress)
-                                         and min_progress > 0):
-        raise LocalizationError(f"min_progress must be a likelihood ratio > 0, or None, got {min_progress!r}")
     tau0 = check_times(tau0, t0, tf, K)
     delta0 = np.asarray(delta0, float)
     if delta0.shape != (K, problem.m):
@@ -174,16 +161,6 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
                 hist["step"].append(0.0)
                 hist["method"].append("stalled")
                 break
-            if min_progress is not None and len(costs) > PROGRESS_WINDOW:
-                before = costs[-PROGRESS_WINDOW - 1]
-                lr = dof * float(np.log(max(before, 1e-300) / max(J, 1e-300)))
-                if lr < min_progress:
-                    reason = (f"no significant progress: the last {PROGRESS_WINDOW} iterations lowered J by "
-                              f"{(before - J) / max(abs(before), 1e-300):.2g} (relative), a likelihood ratio of "
-                              f"{lr:.2g} < min_progress {min_progress:g} at {dof} residuals, |DJ| = {gn:.3g}")
-                    hist["step"].append(0.0)
-                    hist["method"].append("slow")
-                    break
             z_newton, pd, se = _newton_step(res.hess, g, J, dof, eig_threshold, eig_replacement)
             # (a fit of x0 alone, with no impulse, switches on x0's step)
             if auto and problem.hessian_model == "gauss-newton" and se is not None and pd and \
