@@ -70,6 +70,32 @@ def test_point_quantities_match_python(lib, ledge, gravity):
                 assert Tn.shape == (n, 2 * n, 2 * n)
 
 
+def test_point_without_second_derivatives_reuses_its_buffers_and_gives_the_same_numbers(lib, ledge):
+    """point() without D1^2 a runs on buffers and a mode-parameter pointer it made once (the relaxation calls it at
+    every Heun stage): f, D1f and D2f are those of the path that allocates, bit for bit, every result is a copy
+    the next call leaves alone, and a caller's parameters are read afresh (an array it writes into, a list)."""
+    t = 0.17
+    modes = _modes(ledge, True)
+    native = _native.NativeRobot(lib, ledge.robot)
+    backend = _native.NativeBackend(lib, ledge.robot)
+    qd, qd_dot = desired_arrays(modes[0].controller.desired, np.array([t]))
+    x1, x2 = _states(ledge, 2, seed=7)
+    for md in modes:
+        params = md.native_params()
+        f, A, ft, _ = native.point(params, x1, qd[0], qd_dot[0])
+        f2, A2, ft2, T = native.point(params, x1, qd[0], qd_dot[0], second=True, fd_step=md.fd_step)
+        assert np.array_equal(f, f2) and np.array_equal(A, A2) and np.array_equal(ft, ft2) and T is not None
+        g, _, _, _ = native.point(params, x2, qd[0], qd_dot[0], derivatives=False)
+        assert np.array_equal(f, f2) and not np.array_equal(f, g)  # the first result was not overwritten
+        assert np.array_equal(g, native.point(list(params), x2, qd[0], qd_dot[0], derivatives=False)[0])
+        assert np.array_equal(backend.point(md, x1, t, md.workspace())[1], A)  # its cached parameters
+    md = modes[0]
+    params = md.native_params()
+    base = native.point(params, x1, qd[0], qd_dot[0])[0]
+    params[-1] *= 3.0  # a caller's array written into between calls: a velocity gain, which moves f
+    assert not np.array_equal(native.point(params, x1, qd[0], qd_dot[0])[0], base)
+
+
 def test_native_derivatives_match_finite_differences(lib, ledge):
     """The native D1f and D2f against central differences of the native f, D1^2 a against those of its D1f."""
     native = _native.NativeRobot(lib, ledge.robot)

@@ -472,6 +472,13 @@ class NativeRobot:
         # pass-per-joint form), 2: that form itself
         self.hessian_form = int(lib.fl_robot_hessian_form(handle))
         self._finalizer = weakref.finalize(self, lib.fl_robot_free, handle)
+        # point()'s arguments and results in buffers whose pointers are made once: the relaxation calls it at
+        # every Heun stage of every mode, and converting its eight arrays cost several times the kernel's 4 us
+        n, nx = self.nv, 2 * self.nv
+        self._pt = {"x": np.empty(nx), "qd": np.empty(n), "qd_dot": np.empty(n), "f": np.empty(nx),
+                    "A": np.empty((nx, nx)), "ft": np.empty(nx)}
+        self._pt_ptr = {k: _ptr(a) for k, a in self._pt.items()}
+        self._param_ptrs: dict[int, tuple] = {}
 
     def _check(self, rc: int, what: str) -> int:
         return _checked(self._lib, rc, what)
@@ -479,6 +486,15 @@ class NativeRobot:
     def point(self, mode_params: np.ndarray, x, qd, qd_dot, derivatives: bool = True, second: bool = False,
               central: bool = False, fd_step: float = 1e-6):
         """``(f, A, ft, T)`` at one state (A, ft, T ``None`` unless asked)."""
+        if not second:
+            b, ptr = self._pt, self._pt_ptr
+            b["x"][:], b["qd"][:], b["qd_dot"][:] = x, qd, qd_dot
+            self._check(self._lib.fl_point(self.handle, self._params_ptr(mode_params), ptr["x"], ptr["qd"],
+                                           ptr["qd_dot"], ptr["f"], ptr["A"] if derivatives else None,
+                                           ptr["ft"] if derivatives else None, None, int(central), float(fd_step)),
+                        "point")
+            return (b["f"].copy(), b["A"].copy() if derivatives else None, b["ft"].copy() if derivatives else None,
+                    None)
         n, nx = self.nv, 2 * self.nv
         f = np.empty(nx)
         A = np.empty((nx, nx)) if derivatives else None
@@ -487,6 +503,19 @@ class NativeRobot:
         self._check(self._lib.fl_point(self.handle, _ptr(mode_params), _ptr(_c(x)), _ptr(_c(qd)), _ptr(_c(qd_dot)),
                                        _ptr(f), _ptr(A), _ptr(ft), _ptr(T), int(central), float(fd_step)), "point")
         return f, A, ft, T
+
+    def _params_ptr(self, params: np.ndarray):
+        """The pointer to a mode's parameters, made once per array (the backend caches one array per mode)."""
+        hit = self._param_ptrs.get(id(params))
+        if hit is None or hit[0] is not params:
+            arr = _c(params)
+            if arr is not params:  # a converted copy: not cached, so that the caller's later writes count
+                self._params_tmp = arr
+                return _ptr(arr)
+            if len(self._param_ptrs) > 64:  # a caller passing fresh arrays: do not grow without bound
+                self._param_ptrs.clear()
+            hit = self._param_ptrs[id(params)] = (params, _ptr(arr))
+        return hit[1]
 
     def simulate(self, mode_params, nodes, qd_nodes, qd_mid, x0, xr_nodes=None, xr_mid=None, Q=None,
                  step_costs: np.ndarray | None = None):
@@ -569,14 +598,22 @@ class NativeBackend:
     def __init__(self, lib, robot) -> None:
         self.lib = lib
         self.robot = NativeRobot(lib, robot)
+        self._mode_params: dict[int, tuple] = {}
 
-    @staticmethod
-    def _params(mode):
+    def _params(self, mode):
+        # cached per mode (an immutable description): the relaxation asks at every Heun stage of every mode
+        hit = self._mode_params.get(id(mode))
+        if hit is not None and hit[0] is mode:
+            return hit[1]
         params = mode.native_params()
         if params is None and type(mode) not in _NO_KERNEL_WARNED:
             _NO_KERNEL_WARNED.add(type(mode))
             warnings.warn(f"featloc: {type(mode).__name__} has no native kernel (native_params() is None); its "
                           "segments run on the Python backend, about 25x slower", RuntimeWarning, stacklevel=4)
+        if params is not None:
+            params = _c(params)
+            params.setflags(write=False)
+        self._mode_params[id(mode)] = (mode, params)  # the mode is held, so its id is not reused
         return params
 
     def point(self, mode, x: np.ndarray, t: float, ws, derivatives: bool = True):

@@ -259,6 +259,7 @@ def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, windo
     if not flights:
         return tau_r
     problem = build_problem(rolled.scenario, reference, seq, substeps=substeps)
+    ws = problem.system.workspace()  # the trials' one workspace: the robot loaded into the kernels once
     for j in flights:  # j: index of the lift-off in tau_r; the landing is j + 1
         k = rolled.corner_of_switch[j]
         best = (np.inf,)
@@ -270,7 +271,7 @@ def _convex_start(robot, rolled, reference, tau0, delta, speeds, gaps, dt, windo
                 d = delta.copy()
                 d[j + 1] = initial_delta(reference, trial[j + 1:j + 2], window)[0]  # the landing's own jump
                 try:
-                    cost = problem.cost(problem.pack(trial, d))
+                    cost = problem.cost(problem.pack(trial, d), ws)
                 except (FloatingPointError, ValueError):  # diverged, or times out of order
                     continue
                 if cost < best[0]:
