@@ -34,6 +34,8 @@ def map_on_threads(fn: Callable, items: Sequence, spaces: Sequence) -> list:
     the caller's thread).  Worth it where ``fn`` spends its time in code that releases the GIL (the native
     kernels); an exception of ``fn`` propagates."""
     items, spaces = list(items), list(spaces)[:max(1, len(items))]
+    if not spaces:
+        raise ValueError("map_on_threads needs at least one workspace")
     n = len(spaces)
 
     def run(t: int) -> list:

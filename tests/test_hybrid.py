@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from featloc.estimation.problem import build_problem
 from featloc.estimation.reference import make_reference
@@ -85,3 +86,32 @@ def test_simulate_many_on_the_python_path_runs_in_the_callers_thread(ledge, ledg
         want = lone(system, truth.x0, cases[i][0], cases[i][1], grid, ws=system.workspace("python"))
         assert np.array_equal(out[i].segments[-1].x, want.segments[-1].x)
         assert np.array_equal(out[i].x_plus, want.x_plus)
+
+
+def test_map_on_threads_keeps_the_order_one_thread_per_workspace_and_raises():
+    """Results in the items' order, item i on workspace i % n, each workspace used by one thread only; an
+    exception of the function reaches the caller; no workspace is refused."""
+    import threading
+
+    from featloc.util import map_on_threads
+
+    spaces = [[], [], []]
+
+    def fn(space, item):
+        space.append((item, threading.get_ident()))
+        return item * item
+
+    assert map_on_threads(fn, range(10), spaces) == [i * i for i in range(10)]
+    for k, space in enumerate(spaces):
+        assert [i for i, _ in space] == list(range(k, 10, 3)) and len({t for _, t in space}) == 1
+    assert map_on_threads(fn, [], spaces) == []
+
+    def boom(space, item):
+        if item == 4:
+            raise FloatingPointError("diverged")
+        return item
+
+    with pytest.raises(FloatingPointError, match="diverged"):
+        map_on_threads(boom, range(6), spaces[:2])
+    with pytest.raises(ValueError, match="at least one workspace"):
+        map_on_threads(fn, [1], [])

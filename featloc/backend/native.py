@@ -479,6 +479,7 @@ class NativeRobot:
                     "A": np.empty((nx, nx)), "ft": np.empty(nx)}
         self._pt_ptr = {k: _ptr(a) for k, a in self._pt.items()}
         self._param_ptrs: dict[int, tuple] = {}
+        self._params_tmp: np.ndarray | None = None  # a converted copy of uncached parameters, alive for its call
 
     def _check(self, rc: int, what: str) -> int:
         return _checked(self._lib, rc, what)
