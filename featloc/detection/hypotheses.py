@@ -321,18 +321,15 @@ def start_costs(scenario, reference, sequence, starts: dict) -> dict[str, tuple[
     from featloc.model.hybrid import simulate_many
 
     problem = build_problem(scenario, reference, tuple(sequence), substeps=1)
-    K, (t0, tf) = problem.K, (problem.grid[0], problem.grid[-1])
-    feasible = {}
-    for name, tau in starts.items():
-        tau = np.asarray(tau, float).ravel()
-        if not (tau.size != K or np.any(np.diff(tau) <= 0) or (K and (tau[0] <= t0 or tau[-1] >= tf))):
-            feasible[name] = tau
+    K = problem.K
+    taus = {name: np.asarray(tau, float).ravel() for name, tau in starts.items()}
     # one workspace per thread for all guesses: the robot is loaded into the kernels once, and the cached flow of
-    # the first mode serves every guess of the same tau_1 (bit for bit)
-    trajs = simulate_many(problem.system, [(problem.x0, tau, None) for tau in feasible.values()], problem.grid,
+    # the first mode serves every guess of the same tau_1 (bit for bit); simulate's own check of the times
+    # (count, order, horizon) rejects the infeasible ones
+    trajs = simulate_many(problem.system, [(problem.x0, tau, None) for tau in taus.values()], problem.grid,
                           problem.reference, problem.weights)
     out = {}
-    for (name, tau), traj in zip(feasible.items(), trajs, strict=True):
+    for (name, tau), traj in zip(taus.items(), trajs, strict=True):
         if not isinstance(traj, Exception) and np.isfinite(traj.cost):
             out[name] = (float(traj.cost), tau, np.asarray(traj.delta, float).reshape(K, problem.m))
     return out
