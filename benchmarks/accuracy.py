@@ -117,9 +117,14 @@ def load_case(trace_dir: Path, with_sequence: bool):
         doc.setdefault("measurement", {})["smoothing_sigma"] = smoothing
     if not with_sequence:
         doc["features"].pop("sequence", None)
-    for name, mu, angle in zip(truth["sequence"], truth["friction"], truth["angles_deg"], strict=True):
+    realized = truth.get("diagnostics", {}).get("friction_ratio") or [None] * len(truth["sequence"])
+    for name, mu, angle, ratio in zip(truth["sequence"], truth["friction"], truth["angles_deg"], realized,
+                                      strict=True):
         if "friction" in SETTINGS["true_parameters"]:
             doc["modes"][name]["friction"] = float(mu)
+        if "realized-friction" in SETTINGS["true_parameters"] and ratio is not None:
+            # MuJoCo's own |F_t| / F_n on that side of a friction boundary: soft friction creeps below the cone
+            doc["modes"][name]["friction"] = float(ratio)
         if "angles" in SETTINGS["true_parameters"]:
             doc["modes"][name]["angle_deg"] = float(angle)
     if SETTINGS["tip_radius_std"] is not None:
@@ -181,23 +186,40 @@ def _pipeline(scenario, trace, with_sequence: bool) -> Estimate:
 def _partial(scenario, trace, with_sequence: bool) -> Estimate:
     """Partial kinematics: only the base joint measured, so the tip path is unknown and geometry is blind;
     ``detect`` then takes the relaxation and the model fit (positions from the model's forward kinematics)."""
+    return _pipeline(_blind(scenario), trace, with_sequence)
+
+
+def _blind(scenario):
+    """``scenario`` with only the base joint measured."""
     base = scenario.robot.joint_names[0]
-    blind = scenario.replace(measurement=dataclasses.replace(scenario.measurement, measured_joints=(base,)))
-    return _pipeline(blind, trace, with_sequence)
+    return scenario.replace(measurement=dataclasses.replace(scenario.measurement, measured_joints=(base,)))
 
 
 def _windows(scenario, trace, with_sequence: bool) -> Estimate:
     """The geometric stage's sequence and times, then one model fit per feature on its own window
     (featloc.estimation.windows): times and positions from the window fits."""
     from featloc.detection import detect
-    from featloc.estimation.windows import localize_windows
 
     if not with_sequence:
         raise NotImplementedError("localization only (detection is the geometric stage's)")
     det = detect(scenario, trace, localize_result=False, method="geometric")
+    return _window_fits(scenario, trace, det.tau0, det.sequence)
+
+
+def _partial_windows(scenario, trace, with_sequence: bool) -> Estimate:
+    """Partial kinematics (as ``partial``), then one model fit per feature on its own window from the whole-trace
+    fit's times, so that the model's drift over the trace cannot accumulate into them."""
+    if not with_sequence:
+        raise NotImplementedError("localization only (detection is the partial method's)")
+    whole = _partial(scenario, trace, True)
+    return _window_fits(_blind(scenario), trace, np.asarray(whole.extra["model_tau"], float), whole.sequence)
+
+
+def _window_fits(scenario, trace, tau0, sequence) -> Estimate:
+    from featloc.estimation.windows import localize_windows
+
     loc_opts = {} if SETTINGS["convex"] is None else {"convex": SETTINGS["convex"]}
-    res = localize_windows(scenario, trace, det.tau0, sequence=det.sequence, **loc_opts,
-                           **SETTINGS["window_options"])
+    res = localize_windows(scenario, trace, tau0, sequence=sequence, **loc_opts, **SETTINGS["window_options"])
     pos, pos_std = np.full((res.tau.size, 2), np.nan), np.full((res.tau.size, 2), np.nan)
     for f in res.features:
         pos[f.index], pos_std[f.index] = np.asarray(f.position, float)[:2], np.asarray(f.position_std, float)[:2]
@@ -262,6 +284,7 @@ METHODS: dict[str, Method] = {
     "geometric-standin": Method("geometric-standin", _geometric_standin, lambda: None),
     "windows": Method("windows", _windows, _check_pipeline, detects=False),
     "partial": Method("partial", _partial, _check_pipeline),
+    "partial-windows": Method("partial-windows", _partial_windows, _check_pipeline, detects=False),
     "model-order": Method("model-order", _model_order, _check_pipeline, localizes=False),
 }
 
@@ -578,8 +601,9 @@ def main(argv=None) -> None:
     ap.add_argument("--timeout", type=float, default=600.0, help="s per trace and method")
     ap.add_argument("--json", type=Path, default=None, help="per-trace results (default: TRACES/accuracy.json)")
     ap.add_argument("--tables-from", type=Path, nargs="*", help="only print the tables of these result files")
-    ap.add_argument("--true-parameters", nargs="*", default=[], choices=["friction", "angles"],
-                    help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's")
+    ap.add_argument("--true-parameters", nargs="*", default=[], choices=["friction", "angles", "realized-friction"],
+                    help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's; "
+                         "realized-friction: the |F_t| / F_n MuJoCo's contact gave on each side of a friction boundary")
     ap.add_argument("--friction-smoothing", type=float, default=None,
                     help="what-if: [contact] friction_smoothing (m/s) of every scenario")
     ap.add_argument("--tip-radius-std", type=float, default=None,

@@ -248,6 +248,33 @@ def test_a_hessian_that_overflowed_falls_back_to_steepest_descent(ledge, ledge_t
     assert np.all(np.isfinite(p)) and info["history"]["cost"][-1] < info["history"]["cost"][0]
 
 
+def test_a_gradient_that_overflows_stops_the_fit_without_a_numpy_warning(ledge, ledge_trace, monkeypatch):
+    """Seen on a partial-kinematics window fit (MuJoCo mismatch seed 0 mm033, at twice the steps): the gradient's
+    norm overflowed, and numpy printed "overflow encountered in dot" before optimize stopped on it.  The stop is
+    the right outcome (a fit running away), reported as such; the warning was noise."""
+    import warnings
+
+    from featloc.estimation.problem import LocalizationProblem, build_problem
+    from featloc.estimation.reference import make_reference
+    from featloc.estimation.solver import optimize
+
+    trace, truth = ledge_trace
+    pb = build_problem(ledge, make_reference(trace, ledge.robot), substeps=1)
+    real = LocalizationProblem.derivatives
+
+    def huge(self, p, hessian=True, ws=None, traj=None):
+        traj, res = real(self, p, hessian, ws, traj)
+        res.grad = np.full_like(res.grad, 1e300)  # finite entries whose squares overflow
+        return traj, res
+
+    monkeypatch.setattr(LocalizationProblem, "derivatives", huge)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", RuntimeWarning)
+        p, info = optimize(pb, [0.25, 0.332], truth.delta, max_iter=2)
+    assert not info["converged"] and info["reason"] == "cost or gradient became non-finite"
+    assert info["history"]["grad_norm"] == [np.inf]
+
+
 def _stress_case(ledge, seed: int):
     """A trace of the stress study (examples/stress_study.py): sigma = 0.1 rad, smoothed with sigma_G = 5."""
     from featloc.model.scenario import MeasurementSpec

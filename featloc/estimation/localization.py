@@ -20,7 +20,7 @@ from featloc.estimation.problem import (
     with_huber,
 )
 from featloc.estimation.results import Feature, LocalizationError, LocalizationResult
-from featloc.estimation.solver import optimize
+from featloc.estimation.solver import gradient_norm, optimize
 from featloc.estimation.statistics import bic, integrated_autocorrelation
 from featloc.model.grid import refine_grid
 from featloc.model.hybrid import HybridTrajectory, check_times
@@ -428,7 +428,7 @@ def _result(scenario, problem: LocalizationProblem, p, tau0, delta0, info, elaps
         if lam[0] > 0:
             cov = np.linalg.inv(H) * s2 * tau_int
             std = np.sqrt(np.maximum(np.diag(cov), 0.0))
-    gn = float(np.linalg.norm(res.grad)) if res is not None else np.nan
+    gn = gradient_norm(res.grad) if res is not None else np.nan
 
     tau_std, delta_std = problem.split(std)  # an impulse held at zero has standard error 0
     result = LocalizationResult(problem.sequence, tau, delta, np.asarray(tau0), np.asarray(delta0), float(cost), gn,

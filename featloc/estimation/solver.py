@@ -36,6 +36,13 @@ sigma = 0.05 it crawled there for six iterations at 1-4 of its standard errors a
 (10 seeds: 105 -> 94 iterations, the same estimates)."""
 
 
+def gradient_norm(g: np.ndarray) -> float:
+    """``|g|``, or ``inf`` where it overflows (a fit running away): :func:`optimize` stops on a non-finite norm
+    and says so, so numpy's overflow warning would only be noise on the user's terminal."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(np.linalg.norm(g))
+
+
 def _newton_step(H: np.ndarray, g: np.ndarray, J: float, dof: int, eig_threshold: float,
                  eig_replacement: float | str) -> tuple[np.ndarray, bool, np.ndarray | None]:
     """``(z, positive_definite, standard errors)`` of the (modified) Newton step on ``H``; a Hessian sweep that
@@ -127,7 +134,7 @@ def optimize(problem: LocalizationProblem, tau0, delta0, *, tol: float = 1e-5, m
         traj, res = problem.derivatives(p, hessian=True, ws=ws)
         for it in range(max_iter + 1):
             J, g = traj.cost, res.grad
-            gn = float(np.linalg.norm(g))
+            gn = gradient_norm(g)
             hist["cost"].append(J)
             hist["grad_norm"].append(gn)
             hist["tau"].append(p[:K].tolist())
