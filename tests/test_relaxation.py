@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from featloc.detection.relaxation import (
     RelaxationError,
+    RelaxedProblem,
     _box_qp,
     build_relaxed_problem,
     default_weights,
@@ -244,3 +246,51 @@ def test_relax_options_are_validated(short_problem, ledge):
         relax(ledge, reference=ref, max_passes=0, max_iter=0)
     res = relax(ledge, reference=ref, max_passes=1, max_iter=0)  # the sequential-linearization pass only
     assert res.passes == 1 and not res.converged and res.history["method"] == ["sequential linearization"]
+
+
+def test_a_stiff_controller_at_500_hz_relaxes_with_half_the_heun_step():
+    """MuJoCo mismatch trace seed 1 mm024 (``python -m benchmarks.mismatch.generate --seed 1``: a 3R arm at 500 Hz,
+    noise-free, here with only the base joint measured).  Explicit Heun at the 2 ms sample step diverged at
+    u = u_d, v = 0 (t = 0.318 s), and detection with no sequence raised.  ``substeps="auto"`` halves the step."""
+    import featloc
+    from featloc.estimation.reference import scenario_reference
+
+    d = Path(__file__).parent / "data" / "mismatch_seed1_mm024"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    blind = sc.replace(sequence=None, measurement=dataclasses.replace(
+        sc.measurement, measured_joints=(sc.robot.joint_names[0],)))
+    ref = scenario_reference(blind, featloc.read_trace(d / "trace.csv"))
+    one, two = build_relaxed_problem(blind, ref), build_relaxed_problem(blind, ref, substeps=2)
+    assert two.K == 2 * one.K and np.array_equal(two.t[::2], one.t)
+    assert np.allclose(two.xr[::2], one.xr)
+
+    def zeros(p):  # u = u_d, v = 0
+        return np.zeros((p.K, p.N - 1)), np.zeros((p.K, p.n))
+
+    with pytest.raises(FloatingPointError, match="diverged"):
+        one.rollout(*zeros(one), one.workspace(), derivatives=False)
+    assert np.all(np.isfinite(two.rollout(*zeros(two), two.workspace(), derivatives=False)[0]))
+    with pytest.raises(RelaxationError, match="diverges at u = u_d"):
+        relax(blind, reference=ref, substeps=1, max_passes=0, max_iter=1)
+    res = relax(blind, reference=ref, max_passes=0, max_iter=2)
+    assert res.t.size == two.t.size and np.isfinite(res.cost) and res.cost <= res.history["cost"][0]
+    with pytest.raises(RelaxationError, match="substeps must be an integer >= 1"):
+        build_relaxed_problem(blind, ref, substeps=0)
+
+
+@pytest.mark.parametrize("failure", ["singular", "overflow"])
+def test_a_failed_riccati_sweep_ends_the_gauss_newton_phase_honestly(short_problem, ledge, monkeypatch, failure):
+    """Seen on a MuJoCo 3R finger with only the base joint measured (seed 1 mm013): the linearized relaxed
+    dynamics grew so fast that the Riccati matrix reached 1e100, and numpy's solve raised "Singular matrix" out of
+    ``detect``.  The relaxation must stop at its last iterate, not converged, and say why."""
+    _, ref = short_problem
+
+    def broken(self, X, lin, u, v):
+        if failure == "singular":
+            raise np.linalg.LinAlgError("Singular matrix")
+        return np.zeros_like(u), np.full_like(v, np.inf), np.nan
+
+    monkeypatch.setattr(RelaxedProblem, "gauss_newton_step", broken)
+    res = relax(ledge, reference=ref, max_passes=1, max_iter=5)
+    assert not res.converged and "Riccati sweep overflowed or became singular" in res.message
+    assert res.history["method"] == ["sequential linearization"] and np.isfinite(res.cost)

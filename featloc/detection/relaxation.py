@@ -12,9 +12,10 @@ The default mode (``[features] default``) is put last, so that it carries the re
 Discretization (discretize-then-optimize)
 -----------------------------------------
 Controls are piecewise constant on a control grid, the reference's sample grid taken every ``stride``
-samples (default 1: one control per sample).  The state is integrated with Heun's method (explicit
-trapezoid) on the same grid, ``x_{k+1} = Phi_k(x_k, u_k, v_k)`` (:meth:`RelaxedProblem.rollout`), the cost (1)
-by the rectangle rule on the nodes, and the gradient is the *exact* discrete adjoint of that recursion
+samples (default 1: one control per sample), each interval split into ``substeps`` equal steps (``relax``'s
+default ``"auto"``: as few as keep the first rollout finite).  The state is integrated with Heun's method
+(explicit trapezoid) on the same grid, ``x_{k+1} = Phi_k(x_k, u_k, v_k)`` (:meth:`RelaxedProblem.rollout`),
+the cost (1) by the rectangle rule on the nodes, and the gradient is the *exact* discrete adjoint of that recursion
 (:meth:`RelaxedProblem.gradient`), so that it agrees with finite differences of the computed J to round-off
 (tests).
 
@@ -63,6 +64,7 @@ docs/detection.md for the defaults and how they were chosen.  Explicit ``Q`` and
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -71,6 +73,7 @@ from scipy.optimize import minimize
 
 from featloc.backend.select import backend_of
 from featloc.model.dynamics import JointPD, ModeDynamics
+from featloc.model.grid import refine_grid
 
 
 class RelaxationError(ValueError):
@@ -509,9 +512,10 @@ def mode_library(scenario, modes=None) -> tuple[tuple[str, ...], tuple[ModeDynam
     return names, dyn
 
 
-def build_relaxed_problem(scenario, reference, *, modes=None, stride: int = 1, Q=None, R=None,
-                          **weight_options) -> RelaxedProblem:
-    """Assemble the discretized problem on every ``stride``-th sample of ``reference``.
+def build_relaxed_problem(scenario, reference, *, modes=None, stride: int = 1, substeps: int = 1, Q=None,
+                          R=None, **weight_options) -> RelaxedProblem:
+    """Assemble the discretized problem on every ``stride``-th sample of ``reference``, each interval split into
+    ``substeps`` Heun steps (the reference is a spline: it is evaluated at the inner nodes too).
 
     ``Q`` (nx,) or (nx, nx) diagonal and ``R`` (N-1+n,) or its diagonal matrix (mode weights first, then the
     velocity inputs) override the data-scaled defaults; ``weight_options`` go to :func:`default_weights`."""
@@ -522,10 +526,13 @@ def build_relaxed_problem(scenario, reference, *, modes=None, stride: int = 1, Q
     if stride < 1:
         raise RelaxationError(f"stride must be an integer >= 1, got {stride}")
     ts = np.asarray(reference.samples.t, float)
+    substeps = int(substeps)
+    if substeps < 1:
+        raise RelaxationError(f"substeps must be an integer >= 1, got {substeps}")
     idx = np.arange(0, ts.size, stride)
     if idx[-1] != ts.size - 1:
         idx = np.append(idx, ts.size - 1)
-    t = ts[idx]
+    t = refine_grid(ts[idx], substeps)
     if t.size < 3:
         raise RelaxationError(f"the control grid has only {t.size} nodes; lower stride")
     xr = np.asarray(reference(t), float)
@@ -558,14 +565,42 @@ def _diag(M, size: int, what: str) -> np.ndarray:
     return a
 
 
-def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, Q=None, R=None,
-          max_passes: int = 1, inner_max_iter: int = 200, tol: float = 1e-6, inner_tol: float = 1e-9,
+MAX_AUTO_SUBSTEPS = 4
+"""The finest Heun step ``relax(substeps="auto")`` tries: a quarter of the sample step."""
+
+
+def _stable_problem(scenario, reference, substeps, **options) -> tuple[RelaxedProblem, object]:
+    """The relaxed problem and a workspace for it, with ``substeps`` Heun steps per grid interval or, for
+    ``"auto"``, the fewest (1, 2, 4) whose rollout at ``u = u_d, v = 0`` stays finite."""
+    if substeps != "auto":
+        prob = build_relaxed_problem(scenario, reference, substeps=substeps, **options)
+        return prob, prob.workspace()
+    k = 1
+    while True:
+        prob = build_relaxed_problem(scenario, reference, substeps=k, **options)
+        ws = prob.workspace()
+        try:
+            prob.rollout(np.zeros((prob.K, prob.N - 1)), np.zeros((prob.K, prob.n)), ws, derivatives=False)
+            return prob, ws
+        except FloatingPointError as exc:
+            if k >= MAX_AUTO_SUBSTEPS:
+                raise RelaxationError(f"the relaxed trajectory diverges at u = u_d, v = 0 even with {k} Heun steps per "
+                                      f"sample ({exc}); the relaxation cannot start from this trace") from exc
+        k *= 2
+
+
+def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, substeps: int | str = "auto",
+          Q=None, R=None, max_passes: int = 1, inner_max_iter: int = 200, tol: float = 1e-6, inner_tol: float = 1e-9,
           max_iter: int = 50, gtol: float = 0.0, **weight_options) -> RelaxationResult:
     """Solve the relaxed problem (eqs. 1-2) for ``trace`` (or a prepared ``reference``).
 
     ``modes``: the library (default: all of ``scenario.modes``).  ``stride``: control/integration grid every
-    ``stride`` samples.  ``Q``, ``R``: explicit weights (diagonals), otherwise derived from the data
-    (``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``; see :func:`default_weights`).
+    ``stride`` samples.  ``substeps``: Heun steps per grid interval; ``"auto"`` (default): 1, doubled (up to
+    :data:`MAX_AUTO_SUBSTEPS`) while the rollout at ``u = u_d, v = 0`` diverges, since explicit Heun is stable
+    only for steps below about 2 / (the fastest mode's rate): a stiff controller sampled at 500 Hz (seen: a
+    MuJoCo 3R arm, 2 ms steps) diverges where half the step does not.  ``Q``, ``R``: explicit weights
+    (diagonals), otherwise derived from the data (``q_weight``, ``r_mode``, ``r_impulse``, ``impulse_time``; see
+    :func:`default_weights`).
 
     Two phases (module docstring): ``max_passes`` sequential-linearization passes (L-BFGS-B on the linearized
     problem, at most ``inner_max_iter`` iterations, ``inner_tol`` its ``ftol``; 0: start from ``u = u_d``,
@@ -586,9 +621,9 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
             raise RelaxationError(f"{name} must be an integer >= 0, got {value}")
     if max_passes + max_iter < 1:
         raise RelaxationError("max_passes + max_iter must be >= 1")
-    prob = build_relaxed_problem(scenario, reference, modes=modes, stride=stride, Q=Q, R=R, **weight_options)
+    prob, ws = _stable_problem(scenario, reference, substeps, modes=modes, stride=stride, Q=Q, R=R,
+                               **weight_options)
     K, N, n = prob.K, prob.N, prob.n
-    ws = prob.workspace()
     bounds = [(0.0, float(np.sqrt(r))) for _ in range(K) for r in prob.Ru] + [(None, None)] * (K * n)
     hist: dict[str, list] = {"cost": [], "grad_norm": [], "inner_iterations": [], "step": [], "method": [],
                              "predicted": []}
@@ -663,7 +698,15 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
             break
         gn_iter += 1
         u, v, X, lin = state
-        du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+        try:
+            du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+        except np.linalg.LinAlgError:
+            pred = math.nan
+        if not (math.isfinite(pred) and np.all(np.isfinite(du)) and np.all(np.isfinite(dv))):
+            # the linearized relaxed dynamics grow so fast over the horizon that the cost-to-go overflows (seen:
+            # 1e100 in the Riccati matrix, partial kinematics of a MuJoCo 3R finger): no step can be trusted
+            message = "the Gauss-Newton step's Riccati sweep overflowed or became singular: stopped at the last iterate"
+            break
         if -pred <= tol * J:
             converged, message = True, f"predicted relative decrease {-pred / J:.2g} < tol {tol:g}"
             break
