@@ -699,10 +699,12 @@ def relax(scenario, trace=None, *, reference=None, modes=None, stride: int = 1, 
         gn_iter += 1
         u, v, X, lin = state
         try:
-            du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+            with np.errstate(over="ignore", invalid="ignore"):  # checked just below
+                du, dv, pred = prob.gauss_newton_step(X, lin, u, v)
+            finite = math.isfinite(pred) and bool(np.all(np.isfinite(du)) and np.all(np.isfinite(dv)))
         except np.linalg.LinAlgError:
-            pred = math.nan
-        if not (math.isfinite(pred) and np.all(np.isfinite(du)) and np.all(np.isfinite(dv))):
+            finite = False
+        if not finite:
             # the linearized relaxed dynamics grow so fast over the horizon that the cost-to-go overflows (seen:
             # 1e100 in the Riccati matrix, partial kinematics of a MuJoCo 3R finger): no step can be trusted
             message = "the Gauss-Newton step's Riccati sweep overflowed or became singular: stopped at the last iterate"
