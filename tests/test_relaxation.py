@@ -274,8 +274,9 @@ def test_a_stiff_controller_at_500_hz_relaxes_with_half_the_heun_step():
         relax(blind, reference=ref, substeps=1, max_passes=0, max_iter=1)
     res = relax(blind, reference=ref, max_passes=0, max_iter=2)
     assert res.t.size == two.t.size and np.isfinite(res.cost) and res.cost <= res.history["cost"][0]
-    with pytest.raises(RelaxationError, match="substeps must be an integer >= 1"):
-        build_relaxed_problem(blind, ref, substeps=0)
+    for bad in (0, 1.5, "2", "automatic"):
+        with pytest.raises(RelaxationError, match="substeps must be an integer >= 1"):
+            relax(blind, reference=ref, substeps=bad)
 
 
 @pytest.mark.parametrize("failure", ["singular", "overflow"])

@@ -526,9 +526,9 @@ def build_relaxed_problem(scenario, reference, *, modes=None, stride: int = 1, s
     if stride < 1:
         raise RelaxationError(f"stride must be an integer >= 1, got {stride}")
     ts = np.asarray(reference.samples.t, float)
+    if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
+        raise RelaxationError(f"substeps must be an integer >= 1 (or relax's 'auto'), got {substeps!r}")
     substeps = int(substeps)
-    if substeps < 1:
-        raise RelaxationError(f"substeps must be an integer >= 1, got {substeps}")
     idx = np.arange(0, ts.size, stride)
     if idx[-1] != ts.size - 1:
         idx = np.append(idx, ts.size - 1)
