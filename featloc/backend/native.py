@@ -476,7 +476,7 @@ class NativeRobot:
         # every Heun stage of every mode, and converting its eight arrays cost several times the kernel's 4 us
         n, nx = self.nv, 2 * self.nv
         self._pt = {"x": np.empty(nx), "qd": np.empty(n), "qd_dot": np.empty(n), "f": np.empty(nx),
-                    "A": np.empty((nx, nx)), "ft": np.empty(nx)}
+                    "A": np.empty((nx, nx)), "ft": np.empty(nx), "T": np.empty((n, nx, nx))}
         self._pt_ptr = {k: _ptr(a) for k, a in self._pt.items()}
         self._param_ptrs: dict[int, tuple] = {}
         self._params_tmp: np.ndarray | None = None  # a converted copy of uncached parameters, alive for its call
@@ -487,23 +487,14 @@ class NativeRobot:
     def point(self, mode_params: np.ndarray, x, qd, qd_dot, derivatives: bool = True, second: bool = False,
               central: bool = False, fd_step: float = 1e-6):
         """``(f, A, ft, T)`` at one state (A, ft, T ``None`` unless asked)."""
-        if not second:
-            b, ptr = self._pt, self._pt_ptr
-            b["x"][:], b["qd"][:], b["qd_dot"][:] = x, qd, qd_dot
-            self._check(self._lib.fl_point(self.handle, self._params_ptr(mode_params), ptr["x"], ptr["qd"],
-                                           ptr["qd_dot"], ptr["f"], ptr["A"] if derivatives else None,
-                                           ptr["ft"] if derivatives else None, None, int(central), float(fd_step)),
-                        "point")
-            return (b["f"].copy(), b["A"].copy() if derivatives else None, b["ft"].copy() if derivatives else None,
-                    None)
-        n, nx = self.nv, 2 * self.nv
-        f = np.empty(nx)
-        A = np.empty((nx, nx)) if derivatives else None
-        ft = np.empty(nx) if derivatives else None
-        T = np.empty((n, nx, nx)) if (derivatives and second) else None
-        self._check(self._lib.fl_point(self.handle, _ptr(mode_params), _ptr(_c(x)), _ptr(_c(qd)), _ptr(_c(qd_dot)),
-                                       _ptr(f), _ptr(A), _ptr(ft), _ptr(T), int(central), float(fd_step)), "point")
-        return f, A, ft, T
+        b, ptr = self._pt, self._pt_ptr
+        b["x"][:], b["qd"][:], b["qd_dot"][:] = x, qd, qd_dot
+        want_T = derivatives and second
+        self._check(self._lib.fl_point(self.handle, self._params_ptr(mode_params), ptr["x"], ptr["qd"], ptr["qd_dot"],
+                                       ptr["f"], ptr["A"] if derivatives else None, ptr["ft"] if derivatives else None,
+                                       ptr["T"] if want_T else None, int(central), float(fd_step)), "point")
+        return (b["f"].copy(), b["A"].copy() if derivatives else None, b["ft"].copy() if derivatives else None,
+                b["T"].copy() if want_T else None)
 
     def _params_ptr(self, params: np.ndarray):
         """The pointer to a mode's parameters, made once per array (the backend caches one array per mode)."""
