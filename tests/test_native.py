@@ -71,9 +71,9 @@ def test_point_quantities_match_python(lib, ledge, gravity):
 
 
 def test_point_without_second_derivatives_reuses_its_buffers_and_gives_the_same_numbers(lib, ledge):
-    """point() without D1^2 a runs on buffers and a mode-parameter pointer it made once (the relaxation calls it at
-    every Heun stage): f, D1f and D2f are those of the path that allocates, bit for bit, every result is a copy
-    the next call leaves alone, and a caller's parameters are read afresh (an array it writes into, a list)."""
+    """point() runs on buffers and a mode-parameter pointer it made once (the relaxation calls it at every Heun
+    stage): f, D1f and D2f are the same bit for bit with D1^2 a asked or not, every result is a copy the next call
+    leaves alone, and a caller's parameters are read afresh (an array it writes into, a list)."""
     t = 0.17
     modes = _modes(ledge, True)
     native = _native.NativeRobot(lib, ledge.robot)
