@@ -728,3 +728,26 @@ def test_a_spike_no_mode_can_make_is_an_excursion():
     assert res.sequence == ("flat",) and len(res.excursions) == 1, res.sequence
     (a, b), = res.excursions
     assert 0.11 < a < b < 0.18  # the spike is at 125-150 ms
+
+
+def test_corners_crossed_out_of_order_are_left_untimed():
+    """A MuJoCo trace of the benchmark, drawn after this rule was written (``--seed 10``, mm022: the Omni at
+    500 Hz, noise 0.02 rad, a 4.1 mm bump whose top and 58° down flank the segmentation put 100 ms early, 7
+    samples each).  Each corner's hinge fit may move its time by 3 samples, and the down flank's two corners
+    came out in reverse order (231.4 and 223.8 ms): `detect` then failed, since the model fit needs increasing
+    times.  The tip crosses the corners in order, so such a pair is left untimed, and `detect` starts the model
+    fit from the timed ones."""
+    from featloc.detection import detect
+
+    d = Path(__file__).parent / "data" / "mismatch_seed10_mm022"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    trace = featloc.read_trace(d / "trace.csv")
+    res = fit_geometry(sc, trace, sequence="scenario")
+    timed = np.isfinite(res.tau)
+    assert 0 < timed.sum() < res.tau.size
+    assert np.all(np.diff(res.tau[timed]) > 0)
+    assert np.array_equal(np.isfinite(res.tau_std), timed) and np.array_equal(np.isfinite(res.tau_std_shared), timed)
+    assert np.all(np.isfinite(res.positions))  # the corners are still placed
+    out = detect(sc, trace)
+    assert len(out.localization.features) == res.tau.size
+    assert np.all(np.diff([f.time for f in out.localization.features]) > 0)

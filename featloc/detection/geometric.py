@@ -175,7 +175,8 @@ class GeometricResult:
             ``"free0"``, ``"free1"``, ...  Consecutive modes of the same angle are one segment.
         tau: (k,) corner times (s): when the centre path crosses each corner's bisector; ``nan`` if the
             smoothed path does not cross it between the middles of the two segments (a corner far off the
-            path: nearly parallel free lines).
+            path: nearly parallel free lines), or if it crosses it no later than the previous corner's
+            (a segment too short to time both its ends): the timed corners are in order.
         tau_std: (k,) standard errors of ``tau`` (s); ``nan`` with ``tau``.
         tau_std_shared: (k,) the part of ``tau_std`` that comes from the mode angles' own uncertainty
             (``angle_std``; 0 when the angles are exact or fitted freely), the tip radius's and the tip's
@@ -1322,6 +1323,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         tau[k] = tk
         tau_std[k] = math.sqrt(var_t + float(u @ C @ u) / sp**2) if sp > 0 else float("inf")
         tau_shared[k] = math.sqrt(max(float(u @ C_shared @ u), 0.0)) / sp if sp > 0 else float("inf")
+    _untime_out_of_order(tau, tau_std, tau_shared)
     std = np.sqrt(np.maximum(np.diagonal(cov, axis1=1, axis2=2), 0.0)).reshape(K, 2)
     out_path = np.column_stack([t, path])
     return GeometricResult(
@@ -1331,6 +1333,20 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         penalty=float(pen), noise_sigma=float(noise), joint_noise=jn, smoothing_sigma=float(sigma), guard=int(g),
         min_segment=int(min_seg), angles=angles, tip_radius=r, path=out_path, transitions=trans,
         unseen=tuple(unseen), excursions=tuple(excursions), elapsed=time.perf_counter() - t_start)
+
+
+def _untime_out_of_order(tau: np.ndarray, *stds: np.ndarray) -> None:
+    """Leave untimed (``nan``, in ``tau`` and each of ``stds``, in place) every corner whose crossing is not
+    after the previous timed one's: the tip crosses the corners in order, so of such a pair neither crossing
+    can be trusted.  Seen where a segment between two corners is a few samples long (a bump's top in a noisy
+    200 Hz trace): each corner's hinge fit may move its time by up to 3 samples, past its neighbour's."""
+    while True:
+        timed = np.flatnonzero(np.isfinite(tau))
+        bad = [k for a, b in zip(timed[:-1], timed[1:], strict=True) if tau[b] <= tau[a] for k in (a, b)]
+        if not bad:
+            return
+        for arr in (tau, *stds):
+            arr[bad] = np.nan
 
 
 def _non_negative(value, message: str) -> float:
