@@ -475,3 +475,50 @@ def test_model_order_stops_after_orders_that_only_overfit():
     assert not stop_growing(failed, 2) and not stop_growing(failed, 1)
     assert stop_growing([row(0, 100.0, 10.0), row(1, 120.0, 30.0), row(2, 80.0, 5.0), row(3, 79.0, 9.0),
                          row(4, 78.0, 13.0)], 2)  # counted above the best (K = 2) only
+
+
+def _mirrored_case(src, dst):
+    """The MuJoCo benchmark folder ``src`` mirrored in x into ``dst``: its planar robot (links along -z at zero,
+    joints about y, inertias symmetric about the links) is its own mirror image with ``q -> -q``, so negating the
+    measured and the desired angles and the modes' angles is exactly MuJoCo's mirrored world, the tip moving
+    towards -x."""
+    import re
+    from pathlib import Path
+
+    dst.mkdir()
+    shutil.copy(src / "robot.urdf", dst / "robot.urdf")
+    for name in ("trace.csv", "qd.csv"):
+        lines = (src / name).read_text().splitlines()
+        rows = [line.split(",") for line in lines[1:]]
+        (dst / name).write_text("\n".join([lines[0]] + [",".join([r[0]] + [repr(-float(x)) for x in r[1:]])
+                                                          for r in rows]) + "\n")
+    text = (src / "scenario.toml").read_text()
+    negated = re.sub(r"^(angle_deg\s*=\s*)(\S+)", lambda m: f"{m.group(1)}{-float(m.group(2))}", text, flags=re.M)
+    (dst / "scenario.toml").write_text(negated)
+    return Path(dst)
+
+
+def test_a_trace_mirrored_in_x_gives_the_mirrored_estimates(tmp_path):
+    """Nothing in featloc may assume that the tip travels towards +x (every trace of the MuJoCo benchmark does):
+    the mirror image of a benchmark trace (``--seed 1`` mm025: the 3R finger, noise 0.005 rad, stick-slip up a
+    59° flank) must give the same sequence with no sequence given, and the same times and mirrored corners,
+    through the geometric stage and the model fit."""
+    from pathlib import Path
+
+    src = Path(__file__).parent / "data" / "mismatch_seed1_mm025"
+    dst = _mirrored_case(src, tmp_path / "mirrored")
+    runs = []
+    for d in (src, dst):
+        sc = featloc.load_scenario(d / "scenario.toml")
+        trace = featloc.read_trace(d / "trace.csv")
+        assert d == src or np.array_equal(trace.q, -featloc.read_trace(src / "trace.csv").q)
+        runs.append((detect(sc, trace), detect(sc.replace(sequence=None), trace, localize_result=False)))
+    (given, found), (given_m, found_m) = runs
+    assert found_m.sequence == found.sequence and given_m.sequence == given.sequence
+    np.testing.assert_allclose(found_m.tau0, found.tau0, atol=1e-9)
+    feats, feats_m = given.localization.features, given_m.localization.features
+    assert len(feats) == len(feats_m) == 2 and given_m.localization.converged == given.localization.converged
+    for f, g in zip(feats, feats_m, strict=True):
+        assert abs(g.time - f.time) < 1e-6 and abs(g.time_std - f.time_std) < 1e-6
+        np.testing.assert_allclose(np.asarray(g.position)[:2], np.asarray(f.position)[:2] * [-1, 1], atol=1e-7)
+    np.testing.assert_allclose(given_m.localization.tau, given.localization.tau, atol=1e-6)
