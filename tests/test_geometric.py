@@ -733,7 +733,8 @@ def test_a_spike_no_mode_can_make_is_an_excursion():
 def test_corners_crossed_out_of_order_are_left_untimed():
     """A MuJoCo trace of the benchmark, drawn after this rule was written (``--seed 10``, mm022: the Omni at
     500 Hz, noise 0.02 rad, a 4.1 mm bump whose top and 58° down flank the segmentation put 100 ms early, 7
-    samples each).  Each corner's hinge fit may move its time by 3 samples, and the down flank's two corners
+    samples each).  The path crosses neither of the down flank's corners' bisectors between its segments'
+    middles, so each was searched for over both its segments whole; those searches overlap, and the two times
     came out in reverse order (231.4 and 223.8 ms): `detect` then failed, since the model fit needs increasing
     times.  The tip crosses the corners in order, so such a pair is left untimed, and `detect` starts the model
     fit from the timed ones."""

@@ -1338,8 +1338,10 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
 def _untime_out_of_order(tau: np.ndarray, *stds: np.ndarray) -> None:
     """Leave untimed (``nan``, in ``tau`` and each of ``stds``, in place) every corner whose crossing is not
     after the previous timed one's: the tip crosses the corners in order, so of such a pair neither crossing
-    can be trusted.  Seen where a segment between two corners is a few samples long (a bump's top in a noisy
-    200 Hz trace): each corner's hinge fit may move its time by up to 3 samples, past its neighbour's."""
+    can be trusted.  A corner the path does not cross between its segments' middles is searched for over both
+    segments whole, and two neighbours' searches overlap there: seen where the segments between corners are a
+    few samples long (a noisy bump's top and far flank, 7 samples each at 500 Hz), each found its crossing on
+    the other side of its neighbour's."""
     while True:
         timed = np.flatnonzero(np.isfinite(tau))
         bad = [k for a, b in zip(timed[:-1], timed[1:], strict=True) if tau[b] <= tau[a] for k in (a, b)]
