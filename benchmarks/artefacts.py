@@ -16,6 +16,8 @@ same ``run_task``, scoring and timeouts).  The kinds:
 - ``quant12`` / ``quant14``: the angles rounded to 2π/4096 (12-bit encoders, 1.5 mrad) or 2π/16384 (0.38 mrad);
 - ``drop5``: 5 % of the samples lost at random (first and last kept);
 - ``rate200``: every fifth sample of a 1 kHz trace and every second of a 500 Hz one (200 and 250 Hz);
+- ``command_early``: ``trace.csv`` as it was, but ``qd.csv``'s times 5 ms early (the commanded path logged on
+  another clock, or stamped when sent rather than when applied): only the model fit reads it;
 - ``mirror``: the traces of the planar robots (links along -z at zero, joints about y, inertias symmetric about
   their axes: the generated arms and the 3R finger; checked on each URDF) mirrored in x: ``q -> -q`` in
   ``trace.csv`` and ``qd.csv``, the mode angles negated in ``scenario.toml``, the true corners mirrored.  That is
@@ -50,7 +52,8 @@ import numpy as np  # noqa: E402
 HERE = Path(__file__).resolve().parent
 sys.path.append(str(HERE.parent))  # benchmarks.accuracy; featloc itself comes from the environment
 
-KINDS = ("none", "timestamps", "nonuniform", "quant12", "quant14", "drop5", "rate200", "mirror")
+KINDS = ("none", "timestamps", "nonuniform", "quant12", "quant14", "drop5", "rate200", "mirror", "command_early")
+COMMAND_EARLY = 0.005  # s: the commanded path's clock ahead of the measured one
 JITTER = 0.3  # sample steps, either way
 DROP = 0.05  # share of samples lost
 
@@ -123,6 +126,11 @@ def write_kind(src: Path, dst: Path, kind: str, index: int) -> bool:
     for name in ("robot.urdf", "qd.csv", "scenario.toml", "truth.json"):
         shutil.copy(src / name, dst / name)
     header, rows = _read_csv(src / "trace.csv")
+    if kind == "command_early":
+        qd_header, qd = _read_csv(src / "qd.csv")
+        _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0] - COMMAND_EARLY, qd[:, 1:])))
+        _write_csv(dst / "trace.csv", header, rows)
+        return True
     if kind == "mirror":
         _write_csv(dst / "trace.csv", header, np.column_stack((rows[:, 0], -rows[:, 1:])))
         qd_header, qd = _read_csv(src / "qd.csv")
