@@ -73,7 +73,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from featloc.estimation.reference import joint_noise
+from featloc.estimation.reference import joint_noise, sample_times
 from featloc.estimation.statistics import correlation_time
 from featloc.io.trace import Trace
 from featloc.model.robot import Robot
@@ -1014,7 +1014,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
 
     # 1. path
     q = robot.measured_to_model(q_meas)
-    jn = joint_noise(q_meas)
+    t = sample_times(t, q_meas)[0]  # as the model fit's reference takes them (estimation.reference)
+    jn = joint_noise(q_meas, t)
     if isinstance(smoothing_sigma, str):
         if smoothing_sigma != "auto":
             raise GeometricError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got "

@@ -35,21 +35,74 @@ AUTO_SMOOTHING_ANCHOR = (0.005, 5.0)
 AUTO_SMOOTHING_RANGE = (1.0, 15.0)  # samples
 
 
-def joint_noise(q: np.ndarray) -> np.ndarray:
+STEADY_STEPS = 0.01
+"""Sample times whose steps all lie within this share of their median step are taken as evenly spaced."""
+
+
+def _steady(t: np.ndarray) -> bool:
+    d = np.diff(t)
+    med = float(np.median(d)) if d.size else 0.0
+    return not (med > 0 and np.any(np.abs(d / med - 1.0) > STEADY_STEPS))
+
+
+def _third_differences(q: np.ndarray, t: np.ndarray | None) -> np.ndarray:
+    """Third differences of ``q`` (N, n) along its rows; with uneven sample times ``t``, the third divided
+    differences times ``6 dt^3`` (``dt`` the median step), which are the same on an even grid."""
+    if t is None or _steady(t):
+        return np.diff(q, n=3, axis=0)
+    t = np.asarray(t, float)
+    d = q
+    for k in (1, 2, 3):
+        d = np.diff(d, axis=0) / (t[k:] - t[:-k])[:, None]
+    return d * 6.0 * float(np.median(np.diff(t))) ** 3
+
+
+def joint_noise(q: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
     """A robust SD (rad) of white noise per column of sampled joint angles ``q`` (N, n): third differences
     remove a smooth motion (their signal part is dt^3 times the jerk) and turn white noise of SD s into a
-    series of SD sqrt(20) s; the median absolute deviation ignores the few large ones at corners."""
+    series of SD sqrt(20) s; the median absolute deviation ignores the few large ones at corners.  With the
+    sample times ``t`` (N,), uneven ones (lost samples, a recorder sampling irregularly) are differenced by
+    their times: counted in sample order, the motion between uneven samples would pass for noise."""
     q = np.asarray(q, float)
     if q.ndim != 2 or q.shape[0] < 8:
         return np.zeros(q.shape[1] if q.ndim == 2 else 1)
-    d3 = np.diff(q, n=3, axis=0)
+    d3 = _third_differences(q, t)
     mad = np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)
     return 1.4826 * mad / math.sqrt(20.0)
 
 
-def estimate_noise(q: np.ndarray) -> float:
-    """The measurement noise of a trace (rad): the median over joints of :func:`joint_noise`."""
-    return float(np.median(joint_noise(q)))
+def sample_times(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, bool]:
+    """The times to take the samples ``q`` (N, n) at, from their stamps ``t`` (N,): the stamps, or the even
+    grid fitted to them by least squares where the stamps jitter about an even rate (each within half a step of
+    that grid, so no sample is lost) and the angles are smoother in sample order than in the stamps' time (their
+    third differences' median absolute deviation less than half).  That is a recorder stamping samples taken at
+    a steady rate when it receives them: through the jittered stamps the velocities are off by the jitter over
+    the step (seen on the MuJoCo benchmark: stamps off by up to 0.3 steps lost every friction change that
+    detection with no sequence had found).  Samples truly taken at uneven times keep their stamps, since in
+    their own time the angles are smoother.  Returns (times, whether they are the fitted grid)."""
+    t = np.asarray(t, float)
+    q = np.asarray(q, float).reshape(t.size, -1)
+    if t.size < 8 or _steady(t):
+        return t, False
+    i = np.arange(t.size, dtype=float)
+    slope, intercept = np.polyfit(i, t, 1)
+    grid = intercept + slope * i
+    if not (slope > 0 and np.max(np.abs(t - grid)) < 0.5 * slope):
+        return t, False
+
+    def roughness(times):
+        d3 = _third_differences(q, times)
+        return float(np.median(np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)))
+
+    if roughness(None) < 0.5 * roughness(t):
+        return grid, True
+    return t, False
+
+
+def estimate_noise(q: np.ndarray, t: np.ndarray | None = None) -> float:
+    """The measurement noise of a trace (rad): the median over joints of :func:`joint_noise` (``t``: the
+    sample times, see there)."""
+    return float(np.median(joint_noise(q, t)))
 
 
 def auto_smoothing(noise: float) -> float:
@@ -312,11 +365,12 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
         qfm = np.asarray(robot.q_from_measured, dtype=float)
     else:
         q = np.array(trace.q)
-    noise = estimate_noise(trace.q)  # in measured coordinates: the encoders' noise
+    t, regularized = sample_times(trace.t, trace.q)
+    noise = estimate_noise(trace.q, t)  # in measured coordinates: the encoders' noise
     sigma = auto_smoothing(noise) if auto else _checked_sigma(smoothing_sigma)
     if sigma > 0:
         q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
-    samples = Trace(trace.t, q, trace.joint_names, trace.source)
+    samples = Trace(t, q, trace.joint_names, trace.source)
 
     names = samples.joint_names
     if isinstance(measured_joints, str):
@@ -335,7 +389,8 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
         raise ValueError(f"velocity_weight must be a finite number >= 0, got {velocity_weight}")
     return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree, raw=trace,
                      smoothing_sigma=sigma, q_from_measured=qfm,
-                     smoothing={"setting": "auto" if auto else sigma, "noise_estimate": noise, "sigma_G": sigma})
+                     smoothing={"setting": "auto" if auto else sigma, "noise_estimate": noise, "sigma_G": sigma,
+                                "times": "even grid fitted to the stamps" if regularized else "stamps"})
 
 
 def scenario_reference(scenario, trace: Trace) -> Reference:

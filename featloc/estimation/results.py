@@ -75,7 +75,8 @@ class LocalizationResult:
     covariance: np.ndarray | None = field(default=None, repr=False)  # of (tau, delta[, x0]) by std_method
     problem: object | None = field(default=None, repr=False)  # the LocalizationProblem solved (for sandwich())
     grad: np.ndarray | None = field(default=None, repr=False)  # DJ at the result, ordered as x
-    # how the trace was smoothed: {"setting": "auto" or samples, "noise_estimate": rad, "sigma_G": samples}
+    # how the trace was smoothed: {"setting": "auto" or samples, "noise_estimate": rad, "sigma_G": samples,
+    # "times": "stamps" or "even grid fitted to the stamps" (estimation.reference.sample_times)}
     smoothing: dict = field(default_factory=dict)
     _noise: object = field(default=None, init=False, repr=False)
 
