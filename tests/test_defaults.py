@@ -8,11 +8,20 @@ import json
 import numpy as np
 import pytest
 from conftest import LEDGE
+from scipy.interpolate import make_interp_spline
 
 import featloc
 from featloc.cli.main import main
-from featloc.estimation.reference import NOISE_FLOOR, auto_smoothing, estimate_noise, joint_noise, make_reference
+from featloc.estimation.reference import (
+    NOISE_FLOOR,
+    auto_smoothing,
+    estimate_noise,
+    joint_noise,
+    make_reference,
+    sample_times,
+)
 from featloc.io.files import write_trace
+from featloc.io.trace import Trace
 from featloc.model.scenario import MeasurementSpec, ScenarioError
 from featloc.simulation.noise import add_noise
 
@@ -27,6 +36,56 @@ def test_noise_estimate_finds_white_noise_under_a_motion(ledge_trace):
     q = np.random.default_rng(0).normal(0, 0.01, (500, 2))
     q[250:, 0] += np.linspace(0, 5, 250)  # a kink in the motion
     np.testing.assert_allclose(joint_noise(q), 0.01, rtol=0.15)
+
+
+def _recorded(trace, kind: str, seed: int = 0) -> Trace:
+    """featloc's noise-free ledge trace as a recorder hands it over: ``"stamps"``, samples taken at a steady rate
+    but stamped up to 0.3 steps late or early; ``"uneven"``, samples taken at those uneven instants (the trace
+    interpolated) and stamped right; ``"lost"``, 5 % of the samples lost."""
+    t, q = np.array(trace.t), np.array(trace.q)
+    rng = np.random.default_rng(seed)
+    dt = float(t[1] - t[0])
+    jitter = rng.uniform(-0.3, 0.3, t.size) * dt
+    jitter[[0, -1]] = 0.0
+    if kind == "stamps":
+        return Trace(t + jitter, q, trace.joint_names)
+    if kind == "uneven":
+        return Trace(t + jitter, np.column_stack([np.interp(t + jitter, t, c) for c in q.T]), trace.joint_names)
+    keep = rng.random(t.size) >= 0.05
+    keep[[0, -1]] = True
+    return Trace(t[keep], q[keep], trace.joint_names)
+
+
+def test_sample_times_fit_an_even_grid_to_jittered_stamps_only(ledge, ledge_trace):
+    """Stamps that jitter about a steady rate (a recorder stamping on receipt) are replaced by the even grid
+    fitted to them, which the reference's velocities need: through the stamps they are off by the jitter over the
+    step.  Samples truly taken at uneven times, and traces with lost samples, keep their stamps, and their noise
+    is estimated in their own time: counted in sample order, the motion between uneven samples passed for noise
+    above the floor, and a noise-free trace would have been smoothed."""
+    trace, _ = ledge_trace
+    t_even, fitted = sample_times(trace.t, trace.q)
+    assert not fitted and np.array_equal(t_even, trace.t)  # even stamps: taken as they are
+    np.testing.assert_array_equal(joint_noise(trace.q, trace.t), joint_noise(trace.q))
+
+    stamped = _recorded(trace, "stamps")
+    t_fit, fitted = sample_times(stamped.t, stamped.q)
+    assert fitted and np.max(np.abs(t_fit - trace.t)) < 0.05 * (trace.t[1] - trace.t[0])
+    ref = make_reference(stamped, ledge.robot, smoothing_sigma="auto")
+    truth = make_reference(trace, ledge.robot)
+    assert ref.smoothing["times"] == "even grid fitted to the stamps" and truth.smoothing["times"] == "stamps"
+    tm = np.linspace(trace.t[0] + 0.01, trace.t[-1] - 0.01, 400)
+    err = np.median(np.abs(ref(tm) - truth(tm))[:, truth.n:])
+    through_stamps = make_interp_spline(stamped.t, stamped.q, k=5, axis=0).derivative()(tm)
+    assert err < 0.05 * np.median(np.abs(through_stamps - truth(tm)[:, truth.n:]))
+
+    for kind in ("uneven", "lost"):
+        rec = _recorded(trace, kind)
+        t_kept, fitted = sample_times(rec.t, rec.q)
+        assert not fitted and np.array_equal(t_kept, rec.t), kind
+        assert estimate_noise(rec.q, rec.t) < NOISE_FLOOR / 10, kind
+    assert estimate_noise(_recorded(trace, "uneven").q) > NOISE_FLOOR  # what sample order alone made of it
+    noisy = add_noise(_recorded(trace, "uneven"), 0.01, seed=2)
+    np.testing.assert_allclose(joint_noise(noisy.q, noisy.t), 0.01, rtol=0.15)
 
 
 def test_auto_smoothing_rule():

@@ -387,7 +387,8 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
     vw = float(velocity_weight)
     if not math.isfinite(vw) or vw < 0:
         raise ValueError(f"velocity_weight must be a finite number >= 0, got {velocity_weight}")
-    return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree, raw=trace,
+    raw = Trace(t, trace.q, trace.joint_names, trace.source) if regularized else trace
+    return Reference(samples, np.concatenate([m, vw * m]), spline_degree=spline_degree, raw=raw,
                      smoothing_sigma=sigma, q_from_measured=qfm,
                      smoothing={"setting": "auto" if auto else sigma, "noise_estimate": noise, "sigma_G": sigma,
                                 "times": "even grid fitted to the stamps" if regularized else "stamps"})
