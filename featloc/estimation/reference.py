@@ -77,9 +77,10 @@ def sample_times(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, bool]:
     that grid, so no sample is lost) and the angles are smoother in sample order than in the stamps' time (their
     third differences' median absolute deviation less than half).  That is a recorder stamping samples taken at
     a steady rate when it receives them: through the jittered stamps the velocities are off by the jitter over
-    the step (seen on the MuJoCo benchmark: stamps off by up to 0.3 steps lost every friction change that
-    detection with no sequence had found).  Samples truly taken at uneven times keep their stamps, since in
-    their own time the angles are smoother.  Returns (times, whether they are the fitted grid)."""
+    the step (seen on the MuJoCo benchmark, seed 0, stamps off by up to 0.3 steps: detection with no sequence
+    lost the four friction changes it finds at sigma <= 0.005; on the fitted grid it finds the three noise-free
+    ones, while at 0.005 rad the noise hides the jitter from this test).  Samples truly taken at uneven times,
+    and traces with lost samples, keep their stamps.  Returns (times, whether they are the fitted grid)."""
     t = np.asarray(t, float)
     q = np.asarray(q, float).reshape(t.size, -1)
     if t.size < 8 or _steady(t):
