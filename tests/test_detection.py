@@ -5,7 +5,9 @@ from __future__ import annotations
 
 import json
 import math
+import re
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -482,9 +484,6 @@ def _mirrored_case(src, dst):
     joints about y, inertias symmetric about the links) is its own mirror image with ``q -> -q``, so negating the
     measured and the desired angles and the modes' angles is exactly MuJoCo's mirrored world, the tip moving
     towards -x."""
-    import re
-    from pathlib import Path
-
     dst.mkdir()
     shutil.copy(src / "robot.urdf", dst / "robot.urdf")
     for name in ("trace.csv", "qd.csv"):
@@ -495,7 +494,7 @@ def _mirrored_case(src, dst):
     text = (src / "scenario.toml").read_text()
     negated = re.sub(r"^(angle_deg\s*=\s*)(\S+)", lambda m: f"{m.group(1)}{-float(m.group(2))}", text, flags=re.M)
     (dst / "scenario.toml").write_text(negated)
-    return Path(dst)
+    return dst
 
 
 def test_a_trace_mirrored_in_x_gives_the_mirrored_estimates(tmp_path):
@@ -503,8 +502,6 @@ def test_a_trace_mirrored_in_x_gives_the_mirrored_estimates(tmp_path):
     the mirror image of a benchmark trace (``--seed 1`` mm025: the 3R finger, noise 0.005 rad, stick-slip up a
     59° flank) must give the same sequence with no sequence given, and the same times and mirrored corners,
     through the geometric stage and the model fit."""
-    from pathlib import Path
-
     src = Path(__file__).parent / "data" / "mismatch_seed1_mm025"
     dst = _mirrored_case(src, tmp_path / "mirrored")
     runs = []
