@@ -90,12 +90,7 @@ def sample_times(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, bool]:
     grid = intercept + slope * i
     if not (slope > 0 and np.max(np.abs(t - grid)) < 0.5 * slope):
         return t, False
-
-    def roughness(times):
-        d3 = _third_differences(q, times)
-        return float(np.median(np.median(np.abs(d3 - np.median(d3, axis=0)), axis=0)))
-
-    if roughness(None) < 0.5 * roughness(t):
+    if estimate_noise(q) < 0.5 * estimate_noise(q, t):  # the roughness in sample order, and in the stamps' time
         return grid, True
     return t, False
 
