@@ -16,6 +16,7 @@ same ``run_task``, scoring and timeouts).  The kinds:
 - ``quant12`` / ``quant14``: the angles rounded to 2π/4096 (12-bit encoders, 1.5 mrad) or 2π/16384 (0.38 mrad);
 - ``drop5``: 5 % of the samples lost at random (first and last kept);
 - ``rate200``: every fifth sample of a 1 kHz trace and every second of a 500 Hz one (200 and 250 Hz);
+- ``rate100``: every tenth sample of a 1 kHz trace and every fifth of a 500 Hz one (100 Hz);
 - ``command_early``: ``trace.csv`` as it was, but ``qd.csv``'s times 5 ms early (the commanded path logged on
   another clock, or stamped when sent rather than when applied): only the model fit reads it;
 - ``mirror``: the traces of the planar robots (links along -z at zero, joints about y, inertias symmetric about
@@ -52,7 +53,9 @@ import numpy as np  # noqa: E402
 HERE = Path(__file__).resolve().parent
 sys.path.append(str(HERE.parent))  # benchmarks.accuracy; featloc itself comes from the environment
 
-KINDS = ("none", "timestamps", "nonuniform", "quant12", "quant14", "drop5", "rate200", "mirror", "command_early")
+KINDS = ("none", "timestamps", "nonuniform", "quant12", "quant14", "drop5", "rate200", "rate100", "mirror",
+         "command_early")
+DECIMATION = {"rate200": (5, 2), "rate100": (10, 5)}  # every k-th sample of a 1 kHz and of a 500 Hz trace
 COMMAND_EARLY = 0.005  # s: the commanded path's clock ahead of the measured one
 JITTER = 0.3  # sample steps, either way
 DROP = 0.05  # share of samples lost
@@ -83,8 +86,8 @@ def recorded(t: np.ndarray, q: np.ndarray, kind: str, rng: np.random.Generator) 
         keep = rng.random(t.size) >= DROP
         keep[0] = keep[-1] = True
         return t[keep], q[keep]
-    if kind == "rate200":
-        k = 5 if dt < 1.5e-3 else 2
+    if kind in DECIMATION:
+        k = DECIMATION[kind][0 if dt < 1.5e-3 else 1]
         return t[::k], q[::k]
     if kind == "none":
         return t, q
