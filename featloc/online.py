@@ -48,7 +48,7 @@ import numpy as np
 
 from featloc.detection.detector import geometry_blind
 from featloc.detection.geometric import GeometricError, GeometricResult, auto_smoothing_sigma, fit_geometry
-from featloc.estimation.reference import joint_noise, sample_times
+from featloc.estimation.reference import joint_noise, median_step, sample_times
 from featloc.io.trace import Trace
 from featloc.model.scenario import Scenario
 
@@ -377,7 +377,8 @@ class OnlineDetector:
         if self._sigma is not None:
             sigma = self._sigma
         else:
-            sigma = auto_smoothing_sigma(float(joint_noise(q, sample_times(t, q)[0]).max()))  # as fit_geometry's
+            ts = sample_times(t, q)[0]
+            sigma = auto_smoothing_sigma(float(joint_noise(q, ts).max()), median_step(ts))  # as fit_geometry's
             if full:  # freeze the filter once the window is first full
                 self._sigma = sigma
         trace = Trace(t, q, self.joint_names, source="online window")

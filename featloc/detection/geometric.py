@@ -73,7 +73,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
-from featloc.estimation.reference import joint_noise, sample_times
+from featloc.estimation.reference import joint_noise, median_step, rate_scale, sample_times
 from featloc.estimation.statistics import correlation_time
 from featloc.io.trace import Trace
 from featloc.model.robot import Robot
@@ -279,13 +279,14 @@ class GeometricResult:
 # --------------------------------------------------------------------------------------------------------
 
 
-def auto_smoothing_sigma(noise: float) -> float:
-    """Default Gaussian smoothing (samples) for a joint noise of ``noise`` rad: none below 1e-5 rad (a
-    noise-free or finely quantized trace), 5 samples (the paper's) at 0.005 rad, growing as the square root of
-    the noise, between 2 and 12 samples."""
+def auto_smoothing_sigma(noise: float, dt: float | None = None) -> float:
+    """Default Gaussian smoothing (samples) for a joint noise of ``noise`` rad on samples ``dt`` s apart: none
+    below 1e-5 rad (a noise-free or finely quantized trace), 5 samples (the paper's) at 0.005 rad, growing as the
+    square root of the noise, between 2 and 12 samples, times :func:`featloc.estimation.reference.rate_scale`
+    (below 500 Hz, fewer samples)."""
     if not math.isfinite(noise) or noise <= 1e-5:
         return 0.0
-    return float(np.clip(5.0 * math.sqrt(noise / 0.005), 2.0, 12.0))
+    return float(np.clip(5.0 * math.sqrt(noise / 0.005), 2.0, 12.0)) * rate_scale(dt)
 
 
 def _filter_weight_sq(sigma: float) -> float:
@@ -1020,7 +1021,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         if smoothing_sigma != "auto":
             raise GeometricError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got "
                                  f"{smoothing_sigma!r}")
-        sigma = auto_smoothing_sigma(float(jn.max()))
+        sigma = auto_smoothing_sigma(float(jn.max()), median_step(t))
     else:
         sigma = float(smoothing_sigma)
         if not math.isfinite(sigma) or sigma < 0:

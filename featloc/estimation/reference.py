@@ -33,6 +33,14 @@ NOISE_FLOOR = 1e-4  # rad: a trace whose estimated noise is below this is taken 
 # bias-variance optimal bandwidth of a kernel smoother for a signal with bounded second derivative
 AUTO_SMOOTHING_ANCHOR = (0.005, 5.0)
 AUTO_SMOOTHING_RANGE = (1.0, 15.0)  # samples
+AUTO_SMOOTHING_STEP = 2e-3
+"""The longest sample step (s) the automatic smoothings were chosen at: the MuJoCo benchmark's traces are at 500 Hz
+and 1 kHz.  Both rules count samples, so at a lower rate their filter spans more time.  For a longer step,
+:func:`rate_scale` shrinks the sample count as ``(AUTO_SMOOTHING_STEP / dt)^(4/5)``, the bias-variance rate of a
+kernel smoother's bandwidth in samples (``h ∝ (noise² dt)^(1/5)`` in time) for the same noise per sample.  Measured
+on the benchmark (docs/mismatch_history.md): at 200 and 250 Hz the counted filter broke segmentations, and applied
+from 1 kHz down the same rate took too much smoothing off the 500 Hz traces (their p95 at sigma >= 0.02 went from
+23 to 65 ms), so between 500 Hz and 1 kHz the count stays as it is."""
 
 
 STEADY_STEPS = 0.01
@@ -95,20 +103,35 @@ def sample_times(t: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, bool]:
     return t, False
 
 
+def median_step(t: np.ndarray) -> float:
+    """The median step (s) of sample times ``t``; nan for fewer than two."""
+    t = np.asarray(t, float)
+    return float(np.median(np.diff(t))) if t.size > 1 else math.nan
+
+
 def estimate_noise(q: np.ndarray, t: np.ndarray | None = None) -> float:
     """The measurement noise of a trace (rad): the median over joints of :func:`joint_noise` (``t``: the
     sample times, see there)."""
     return float(np.median(joint_noise(q, t)))
 
 
-def auto_smoothing(noise: float) -> float:
-    """The Gaussian filter's SD (samples) for white noise of SD ``noise`` (rad): 0 below :data:`NOISE_FLOOR`,
-    else ``5 (noise / 0.005)^(2/5)`` clipped to 1..15 samples."""
+def rate_scale(dt: float | None) -> float:
+    """The factor on an automatic smoothing's sample count for a sample step ``dt`` (s): 1 up to
+    :data:`AUTO_SMOOTHING_STEP` (and 1 % over it, for stamps rounded on the way), ``(AUTO_SMOOTHING_STEP / dt)^(4/5)``
+    beyond it; 1 where ``dt`` is unknown."""
+    if dt is None or not math.isfinite(dt) or dt <= AUTO_SMOOTHING_STEP * 1.01:
+        return 1.0
+    return (AUTO_SMOOTHING_STEP / dt) ** 0.8
+
+
+def auto_smoothing(noise: float, dt: float | None = None) -> float:
+    """The Gaussian filter's SD (samples) for white noise of SD ``noise`` (rad) on samples ``dt`` (s) apart: 0 below
+    :data:`NOISE_FLOOR`, else ``5 (noise / 0.005)^(2/5)`` clipped to 1..15 samples, times :func:`rate_scale`."""
     if not (noise >= NOISE_FLOOR):
         return 0.0
     s0, g0 = AUTO_SMOOTHING_ANCHOR
     lo, hi = AUTO_SMOOTHING_RANGE
-    return float(np.clip(g0 * (noise / s0) ** 0.4, lo, hi))
+    return float(np.clip(g0 * (noise / s0) ** 0.4, lo, hi)) * rate_scale(dt)
 
 
 def _checked_sigma(smoothing_sigma) -> float:
@@ -363,7 +386,7 @@ def make_reference(trace: Trace, robot: Robot | None = None, *, smoothing_sigma:
         q = np.array(trace.q)
     t, regularized = sample_times(trace.t, trace.q)
     noise = estimate_noise(trace.q, t)  # in measured coordinates: the encoders' noise
-    sigma = auto_smoothing(noise) if auto else _checked_sigma(smoothing_sigma)
+    sigma = auto_smoothing(noise, median_step(t)) if auto else _checked_sigma(smoothing_sigma)
     if sigma > 0:
         q = gaussian_filter1d(q, sigma, axis=0, mode="nearest")
     samples = Trace(t, q, trace.joint_names, trace.source)
