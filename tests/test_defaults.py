@@ -12,12 +12,14 @@ from scipy.interpolate import make_interp_spline
 
 import featloc
 from featloc.cli.main import main
+from featloc.detection.geometric import fit_geometry
 from featloc.estimation.reference import (
     NOISE_FLOOR,
     auto_smoothing,
     estimate_noise,
     joint_noise,
     make_reference,
+    rate_scale,
     sample_times,
 )
 from featloc.io.files import write_trace
@@ -94,6 +96,26 @@ def test_auto_smoothing_rule():
     assert auto_smoothing(1.0) == 15.0 and 1.0 <= auto_smoothing(NOISE_FLOOR) < 1.1
     s = [auto_smoothing(x) for x in (0.001, 0.01, 0.05, 0.1)]
     assert s == sorted(s)
+
+
+def test_auto_smoothing_spans_about_the_same_time_at_a_low_sample_rate(ledge, ledge_trace):
+    """Counted in samples, the automatic filters spanned five times as long at 200 Hz as at 1 kHz, and on
+    featloc's own ledge at 200 Hz and 0.02 rad the geometric stage found the ledge on 1 of 6 noise seeds.  Below
+    500 Hz the count shrinks at the bias-variance rate, so the span in time grows as dt^(1/5) from its span at
+    500 Hz; at 500 Hz and above it is as it was (the rules were chosen there)."""
+    assert rate_scale(1e-3) == rate_scale(2e-3) == rate_scale(None) == 1.0
+    assert rate_scale(5e-3) == pytest.approx(0.4**0.8)
+    trace, _ = ledge_trace
+    step = float(trace.t[1] - trace.t[0])
+    assert step <= 1e-3 + 1e-12
+    for seed in range(6):
+        noisy = add_noise(trace, 0.02, seed=seed)
+        low = Trace(noisy.t[::5], noisy.q[::5], noisy.joint_names)
+        geo = fit_geometry(ledge, low)
+        assert tuple(geo.sequence) == tuple(ledge.sequence), seed
+        span = {k: make_reference(Trace(noisy.t[::k], noisy.q[::k], noisy.joint_names), ledge.robot,
+                                  smoothing_sigma="auto").smoothing_sigma * k for k in (2, 5)}
+        assert 1.0 < span[5] / span[2] < 1.5, (seed, span)  # (5 / 2)^(1/5) = 1.2; counted: 2.5
 
 
 def test_auto_is_the_default_and_is_recorded(ledge, ledge_trace):
