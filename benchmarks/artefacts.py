@@ -17,6 +17,8 @@ same ``run_task``, scoring and timeouts).  The kinds:
 - ``drop5``: 5 % of the samples lost at random (first and last kept);
 - ``rate200``: every fifth sample of a 1 kHz trace and every second of a 500 Hz one (200 and 250 Hz);
 - ``rate100``: every tenth sample of a 1 kHz trace and every fifth of a 500 Hz one (100 Hz);
+- ``offset``: every joint's encoder zero off by +0.5° (``trace.csv`` and ``qd.csv``, since the controller tracks
+  the command through the same encoders): forward kinematics of the measured angles is then not the tip's path;
 - ``command_early``: ``trace.csv`` as it was, but ``qd.csv``'s times 5 ms early (the commanded path logged on
   another clock, or stamped when sent rather than when applied): only the model fit reads it;
 - ``mirror``: the traces of the planar robots (links along -z at zero, joints about y, inertias symmetric about
@@ -54,7 +56,8 @@ HERE = Path(__file__).resolve().parent
 sys.path.append(str(HERE.parent))  # benchmarks.accuracy; featloc itself comes from the environment
 
 KINDS = ("none", "timestamps", "nonuniform", "quant12", "quant14", "drop5", "rate200", "rate100", "mirror",
-         "command_early")
+         "command_early", "offset")
+OFFSET = math.radians(0.5)  # rad: an encoder's zero off by half a degree
 DECIMATION = {"rate200": (5, 2), "rate100": (10, 5)}  # every k-th sample of a 1 kHz and of a 500 Hz trace
 COMMAND_EARLY = 0.005  # s: the commanded path's clock ahead of the measured one
 JITTER = 0.3  # sample steps, either way
@@ -133,6 +136,11 @@ def write_kind(src: Path, dst: Path, kind: str, index: int) -> bool:
         qd_header, qd = _read_csv(src / "qd.csv")
         _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0] - COMMAND_EARLY, qd[:, 1:])))
         _write_csv(dst / "trace.csv", header, rows)
+        return True
+    if kind == "offset":
+        _write_csv(dst / "trace.csv", header, np.column_stack((rows[:, 0], rows[:, 1:] + OFFSET)))
+        qd_header, qd = _read_csv(src / "qd.csv")
+        _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0], qd[:, 1:] + OFFSET)))
         return True
     if kind == "mirror":
         _write_csv(dst / "trace.csv", header, np.column_stack((rows[:, 0], -rows[:, 1:])))
