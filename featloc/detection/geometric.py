@@ -4,8 +4,8 @@ No dynamics, no initial guess.  The steps (issue 15):
 
 1. **Path.**  The measured joints are mapped to model coordinates (``Robot.measured_to_model``), smoothed
    along time by a Gaussian filter of ``smoothing_sigma`` samples (default chosen from a robust estimate of
-   the joint noise, the MAD of second differences), and forward kinematics (``Robot.tip_positions``) gives
-   the path of the tip-sphere *centre* in the world x–z plane.
+   the joint noise, the MAD of third differences, and below 500 Hz from the sample step), and forward
+   kinematics (``Robot.tip_positions``) gives the path of the tip-sphere *centre* in the world x–z plane.
 2. **Segmented fit.**  The path is cut into contiguous segments, each a straight line, by dynamic programming
    over all cuts (exact and global).  A segment's cost is the sum of squared perpendicular distances of its
    samples to its line, O(1) from prefix sums of moments, so the DP is O(n² · classes) in vectorized numpy.
@@ -929,7 +929,7 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         angles: ``"scenario"``: segment directions are mode angles, offsets free; ``"free"``: directions
             estimated too (total least squares, with standard errors).
         smoothing_sigma: Gaussian filter SD in samples, or ``"auto"`` (:func:`auto_smoothing_sigma` of the
-            largest :func:`joint_noise`).
+            largest :func:`joint_noise` and the median sample step).
         penalty: ``"bic"`` (``p · log(n Σw²)`` per segment, ``p`` = 2 or 3 parameters) or a number (normalized
             cost units per segment).  With a given sequence it only enters ``bic``.
         min_segment: minimum segment duration (s); default 15 ms.  A segment shorter than ``2 guard + 5``
