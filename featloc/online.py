@@ -26,7 +26,7 @@ segments) and reconciles the window's corners with the features it tracks.  The 
   (with less than ``settle`` of data after them if the stream ended) and makes everything final.
 
 Smoothing: ``smoothing_sigma="auto"`` is estimated per fit until the window is first full, then frozen (as
-:func:`featloc.detection.geometric.auto_smoothing_sigma` of that window's joint noise) so that consecutive fits
+:func:`featloc.detection.geometric.auto_filter` of that window) so that consecutive fits
 use one filter and differ only by their data.
 
 What it cannot do: the geometric stage needs the whole tip path, so a scenario that measures only some joints
@@ -47,8 +47,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from featloc.detection.detector import geometry_blind
-from featloc.detection.geometric import GeometricError, GeometricResult, auto_smoothing_sigma, fit_geometry
-from featloc.estimation.reference import joint_noise, median_step, sample_times
+from featloc.detection.geometric import GeometricError, GeometricResult, auto_filter, fit_geometry
 from featloc.io.trace import Trace
 from featloc.model.scenario import Scenario
 
@@ -377,8 +376,7 @@ class OnlineDetector:
         if self._sigma is not None:
             sigma = self._sigma
         else:
-            ts = sample_times(t, q)[0]
-            sigma = auto_smoothing_sigma(float(joint_noise(q, ts).max()), median_step(ts))  # as fit_geometry's
+            sigma = auto_filter(q, t)[2]  # fit_geometry's "auto"
             if full:  # freeze the filter once the window is first full
                 self._sigma = sigma
         trace = Trace(t, q, self.joint_names, source="online window")

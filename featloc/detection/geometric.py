@@ -85,6 +85,7 @@ __all__ = [
     "GeometricResult",
     "NOISE_FLOOR",
     "SegmentLine",
+    "auto_filter",
     "auto_smoothing_sigma",
     "fit_geometry",
 ]
@@ -287,6 +288,16 @@ def auto_smoothing_sigma(noise: float, dt: float | None = None) -> float:
     if not math.isfinite(noise) or noise <= 1e-5:
         return 0.0
     return float(np.clip(5.0 * math.sqrt(noise / 0.005), 2.0, 12.0)) * rate_scale(dt)
+
+
+def auto_filter(q_meas: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+    """What ``smoothing_sigma="auto"`` of :func:`fit_geometry` takes from measured angles ``q_meas`` (N, n)
+    stamped ``t`` (N,): the sample times (:func:`featloc.estimation.reference.sample_times`, as the model fit's
+    reference takes them), the joint noise on them (:func:`joint_noise`) and :func:`auto_smoothing_sigma` of its
+    largest value and the median sample step.  Returns ``(times, joint noise, sigma)``."""
+    times = sample_times(t, q_meas)[0]
+    jn = joint_noise(q_meas, times)
+    return times, jn, auto_smoothing_sigma(float(jn.max()), median_step(times))
 
 
 def _filter_weight_sq(sigma: float) -> float:
@@ -928,8 +939,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             Consecutive modes of the same angle (a friction change) are one segment (see ``unseen``).
         angles: ``"scenario"``: segment directions are mode angles, offsets free; ``"free"``: directions
             estimated too (total least squares, with standard errors).
-        smoothing_sigma: Gaussian filter SD in samples, or ``"auto"`` (:func:`auto_smoothing_sigma` of the
-            largest :func:`joint_noise` and the median sample step).
+        smoothing_sigma: Gaussian filter SD in samples, or ``"auto"`` (:func:`auto_filter`:
+            :func:`auto_smoothing_sigma` of the largest :func:`joint_noise` and the median sample step).
         penalty: ``"bic"`` (``p · log(n Σw²)`` per segment, ``p`` = 2 or 3 parameters) or a number (normalized
             cost units per segment).  With a given sequence it only enters ``bic``.
         min_segment: minimum segment duration (s); default 15 ms.  A segment shorter than ``2 guard + 5``
@@ -1010,18 +1021,17 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     N = t.shape[0]
     if N < 20:
         raise GeometricError(f"{trace.source or 'trace'}: {N} samples; the geometric fit needs at least 20")
-    dt = float(np.median(np.diff(t)))
+    dt = median_step(t)
     seq = _resolve_sequence(scenario, sequence)
 
     # 1. path
     q = robot.measured_to_model(q_meas)
-    t = sample_times(t, q_meas)[0]  # as the model fit's reference takes them (estimation.reference)
-    jn = joint_noise(q_meas, t)
+    t, jn, auto_sigma = auto_filter(q_meas, t)
     if isinstance(smoothing_sigma, str):
         if smoothing_sigma != "auto":
             raise GeometricError(f"smoothing_sigma must be 'auto' or a number >= 0 (samples), got "
                                  f"{smoothing_sigma!r}")
-        sigma = auto_smoothing_sigma(float(jn.max()), median_step(t))
+        sigma = auto_sigma
     else:
         sigma = float(smoothing_sigma)
         if not math.isfinite(sigma) or sigma < 0:

@@ -62,7 +62,7 @@ def _third_differences(q: np.ndarray, t: np.ndarray | None) -> np.ndarray:
     d = q
     for k in (1, 2, 3):
         d = np.diff(d, axis=0) / (t[k:] - t[:-k])[:, None]
-    return d * 6.0 * float(np.median(np.diff(t))) ** 3
+    return d * 6.0 * median_step(t) ** 3
 
 
 def joint_noise(q: np.ndarray, t: np.ndarray | None = None) -> np.ndarray:
