@@ -123,6 +123,12 @@ def mirror_symmetric(urdf: Path) -> bool:
     return True
 
 
+def _rewrite(src: Path, dst: Path, name: str, change) -> None:
+    """``src / name`` (a CSV of times and angles) into ``dst / name`` with ``(t, q) -> change(t, q)``."""
+    header, rows = _read_csv(src / name)
+    _write_csv(dst / name, header, np.column_stack(change(rows[:, 0], rows[:, 1:])))
+
+
 def write_kind(src: Path, dst: Path, kind: str, index: int) -> bool:
     """The folder ``src`` as the recorder ``kind`` hands it over, into ``dst``; False when ``kind`` does not apply
     (a mirror of a robot that is not its own mirror image)."""
@@ -131,21 +137,17 @@ def write_kind(src: Path, dst: Path, kind: str, index: int) -> bool:
     dst.mkdir(parents=True, exist_ok=True)
     for name in ("robot.urdf", "qd.csv", "scenario.toml", "truth.json"):
         shutil.copy(src / name, dst / name)
-    header, rows = _read_csv(src / "trace.csv")
     if kind == "command_early":
-        qd_header, qd = _read_csv(src / "qd.csv")
-        _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0] - COMMAND_EARLY, qd[:, 1:])))
-        _write_csv(dst / "trace.csv", header, rows)
+        shutil.copy(src / "trace.csv", dst / "trace.csv")
+        _rewrite(src, dst, "qd.csv", lambda t, q: (t - COMMAND_EARLY, q))
         return True
     if kind == "offset":
-        _write_csv(dst / "trace.csv", header, np.column_stack((rows[:, 0], rows[:, 1:] + OFFSET)))
-        qd_header, qd = _read_csv(src / "qd.csv")
-        _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0], qd[:, 1:] + OFFSET)))
+        for name in ("trace.csv", "qd.csv"):  # the controller tracks the command through the same encoders
+            _rewrite(src, dst, name, lambda t, q: (t, q + OFFSET))
         return True
     if kind == "mirror":
-        _write_csv(dst / "trace.csv", header, np.column_stack((rows[:, 0], -rows[:, 1:])))
-        qd_header, qd = _read_csv(src / "qd.csv")
-        _write_csv(dst / "qd.csv", qd_header, np.column_stack((qd[:, 0], -qd[:, 1:])))
+        for name in ("trace.csv", "qd.csv"):
+            _rewrite(src, dst, name, lambda t, q: (t, -q))
         text = (src / "scenario.toml").read_text()
         (dst / "scenario.toml").write_text(
             re.sub(r"^(angle_deg\s*=\s*)(\S+)", lambda m: f"{m.group(1)}{-float(m.group(2)):g}", text, flags=re.M))
@@ -155,6 +157,7 @@ def write_kind(src: Path, dst: Path, kind: str, index: int) -> bool:
         truth["angles_deg"] = [-a for a in truth["angles_deg"]]
         (dst / "truth.json").write_text(json.dumps(truth))
         return True
+    header, rows = _read_csv(src / "trace.csv")
     t, q = recorded(rows[:, 0], rows[:, 1:], kind, np.random.default_rng([index, KINDS.index(kind)]))
     _write_csv(dst / "trace.csv", header, np.column_stack((t, q)))
     return True
