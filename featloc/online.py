@@ -202,10 +202,10 @@ class OnlineDetector:
         scenario: the robot (kinematics, tip radius) and the modes (angles) of the geometric fit.
         options: :class:`OnlineOptions`; keyword arguments override its fields (``window=0.2``, ...).
         fit: the window fitter, called as ``fit(scenario, trace, smoothing_sigma=..., min_segment=...,
-            count="samples", guard_turn="modes")``; it must return what :func:`fit_geometry` returns (``tau``,
-            ``tau_std``, ``positions``, ``position_std``, ``lines`` labels) and raise :class:`GeometricError`
-            for a window it cannot fit.  Default :func:`fit_geometry`; another fitter (or a scripted one, in the
-            tests) can be plugged in.
+            count="samples", guard_turn="modes", angle_from_path=False)``; it must return what
+            :func:`fit_geometry` returns (``tau``, ``tau_std``, ``positions``, ``position_std``, ``lines``
+            labels) and raise :class:`GeometricError` for a window it cannot fit.  Default :func:`fit_geometry`;
+            another fitter (or a scripted one, in the tests) can be plugged in.
 
     Use :meth:`push` (or :meth:`push_many`) per sample as it arrives and :meth:`finish` at the end of the
     stream; each returns the :class:`FeatureEvent` s it produced.  :attr:`features` is the current list of
@@ -384,9 +384,11 @@ class OnlineDetector:
         try:
             # each sample counts once: in a short window a steep flank climbed slowly must still make a segment
             # (counted by arc length, 14 more of 244 corners were lost in benchmarks/online.py)
-            # and one pass with the guard of the largest turn between modes (fit_geometry's guard_turn)
+            # and one pass with the guard of the largest turn between modes (fit_geometry's guard_turn); the
+            # standard errors that decide agreement and revision keep the prior angle SD alone, as they were
+            # measured (benchmarks/online.py), not fit_geometry's floor from each segment's own angle
             res = self._fitter(self.scenario, trace, smoothing_sigma=sigma, min_segment=self.options.min_segment,
-                               count="samples", guard_turn="modes")
+                               count="samples", guard_turn="modes", angle_from_path=False)
         except GeometricError:
             # a window the fit cannot segment (e.g. shorter than its minimum segment): no information
             self.stats.failed_fits += 1

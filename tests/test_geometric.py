@@ -524,15 +524,15 @@ def test_standard_errors_cover_a_wobbling_contact(finger_ledge, ledge_path):
 
 
 def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge):
-    """A face 1° off the mode angle the user wrote (noise-free): with angle_std = 0 (the default) the corners'
-    standard errors miss the errors by up to 9 of them; with angle_std = 1° they cover them (0.76), and the
-    estimates are the same."""
+    """A face 1° off the mode angle the user wrote (noise-free): with angle_std = 0 (the default) and the prior
+    alone (``angle_from_path=False``) the corners' standard errors miss the errors by up to 9 of them; with
+    angle_std = 1° they cover them (0.76), and the estimates are the same."""
     r = finger_ledge.robot.tip_radius
     start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
     t, centre, tau, corners = synthetic_path(start, [0.0, 31.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
     trace = trace_of_path(finger_ledge, t, centre)
-    exact = fit_geometry(finger_ledge, trace, sequence="scenario")
-    known = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=1.0)
+    exact = fit_geometry(finger_ledge, trace, sequence="scenario", angle_from_path=False)
+    known = fit_geometry(finger_ledge, trace, sequence="scenario", angle_std=1.0, angle_from_path=False)
     np.testing.assert_allclose(known.positions, exact.positions, rtol=0, atol=1e-12)
     err = np.abs(exact.positions - corners)
     assert err.max() > 5e-5  # the 1° error moves the corners
@@ -546,16 +546,75 @@ def test_mode_angle_uncertainty_enters_the_standard_errors(finger_ledge):
     # passed to fit_geometry overrides it
     modes = {k: dataclasses.replace(m, angle_std_deg=1.0) for k, m in finger_ledge.modes.items()}
     stated = dataclasses.replace(finger_ledge, modes=modes)
-    own = fit_geometry(stated, trace, sequence="scenario")
+    own = fit_geometry(stated, trace, sequence="scenario", angle_from_path=False)
     np.testing.assert_allclose(own.tau_std, known.tau_std, rtol=1e-12)
     np.testing.assert_allclose(own.position_std, known.position_std, rtol=1e-12)
-    np.testing.assert_allclose(fit_geometry(stated, trace, sequence="scenario", angle_std=0).tau_std, exact.tau_std,
-                               rtol=1e-12)
+    np.testing.assert_allclose(fit_geometry(stated, trace, sequence="scenario", angle_std=0,
+                                            angle_from_path=False).tau_std, exact.tau_std, rtol=1e-12)
     # only the slope's SD: the flats stay exact, and the corners' SEs lie between
     modes["flat"] = dataclasses.replace(modes["flat"], angle_std_deg=0.0)
-    slope_only = fit_geometry(dataclasses.replace(finger_ledge, modes=modes), trace, sequence="scenario")
+    slope_only = fit_geometry(dataclasses.replace(finger_ledge, modes=modes), trace, sequence="scenario",
+                              angle_from_path=False)
     assert [ln.angle_std > 0 for ln in slope_only.lines] == [False, True, False]
     assert np.all(exact.tau_std < slope_only.tau_std) and np.all(slope_only.tau_std < known.tau_std)
+
+
+def test_a_face_off_its_mode_angle_shows_it_in_the_standard_errors(finger_ledge):
+    """The same face 1° off its mode angle, and nothing said about how well the angles are known: the slope's own
+    free line turns 1° from the mode's, so by default (``angle_from_path``) that is the SD its mode angle gets
+    (the flats, on their angle, get none).  The corners' standard errors then cover their errors (within 1.1 SE;
+    9.4 with the prior alone), in the part the model fit shares, and the estimates do not move."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 31.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
+    trace = trace_of_path(finger_ledge, t, centre)
+    prior = fit_geometry(finger_ledge, trace, sequence="scenario", angle_from_path=False)
+    seen = fit_geometry(finger_ledge, trace, sequence="scenario")
+    np.testing.assert_allclose(seen.positions, prior.positions, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(seen.tau, prior.tau, rtol=0, atol=1e-12)
+    flat0, slope, flat1 = (math.degrees(ln.angle_std) for ln in seen.lines)
+    assert 0.9 < slope < 1.1 and flat0 < 0.05 and flat1 < 0.05
+    err = np.abs(seen.positions - corners)
+    assert np.max(err / prior.position_std) > 5
+    assert np.max(err / seen.position_std) < 1.5
+    assert np.max(np.abs(seen.tau - tau) / seen.tau_std) < 1.5
+    np.testing.assert_allclose(seen.tau_std**2 - seen.tau_std_shared**2, prior.tau_std**2, rtol=1e-9)
+
+
+def test_a_segment_that_is_no_face_of_its_angle_gets_standard_errors_that_say_so(finger_ledge):
+    """A ledge whose last face the tip never reached: the path curls off the surface (a flight) where the
+    sequence says a flat follows.  The flat's line fitted to that curl puts its corner far off; the curl's own
+    line is far from flat (52° off), so the corner's standard error grows with it: 23 mm off at 2.2 standard
+    errors, where the prior alone claimed 1.5 mm (15 of them).  The propagation is to first order in the angle,
+    and a corner of two lines this far from their angles moves more than linearly: the bound is 3, not 2."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, tau, corners = synthetic_path(start, [0.0, 30.0, 0.0], [0.014, 0.012, 0.016], r, roll=False)
+    after = t > tau[1]
+    s = (t[after] - tau[1]) / (t[-1] - tau[1])
+    flown = centre.copy()
+    flown[after, 1] += 0.012 * s**2  # rising away from the last face, 12 mm by the end
+    trace = trace_of_path(finger_ledge, t, flown)
+    prior = fit_geometry(finger_ledge, trace, sequence="scenario", angle_from_path=False)
+    seen = fit_geometry(finger_ledge, trace, sequence="scenario")
+    np.testing.assert_allclose(seen.positions, prior.positions, rtol=0, atol=1e-12)
+    err = np.linalg.norm(seen.positions[1] - corners[1])
+    assert err > 1e-3
+    assert err / np.linalg.norm(prior.position_std[1]) > 10
+    assert err / np.linalg.norm(seen.position_std[1]) < 3
+    assert math.degrees(seen.lines[-1].angle_std) > 20
+
+
+def test_the_angle_bias_is_a_line_s_turn_modulo_pi():
+    """``_angle_bias_sq`` compares lines, which have no direction: a face at 89° against a mode at -89° is 2° off,
+    and a noise-free face on its mode angle shows none."""
+    from featloc.detection.geometric import _angle_bias_sq
+    s = np.linspace(0.0, 0.01, 50)[:, None]
+    on = np.zeros(50, dtype=bool)
+    steep = s * np.array([[math.cos(math.radians(89.0)), math.sin(math.radians(89.0))]])
+    bias = math.degrees(math.sqrt(_angle_bias_sq(steep, on, math.radians(-89.0), 1e-6, 1.0)))
+    assert bias == pytest.approx(2.0, abs=1e-4)  # less the free angle's variance from the 1 µm noise floor
+    assert _angle_bias_sq(steep, on, math.radians(89.0), 1e-6, 1.0) == 0.0
 
 
 def test_every_segment_keeps_the_class_its_own_line_is_nearest():

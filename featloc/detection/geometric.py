@@ -587,6 +587,16 @@ def _line_variances(d: np.ndarray, ss: float, free: bool, noise: float, w2: floa
     return var_shift, var_ang
 
 
+def _angle_bias_sq(p: np.ndarray, off: np.ndarray, angle: float, noise: float, w2: float) -> float:
+    """A method-of-moments estimate of the squared error of the mode ``angle`` (rad²) that a segment's samples
+    ``p`` (those not ``off``, as :func:`_fit_face`) show: ``(θ_free - angle)² - var(θ_free)``, at least 0, with
+    ``θ_free`` their own total-least-squares line's angle (the difference taken modulo π: a line has no
+    direction) and its variance from :func:`_line_variances`."""
+    (free, _, _, d, ss), _ = _fit_face(p, off, None)
+    diff = (free - angle + 0.5 * math.pi) % math.pi - 0.5 * math.pi
+    return max(diff * diff - _line_variances(d, ss, True, noise, w2)[1], 0.0)
+
+
 def _free_lines(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noise: float,
                 w2: float) -> list[tuple[float, float]]:
     """(angle, variance of the angle) of each segment's own free line, the segments cut at ``cuts``."""
@@ -928,7 +938,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
                  guard: int | None = None, min_angle: float = 2.0,
                  resolution: float = RESOLUTION, count: str = "arc",
                  angle_std: float | None = ANGLE_STD, radius_std: float | None = None,
-                 penetration_std: float | None = None, guard_turn: str = "found") -> GeometricResult:
+                 penetration_std: float | None = None, guard_turn: str = "found",
+                 angle_from_path: bool = True) -> GeometricResult:
     """Fit the tip-centre path of ``trace`` as a polyline of straight segments; corners on the surface.
 
     Args:
@@ -972,6 +983,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
             segments gets the same guard; a long guard hides misfit: a 93° guard took in a hole's 57° flank and
             its bottom).  ``"modes"``: the largest turn between any two modes, one pass (what
             :class:`featloc.online.OnlineDetector` uses: the refits cost its window fits 2.4× the time).
+        angle_from_path: with the scenario's angles, a segment whose own samples turn away from its mode's angle
+            shows how far off that angle is: the squared difference between its free line's angle and the mode's,
+            less the free angle's variance (:func:`_angle_bias_sq`), is a floor on the variance of the mode angle
+            used for the standard errors (with ``angle_std``'s, the larger), in the part the model fit shares
+            (``tau_std_shared``), so no estimate depends on it.  It makes honest the standard errors of a segment
+            that is no face of that angle (a flight's curl fitted as the last face of a bump put its corners 25-42
+            mm off with 0.7-3 mm standard errors).  ``False``: the prior alone.
         count: how the samples count when the number of segments is chosen (no sequence).  ``"arc"``: a
             sample slower than the median counts as its share of a median step of arc length, so that a slow
             stretch (a start from rest, creep) cannot buy a segment with many samples on a millimetre of path;
@@ -1281,8 +1299,11 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         (ang, c_off, cen, d, ss), m = _fit_face(path[lo:hi], off[lo:hi], fit_angles[k])
         var_shift, var_ang = _line_variances(d, ss, fit_angles[k] is None, noise, w2)
         if fit_angles[k] is not None:
-            # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's
+            # the mode's angle is the user's, known to angle_std: its error moves the corner like a fitted one's;
+            # the segment's own samples bound from below how far off it is
             var_ang = var_prior(labels[k])
+            if angle_from_path:
+                var_ang = max(var_ang, _angle_bias_sq(path[lo:hi], off[lo:hi], float(ang), noise, w2))
         nrm = np.array([-math.sin(ang), math.cos(ang)])
         cen_contact = cen - r * nrm
         offset = c_off - r
