@@ -31,7 +31,9 @@ No dynamics, no initial guess.  The steps (issue 15):
    the bisector over ``6 sigma + guard`` samples each side: the smoothed path's crossing is biased by the
    speed change at the corner (measured +0.8 ms at σ_G = 5 on the Omni ledge, -0.1 ms with the fit).
    Standard errors: the line fits' covariance propagated to the corner (finite differences), and for ``tau``
-   the corner's error along the path over the speed, combined with the local fit's own error.
+   the corner's error along the path over the speed, combined with the local fit's own error.  A segment at a
+   mode angle its own samples turn away from takes that turn as its mode angle's uncertainty
+   (``angle_from_path``).
 
 Physics of the transitions.  On a face the sphere centre slides on a line ``r`` above the surface.  At a
 concave corner the centre path has a kink; at a convex corner a real sphere rolls around the edge and its
