@@ -519,3 +519,31 @@ def test_a_trace_mirrored_in_x_gives_the_mirrored_estimates(tmp_path):
         assert abs(g.time - f.time) < 1e-6 and abs(g.time_std - f.time_std) < 1e-6
         np.testing.assert_allclose(np.asarray(g.position)[:2], np.asarray(f.position)[:2] * [-1, 1], atol=1e-7)
     np.testing.assert_allclose(given_m.localization.tau, given.localization.tau, atol=1e-6)
+
+
+def test_the_segments_own_angles_widen_the_reported_errors_not_the_estimates(ledge, ledge_trace):
+    """A user who wrote the slope 3° off (σ = 0.005 rad): ``detect``'s geometric stage sees its segment turn from
+    the mode angle (``angle_from_path``, the default), and the reported features' standard errors grow while
+    their times and positions stay what they are with the prior alone (that part is shared with the model fit,
+    so it changes neither the combination's weights nor the scale factor)."""
+    import dataclasses
+
+    trace, truth = ledge_trace
+    modes = dict(ledge.modes)
+    modes["slope"] = dataclasses.replace(modes["slope"], angle_deg=modes["slope"].angle_deg + 3.0)
+    off = dataclasses.replace(ledge, modes=modes)
+    noisy = add_noise(trace, 0.005, seed=3)
+    seen = detect(off, noisy)
+    prior = detect(off, noisy, geometry_options={"angle_from_path": False})
+    slope = seen.geometry.lines[1]
+    assert slope.label == "slope" and 2.0 < math.degrees(slope.angle_std) < 4.0
+    assert prior.geometry.lines[1].angle_std == 0.0
+    a, b = seen.localization.features, prior.localization.features
+    np.testing.assert_allclose([f.time for f in a], [f.time for f in b], rtol=0, atol=1e-12)
+    np.testing.assert_allclose([f.position for f in a], [f.position for f in b], rtol=0, atol=1e-12)
+    assert all(fa.time_std >= fb.time_std for fa, fb in zip(a, b, strict=True))
+    assert all(np.all(fa.position_std >= fb.position_std - 1e-15) for fa, fb in zip(a, b, strict=True))
+    # the corners are 0.37 and 0.51 mm off: 1.9 SE with the prior alone, within 1 SE with the slope's own angle
+    err = np.linalg.norm(np.array([f.position for f in a]) - truth.positions, axis=1)
+    assert np.max(err / np.linalg.norm([f.position_std for f in b], axis=1)) > 1.5
+    assert np.max(err / np.linalg.norm([f.position_std for f in a], axis=1)) < 1.2
