@@ -457,7 +457,8 @@ def test_bad_inputs(finger_ledge, ledge_path):
         fit_geometry(finger_ledge, trace, sequence="flat")
     for kw, msg in (({"angles": "fixed"}, "angles"), ({"smoothing_sigma": -1.0}, "smoothing_sigma"),
                     ({"smoothing_sigma": "big"}, "smoothing_sigma"), ({"penalty": "aic"}, "penalty"),
-                    ({"min_segment": 0.0}, "min_segment"), ({"guard": -2}, "guard")):
+                    ({"min_segment": 0.0}, "min_segment"), ({"guard": -2}, "guard"),
+                    ({"angle_from_path": "no"}, "angle_from_path")):
         with pytest.raises(GeometricError, match=msg):
             fit_geometry(finger_ledge, trace, **kw)
     with pytest.raises(GeometricError, match="Trace"):

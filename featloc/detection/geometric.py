@@ -1035,6 +1035,8 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         raise GeometricError(f"guard_turn must be 'found' or 'modes', got {guard_turn!r}")
     if count not in ("arc", "samples"):
         raise GeometricError(f"count must be 'arc' or 'samples', got {count!r}")
+    if not isinstance(angle_from_path, bool):
+        raise GeometricError(f"angle_from_path must be True or False, got {angle_from_path!r}")
     robot = scenario.robot
     q_meas = _aligned_q(trace, robot)
     t = np.array(trace.t)
