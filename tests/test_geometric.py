@@ -606,16 +606,22 @@ def test_a_segment_that_is_no_face_of_its_angle_gets_standard_errors_that_say_so
     assert math.degrees(seen.lines[-1].angle_std) > 20
 
 
-def test_the_angle_bias_is_a_line_s_turn_modulo_pi():
-    """``_angle_bias_sq`` compares lines, which have no direction: a face at 89° against a mode at -89° is 2° off,
-    and a noise-free face on its mode angle shows none."""
-    from featloc.detection.geometric import _angle_bias_sq
-    s = np.linspace(0.0, 0.01, 50)[:, None]
-    on = np.zeros(50, dtype=bool)
-    steep = s * np.array([[math.cos(math.radians(89.0)), math.sin(math.radians(89.0))]])
-    bias = math.degrees(math.sqrt(_angle_bias_sq(steep, on, math.radians(-89.0), 1e-6, 1.0)))
-    assert bias == pytest.approx(2.0, abs=1e-4)  # less the free angle's variance from the 1 µm noise floor
-    assert _angle_bias_sq(steep, on, math.radians(89.0), 1e-6, 1.0) == 0.0
+def test_the_path_s_angle_is_a_line_s_modulo_pi(finger_ledge):
+    """A 5 mm wall at 89°: written as 87°, its segment's own line shows the 2° (1.88°, less the free angle's
+    variance); written as -91°, the same line (a line has no direction), it shows none."""
+    r = finger_ledge.robot.tip_radius
+    start = finger_ledge.robot.tip_position(finger_ledge.simulation_q0)[[0, 2]] - np.array([0.0, r])
+    t, centre, _, _ = synthetic_path(start, [0.0, 89.0, 0.0], [0.014, 0.005, 0.016], r, roll=False)
+    trace = trace_of_path(finger_ledge, t, centre)
+
+    def wall_sd(written: float) -> float:
+        modes = dict(finger_ledge.modes)
+        modes["slope"] = dataclasses.replace(modes["slope"], angle_deg=written)
+        res = fit_geometry(dataclasses.replace(finger_ledge, modes=modes), trace, sequence="scenario")
+        return math.degrees(res.lines[1].angle_std)
+
+    assert 1.7 < wall_sd(87.0) < 2.0
+    assert wall_sd(-91.0) < 0.01
 
 
 def test_every_segment_keeps_the_class_its_own_line_is_nearest():
