@@ -104,7 +104,8 @@ extra segments (MuJoCo benchmark, 12 noise-free ledge/bump/hole traces: the righ
 
 ANGLE_STD = None
 """Default ``angle_std`` of :func:`fit_geometry`: ``None``, each mode's own ``[modes.X] angle_std_deg`` (how well
-the user knows that slope, 0 unless given), for the standard errors.  On the MuJoCo benchmark (angles written to
+the user knows that slope, 0 unless given), for the standard errors (with ``angle_from_path``, at least what the
+segment's own line shows).  On the MuJoCo benchmark (angles written to
 1°) an SD of 1° brings the geometric stage's time errors within 2 SE from 66-72 % to 86-89 % (docs/geometric.md).
 That part of a corner's time SE is ``GeometricResult.tau_std_shared``: the model fit takes the same angles, so
 ``detect``'s combination weighs the two times by the rest (otherwise it leaned on the model fit, whose own
