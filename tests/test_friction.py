@@ -170,3 +170,42 @@ def test_report_finishes_the_features_as_detect_does(friction, tmp_path):
     assert b.time == pytest.approx(a.time, abs=1e-4) and b.time_std == pytest.approx(a.time_std, rel=0.05)
     np.testing.assert_allclose(b.position, a.position, atol=1e-4)
     assert "position on the reconstructed surface" in rep.detection.choice
+
+
+def test_partial_kinematics_corners_get_their_cost_profile_s_standard_errors(ledge):
+    """Only the base joint measured: no geometric time stands beside the model fit's, and ``detect`` floors each
+    corner's time and position SEs by its cost profile's (``profile_corners``), the estimates unchanged; a
+    corner with no SE keeps none (``fill_missing=False``), while a friction change would get the profile's."""
+    import dataclasses
+    import math
+
+    from featloc.detection.friction import profile_corners, time_profile
+    from featloc.estimation.localization import localize
+
+    base = ledge.robot.joint_names[0]
+    blind = ledge.replace(measurement=dataclasses.replace(ledge.measurement, measured_joints=(base,)))
+    trace, truth = simulate_trace(ledge, ledge.simulation.tau, noise=0.005, seed=4)
+    res = detect(blind, trace)
+    assert res.geometry is None and "least the cost profile's" in res.choice, res.choice
+    loc = res.localization
+    ref = detection_reference(blind, trace)
+    for k, f in enumerate(loc.features):
+        assert f.time == loc.tau[k]  # the model fit's own times
+        lo, hi, _, _ = time_profile(blind, ref, blind.sequence, loc.tau, k, loc.residual_correlation_time)
+        assert f.time_std >= (max(hi, f.time) - min(lo, f.time)) / 3.92 - 1e-12
+        assert f.time_std >= loc.tau_std[k]
+    # where the model is right (featloc's own trace) the Hessian's SEs already span the profile: none moved
+    np.testing.assert_allclose([f.time_std for f in loc.features], loc.tau_std, rtol=1e-12)
+    # the same fit, its first corner's SE removed and its second's made far too small: profiled, the first stays
+    # without one and the second is floored to its profile's half width, its time and position unchanged
+    fit = localize(blind, trace, res.tau0, res.delta0, sequence=res.sequence, reference=ref)
+    before = fit.features[1]
+    fit.features = [dataclasses.replace(fit.features[0], time_std=math.nan),
+                    dataclasses.replace(before, time_std=1e-6, position_std=np.zeros_like(before.position_std))]
+    done = profile_corners(blind, ref, fit)
+    assert [k for k, _, _ in done] == [1] and math.isnan(fit.features[0].time_std)
+    _, lo, hi = done[0]
+    after = fit.features[1]
+    assert after.time_std == pytest.approx((hi - lo) / 3.92) and after.time_std > 1e-4
+    assert np.all(after.position_std > 0) and after.time == before.time
+    assert np.array_equal(after.position, before.position)

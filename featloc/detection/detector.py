@@ -34,6 +34,7 @@ import numpy as np
 
 from featloc.detection.friction import (
     has_friction_variants,
+    profile_corners,
     profile_friction_changes,
     reconstructed_friction_positions,
     select_friction,
@@ -257,8 +258,10 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
     least its cost profile's (:func:`~featloc.detection.friction.profile_friction_changes`) and, where the whole
     tip path is measured, takes its position on the reconstructed surface
     (:func:`~featloc.detection.friction.reconstructed_friction_positions`; the geometry of ``result``, or a fit of
-    its sequence with ``geometry_options``).  :func:`featloc.viz.report.run_report` localizes a detection itself
-    and finishes it here too."""
+    its sequence with ``geometry_options``).  With partial kinematics (no geometric stage), every corner's time and
+    position standard errors are at least its cost profile's too, where it has them
+    (:func:`~featloc.detection.friction.profile_corners`).  :func:`featloc.viz.report.run_report` localizes a
+    detection itself and finishes it here too."""
     geo = result.geometry
     seq = tuple(result.sequence)  # the hypothesis: one feature per transition (a rolled corner's two switches, one)
     changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
@@ -285,6 +288,13 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
             notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
         notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
                   f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc)]
+    if partial_kinematics(scenario) and len(loc.features) == len(seq) - 1:
+        # no geometric time stands beside the model fit's: its Hessian's standard errors are all there is
+        if reference is None:
+            reference = detection_reference(scenario, trace)
+        profiled = profile_corners(scenario, reference, loc)
+        notes.append(f"corners {', '.join(str(k + 1) for k, _, _ in profiled) or 'none'}: time and position SEs at "
+                     "least the cost profile's")
     result.localization = loc
     if notes:
         result.choice = "; ".join(notes)

@@ -236,15 +236,42 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
 def profile_friction_changes(scenario, reference, result: LocalizationResult) -> list[tuple[int, float, float]]:
     """Widen each friction change's time and position standard errors to at least its profile interval's
     (:func:`time_profile`: half its width over 1.96; the position's from the measured tip path at the interval's
-    ends), in place.  Returns ``(feature index, lo, hi)`` for each friction change profiled."""
+    ends), in place; a change with no standard error gets the profile's.  Returns ``(feature index, lo, hi)`` for
+    each friction change profiled."""
+    seq = tuple(result.sequence)
+    changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
+    return profile_times(scenario, reference, result, changes, fill_missing=True)
+
+
+def profile_corners(scenario, reference, result: LocalizationResult) -> list[tuple[int, float, float]]:
+    """:func:`profile_times` of every feature that is no friction change, where it has a standard error (a fit
+    whose Hessian gave none is left without one: the profile's would be narrower than its error).
+
+    For partial kinematics, where no geometric time stands beside the model fit's: the cost is far from quadratic
+    in a corner's time there, and the Hessian's standard errors too small.  Measured on the MuJoCo benchmark (base
+    joint only, `accuracy.py --methods partial --no-detection`, seeds 0 / 1; every estimate the same): times
+    within 2 SE 51 → 63 % and 59 → 78 %, positions (the model's forward kinematics) within their 95 % ellipse
+    31 → 41 % and 25 → 38 % (docs/detection.md)."""
+    seq = tuple(result.sequence)
+    corners = [k for k in range(len(seq) - 1) if not is_friction_change(scenario, seq[k], seq[k + 1])]
+    return profile_times(scenario, reference, result, corners, fill_missing=False)
+
+
+def profile_times(scenario, reference, result: LocalizationResult, indices, *,
+                  fill_missing: bool) -> list[tuple[int, float, float]]:
+    """Widen the time and position standard errors of ``result``'s features ``indices`` to at least their
+    profile intervals' (:func:`time_profile`: half its width over 1.96; the position's from the measured tip path
+    at the interval's ends), in place.  ``fill_missing``: a feature with no (finite) time standard error gets the
+    profile's; else it is left as it is.  Returns ``(feature index, lo, hi)`` for each feature profiled."""
     seq = tuple(result.sequence)
     if len(result.features) != len(seq) - 1 or not np.all(np.isfinite(result.tau)):
         return []
     robot = scenario.robot
     out = []
     feats = list(result.features)
-    for k, f in enumerate(feats):
-        if not is_friction_change(scenario, seq[k], seq[k + 1]):
+    for k in indices:
+        f = feats[k]
+        if not (fill_missing or math.isfinite(f.time_std)):
             continue
         lo, hi, _, _ = time_profile(scenario, reference, seq, result.tau, k,
                                     float(result.residual_correlation_time))
