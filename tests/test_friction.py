@@ -207,5 +207,10 @@ def test_partial_kinematics_corners_get_their_cost_profile_s_standard_errors(led
     _, lo, hi = done[0]
     after = fit.features[1]
     assert after.time_std == pytest.approx((hi - lo) / 3.92) and after.time_std > 1e-4
+    # the position's floor is the fit's own tip travel over the interval (the unmeasured joints are no data)
+    ends = [blind.robot.tip_position(fit.trajectory.states(np.array([x]))[0, :blind.robot.nv]) for x in (lo, hi)]
+    np.testing.assert_allclose(after.position_std, np.abs(ends[1] - ends[0])[[0, 2]] / 3.92, rtol=1e-9)
     assert np.all(after.position_std > 0) and after.time == before.time
     assert np.array_equal(after.position, before.position)
+    with pytest.raises(ValueError, match="along"):
+        profile_corners(blind, ref, fit, along="tip")

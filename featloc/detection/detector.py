@@ -286,8 +286,10 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
                     geo = None
             placed = reconstructed_friction_positions(scenario, reference, loc, geo)
             notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
+        along = "model" if partial_kinematics(scenario) else "measured"  # whose tip path the positions' SE reads
         notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
-                  f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc)]
+                  f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc,
+                                                                                      along=along)]
     if partial_kinematics(scenario) and len(loc.features) == len(seq) - 1:
         # no geometric time stands beside the model fit's: its Hessian's standard errors are all there is
         if reference is None:

@@ -233,19 +233,21 @@ def time_profile(scenario, reference, sequence, tau, index: int, correlation_tim
     return float(inside.min()), float(inside.max()), times, lr
 
 
-def profile_friction_changes(scenario, reference, result: LocalizationResult) -> list[tuple[int, float, float]]:
+def profile_friction_changes(scenario, reference, result: LocalizationResult, *,
+                             along: str = "measured") -> list[tuple[int, float, float]]:
     """Widen each friction change's time and position standard errors to at least its profile interval's
-    (:func:`time_profile`: half its width over 1.96; the position's from the measured tip path at the interval's
-    ends), in place; a change with no standard error gets the profile's.  Returns ``(feature index, lo, hi)`` for
-    each friction change profiled."""
+    (:func:`profile_times`), in place; a change with no standard error gets the profile's.  Returns ``(feature
+    index, lo, hi)`` for each friction change profiled."""
     seq = tuple(result.sequence)
     changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
-    return profile_times(scenario, reference, result, changes, fill_missing=True)
+    return profile_times(scenario, reference, result, changes, fill_missing=True, along=along)
 
 
-def profile_corners(scenario, reference, result: LocalizationResult) -> list[tuple[int, float, float]]:
+def profile_corners(scenario, reference, result: LocalizationResult, *,
+                    along: str = "model") -> list[tuple[int, float, float]]:
     """:func:`profile_times` of every feature that is no friction change, where it has a standard error (a fit
-    whose Hessian gave none is left without one: the profile's would be narrower than its error).
+    whose Hessian gave none is left without one: the profile's would be narrower than its error); the positions'
+    along the fit's own tip path by default, since this is for partial kinematics.
 
     For partial kinematics, where no geometric time stands beside the model fit's: the cost is far from quadratic
     in a corner's time there, and the Hessian's standard errors too small.  Measured on the MuJoCo benchmark (base
@@ -254,19 +256,33 @@ def profile_corners(scenario, reference, result: LocalizationResult) -> list[tup
     31 → 41 % and 25 → 38 % (docs/detection.md)."""
     seq = tuple(result.sequence)
     corners = [k for k in range(len(seq) - 1) if not is_friction_change(scenario, seq[k], seq[k + 1])]
-    return profile_times(scenario, reference, result, corners, fill_missing=False)
+    return profile_times(scenario, reference, result, corners, fill_missing=False, along=along)
 
 
-def profile_times(scenario, reference, result: LocalizationResult, indices, *,
-                  fill_missing: bool) -> list[tuple[int, float, float]]:
+def profile_times(scenario, reference, result: LocalizationResult, indices, *, fill_missing: bool,
+                  along: str = "measured") -> list[tuple[int, float, float]]:
     """Widen the time and position standard errors of ``result``'s features ``indices`` to at least their
-    profile intervals' (:func:`time_profile`: half its width over 1.96; the position's from the measured tip path
-    at the interval's ends), in place.  ``fill_missing``: a feature with no (finite) time standard error gets the
-    profile's; else it is left as it is.  Returns ``(feature index, lo, hi)`` for each feature profiled."""
+    profile intervals' (:func:`time_profile`: half its width over 1.96; the position's the tip's travel between
+    the interval's ends over 2 x 1.96), in place.  ``along``: whose tip travels, ``"measured"`` (the reference's
+    joints: the whole path measured) or ``"model"`` (the fit's trajectory: with partial kinematics the
+    reference's unmeasured joints are no data).  ``fill_missing``: a feature with no (finite) time standard error
+    gets the profile's; else it is left as it is.  Returns ``(feature index, lo, hi)`` for each feature
+    profiled."""
+    if along not in ("measured", "model"):
+        raise ValueError(f"along must be 'measured' or 'model', got {along!r}")
     seq = tuple(result.sequence)
     if len(result.features) != len(seq) - 1 or not np.all(np.isfinite(result.tau)):
         return []
+    if along == "model" and result.trajectory is None:
+        return []
     robot = scenario.robot
+
+    def q_at(x: float) -> np.ndarray:
+        x = float(np.clip(x, reference.t0, reference.tf))
+        if along == "model":
+            return np.asarray(result.trajectory.states(np.array([x]))[0, :robot.nv], float)
+        return np.asarray(reference.q(x), float)
+
     out = []
     feats = list(result.features)
     for k in indices:
@@ -280,8 +296,7 @@ def profile_times(scenario, reference, result: LocalizationResult, indices, *,
         # the fit's own time may lie outside the grid's interval by up to a step: the interval covers it too
         lo, hi = min(lo, f.time), max(hi, f.time)
         sd = max(float(f.time_std) if math.isfinite(f.time_std) else 0.0, (hi - lo) / (2 * 1.96))
-        ends = [robot.tip_position(np.asarray(reference.q(float(np.clip(x, reference.t0, reference.tf))), float))
-                for x in (lo, hi)]
+        ends = [robot.tip_position(q_at(x)) for x in (lo, hi)]
         span = np.abs(ends[1] - ends[0])[[0, 2]] / (2 * 1.96)
         pos_sd = np.fmax(np.where(np.isfinite(f.position_std), f.position_std, 0.0), span)
         feats[k] = dataclasses.replace(f, time_std=float(sd), position_std=pos_sd)
