@@ -253,7 +253,7 @@ def profile_corners(scenario, reference, result: LocalizationResult, *,
     in a corner's time there, and the Hessian's standard errors too small.  Measured on the MuJoCo benchmark (base
     joint only, `accuracy.py --methods partial --no-detection`, seeds 0 / 1; every estimate the same): times
     within 2 SE 51 → 63 % and 59 → 78 %, positions (the model's forward kinematics) within their 95 % ellipse
-    31 → 41 % and 25 → 38 % (docs/detection.md)."""
+    31 → 39 % and 25 → 39 % (docs/detection.md)."""
     seq = tuple(result.sequence)
     corners = [k for k in range(len(seq) - 1) if not is_friction_change(scenario, seq[k], seq[k + 1])]
     return profile_times(scenario, reference, result, corners, fill_missing=False, along=along)
