@@ -265,6 +265,7 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
     geo = result.geometry
     seq = tuple(result.sequence)  # the hypothesis: one feature per transition (a rolled corner's two switches, one)
     changes = [k for k in range(len(seq) - 1) if is_friction_change(scenario, seq[k], seq[k + 1])]
+    partial = partial_kinematics(scenario)  # no tip path measured: no reconstruction, the fit's own tip instead
     notes = []
     if geo is not None and (len(geo.tau) or not changes):
         corners = [k for k in range(len(loc.features)) if k not in changes]
@@ -278,7 +279,7 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
         if reference is None:  # only friction changes need it (the report's call passes none)
             reference = detection_reference(scenario, trace)
         notes += [f"feature {k + 1} (friction change): time from the localization" for k in changes]
-        if not partial_kinematics(scenario):
+        if not partial:
             if geo is None or geo.n_corners != len(seq) - 1 - len(changes):
                 try:
                     geo = fit_geometry(scenario, trace, sequence=seq, **dict(geometry_options or {}))
@@ -286,11 +287,11 @@ def finish_localization(scenario, trace, result: DetectionResult, loc: Localizat
                     geo = None
             placed = reconstructed_friction_positions(scenario, reference, loc, geo)
             notes += [f"feature {k + 1} (friction change): position on the reconstructed surface" for k in placed]
-        along = "model" if partial_kinematics(scenario) else "measured"  # whose tip path the positions' SE reads
+        along = "model" if partial else "measured"  # whose tip path the positions' SE reads
         notes += [f"feature {k + 1} (friction change): time SE at least the cost profile's, 95 % interval "
                   f"[{lo:.4f}, {hi:.4f}] s" for k, lo, hi in profile_friction_changes(scenario, reference, loc,
                                                                                       along=along)]
-    if partial_kinematics(scenario) and len(loc.features) == len(seq) - 1:
+    if partial and len(loc.features) == len(seq) - 1:
         # no geometric time stands beside the model fit's: its Hessian's standard errors are all there is
         if reference is None:
             reference = detection_reference(scenario, trace)
