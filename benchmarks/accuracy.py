@@ -127,6 +127,8 @@ def load_case(trace_dir: Path, with_sequence: bool):
             doc["modes"][name]["friction"] = float(ratio)
         if "angles" in SETTINGS["true_parameters"]:
             doc["modes"][name]["angle_deg"] = float(angle)
+    if "radius" in SETTINGS["true_parameters"]:  # the sphere MuJoCo simulated, not the user's 0.5 mm reading
+        doc["robot"]["tip_radius"] = float(truth["tip_radius"])
     if SETTINGS["tip_radius_std"] is not None:
         doc["robot"]["tip_radius_std"] = float(SETTINGS["tip_radius_std"])
     if SETTINGS["friction_smoothing"] is not None:
@@ -601,9 +603,11 @@ def main(argv=None) -> None:
     ap.add_argument("--timeout", type=float, default=600.0, help="s per trace and method")
     ap.add_argument("--json", type=Path, default=None, help="per-trace results (default: TRACES/accuracy.json)")
     ap.add_argument("--tables-from", type=Path, nargs="*", help="only print the tables of these result files")
-    ap.add_argument("--true-parameters", nargs="*", default=[], choices=["friction", "angles", "realized-friction"],
-                    help="what-if: MuJoCo's true friction coefficients / face angles in the scenario, not the user's; "
-                         "realized-friction: the |F_t| / F_n MuJoCo's contact gave on each side of a friction boundary")
+    ap.add_argument("--true-parameters", nargs="*", default=[],
+                    choices=["friction", "angles", "realized-friction", "radius"],
+                    help="what-if: MuJoCo's true friction coefficients / face angles / tip radius in the scenario, not "
+                         "the user's; realized-friction: the |F_t| / F_n MuJoCo's contact gave on each side of a "
+                         "friction boundary")
     ap.add_argument("--friction-smoothing", type=float, default=None,
                     help="what-if: [contact] friction_smoothing (m/s) of every scenario")
     ap.add_argument("--tip-radius-std", type=float, default=None,

@@ -711,6 +711,25 @@ def test_a_tip_held_still_is_no_face(finger_ledge):
     np.testing.assert_allclose(res.tau, tau + dt * n_hold, atol=1e-3)
 
 
+def test_with_the_sequence_given_no_face_is_put_where_the_tip_stands_still():
+    """A MuJoCo trace of the benchmark (``--seed 13``, mm008: the 3R arm, a 7 mm tip, noise-free at 500 Hz, a
+    5.5 mm hole with 55° and 59° flanks) that rests 38 ms before it moves.  With the sequence given, the fit
+    had put the down flank on 7 samples of that rest (the tip moved 11 µm along it: any line fits there) and
+    the bottom and the up flank over the flat and the whole hole, its corners 13-18 mm off and three of four
+    untimed.  Each face must now carry the tip at least as far as the held-tip rule asks of a face found with
+    no sequence (half a minimum segment's path at the median speed): the hole is fitted where it is."""
+    d = Path(__file__).parent / "data" / "mismatch_seed13_mm008"
+    sc = featloc.load_scenario(d / "scenario.toml")
+    truth = json.loads((d / "truth.json").read_text())
+    res = fit_geometry(sc, featloc.read_trace(d / "trace.csv"), sequence="scenario")
+    err = res.positions - np.array(truth["positions"])
+    assert np.all(np.hypot(err[:, 0], err[:, 1]) < 0.5e-3), err
+    dtau = res.tau - np.array(truth["tau"])
+    # the tip stays in the bottom's far corner for tens of ms, so that crossing's time is loose, as its SE says
+    assert np.all(np.abs(dtau[[0, 1, 3]]) < 1e-3), dtau
+    assert abs(dtau[2]) < 2.0 * res.tau_std[2], (dtau, res.tau_std)
+
+
 @pytest.mark.parametrize("noise", [0.0, 0.002])
 def test_a_hop_off_a_face_is_no_feature(finger_ledge, noise):
     """On the ledge's top face the tip hops: it rises 2 mm for 8 mm of travel (50 ms) and lands back on the same
@@ -797,16 +816,16 @@ def test_a_spike_no_mode_can_make_is_an_excursion():
 
 
 def test_corners_crossed_out_of_order_are_left_untimed():
-    """A MuJoCo trace of the benchmark, drawn after this rule was written (``--seed 10``, mm022: the Omni at
-    500 Hz, noise 0.02 rad, a 4.1 mm bump whose top and 58° down flank the segmentation put 100 ms early, 7
-    samples each).  The path crosses neither of the down flank's corners' bisectors between its segments'
-    middles, so each was searched for over both its segments whole; those searches overlap, and the two times
-    came out in reverse order (231.4 and 223.8 ms): `detect` then failed, since the model fit needs increasing
-    times.  The tip crosses the corners in order, so such a pair is left untimed, and `detect` starts the model
-    fit from the timed ones."""
+    """A MuJoCo trace of the benchmark (``--seed 11``, mm003: the Omni at 1 kHz, noise 0.05 rad, a 2.1 mm hole
+    with 14° and 12° flanks).  The path crosses neither of the up flank's corners' bisectors between its
+    segments' middles, so each is searched for over both its segments whole; those searches overlap, and the two
+    times come out in reverse order (217.3 and 196.9 ms): `detect` had failed on such a trace (``--seed 10``
+    mm022, which the rule that a face must carry the tip now fits otherwise), since the model fit needs
+    increasing times.  The tip crosses the corners in order, so such a pair is left untimed, and `detect` starts
+    the model fit from the timed ones."""
     from featloc.detection import detect
 
-    d = Path(__file__).parent / "data" / "mismatch_seed10_mm022"
+    d = Path(__file__).parent / "data" / "mismatch_seed11_mm003"
     sc = featloc.load_scenario(d / "scenario.toml")
     trace = featloc.read_trace(d / "trace.csv")
     res = fit_geometry(sc, trace, sequence="scenario")

@@ -379,6 +379,7 @@ class _Windows:
 
     def __init__(self, a: np.ndarray, b: np.ndarray, n: int, guard: int, end_guard: int, min_seg: int,
                  excluded_cost: float):
+        self.a, self.b = a, b
         self.lo_u = np.clip(a + np.where(a > 0, guard, end_guard), 0, n)  # clipped: only near rows overflow
         self.hi_u = np.clip(b - np.where(b < n, guard, end_guard), 0, n)
         near = 4 * (guard + end_guard + _MIN_FIT) + 4  # longer segments are never shortened
@@ -432,6 +433,9 @@ class _Problem:
     min_seg: int
     excluded_cost: float  # normalized cost charged per excluded sample
     scale: float  # 1 / noise_sigma²
+    # with a given sequence: the path, and how far along its line a segment must carry the tip (0: no bound)
+    travel_path: np.ndarray | None = None
+    min_travel: float = 0.0
 
     def windows(self, a: np.ndarray, b: np.ndarray) -> _Windows:
         """Fit windows of the segments [a_i, b_j) (1-D arrays, a increasing)."""
@@ -441,10 +445,21 @@ class _Problem:
         """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short.  Samples that do
         not count (off the surface) are charged as excluded ones, whatever the segment holding them."""
         c = self.mom.cost_free(win) if angle is None else self.mom.cost_fixed(win, angle)
+        ok = win.ok if self.min_travel <= 0 else win.ok & (self._travel(win, angle) >= self.min_travel)
         if self.mom.count is None:
-            return np.where(win.ok, c * self.scale + win.extra, np.inf)
+            return np.where(ok, c * self.scale + win.extra, np.inf)
         m = self.mom.counted(win)
-        return np.where(win.ok & (m >= 2), c * self.scale + win.extra + (win.m - m) * self.excluded_cost, np.inf)
+        return np.where(ok & (m >= 2), c * self.scale + win.extra + (win.m - m) * self.excluded_cost, np.inf)
+
+    def _travel(self, win: _Windows, angle: float | None) -> np.ndarray:
+        """How far the tip moves from the first to the last sample of each segment of ``win``: along the line
+        of ``angle``, or straight (a free line)."""
+        p = self.travel_path
+        last = np.minimum(win.b, self.n) - 1
+        if angle is None:
+            return np.linalg.norm(p[last][None, :, :] - p[win.a][:, None, :], axis=2)
+        s = p @ np.array([math.cos(angle), math.sin(angle)])
+        return np.abs(s[last][None, :] - s[win.a][:, None])
 
 
 def _chunks(pr: _Problem, start: int):
@@ -1151,7 +1166,12 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     off = np.zeros(N, dtype=bool)  # samples of the path off the surface (no sequence: _excursion)
     excursions: list[tuple[float, float]] = []
     if seq is not None:
-        cuts, cost = _dp_sequence(pr, seg_angles)
+        # A tip held still (a start from rest, the controller settling) is jitter that a line of any angle fits
+        # for free, so with the sequence given a face could be put there, and the face it stands for fitted
+        # nowhere: each face must carry the tip at least as far as _held asks of a face found with no sequence.
+        ds = float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+        cuts, cost = _dp_sequence(dataclasses.replace(pr, travel_path=path, min_travel=_HELD_FRACTION * min_seg * ds),
+                                  seg_angles)
         bic = cost + pen * len(seg_labels)
         labels = seg_labels
         fit_angles = seg_angles
