@@ -442,8 +442,9 @@ class _Problem:
         return _Windows(a, b, self.n, self.guard, self.end_guard, self.min_seg, self.excluded_cost)
 
     def costs(self, win: _Windows, angle: float | None) -> np.ndarray:
-        """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short.  Samples that do
-        not count (off the surface) are charged as excluded ones, whatever the segment holding them."""
+        """Normalized cost (len(a), len(b)) of the segments of ``win``; inf where too short (in samples, or in
+        the tip's travel along the line when ``min_travel`` is set).  Samples that do not count (off the surface)
+        are charged as excluded ones, whatever the segment holding them."""
         c = self.mom.cost_free(win) if angle is None else self.mom.cost_fixed(win, angle)
         ok = win.ok if self.min_travel <= 0 else win.ok & (self._travel(win, angle) >= self.min_travel)
         if self.mom.count is None:
@@ -1169,9 +1170,13 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
         # A tip held still (a start from rest, the controller settling) is jitter that a line of any angle fits
         # for free, so with the sequence given a face could be put there, and the face it stands for fitted
         # nowhere: each face must carry the tip at least as far as _held asks of a face found with no sequence.
+        # Where the trace is too slow for that (the whole sequence cannot be placed so), it is fitted without it.
         ds = float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
-        cuts, cost = _dp_sequence(dataclasses.replace(pr, travel_path=path, min_travel=_HELD_FRACTION * min_seg * ds),
-                                  seg_angles)
+        try:
+            cuts, cost = _dp_sequence(dataclasses.replace(pr, travel_path=path,
+                                                          min_travel=_HELD_FRACTION * min_seg * ds), seg_angles)
+        except GeometricError:
+            cuts, cost = _dp_sequence(pr, seg_angles)
         bic = cost + pen * len(seg_labels)
         labels = seg_labels
         fit_angles = seg_angles
