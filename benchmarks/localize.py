@@ -20,14 +20,19 @@
     real-time factor, iterations and |tau error|; with the time of one iteration against one forward
     simulation, and the share of the kernels that call Pinocchio;
 (h) the whole pipeline on a 0.5 s trace, no sequence given: ``detect`` (geometric stage + localization), the
-    geometric stage alone, and the geometric stage + one model fit per feature on its window.
+    geometric stage alone, and the geometric stage + one model fit per feature on its window;
+(i) where a default fit's time goes (the geometric start, noise-free and sigma = 0.005 / 0.05 rad, 6 seeds):
+    the simulations (line-search trials and x0's head included), the Gauss-Newton and the exact evaluations of
+    gradient + Hessian, and the rest, each as a share of the trace's duration; and two floors at the same
+    iteration counts: every derivative free, and every derivative costing one gradient (psi alone, no Omega).
 
-Run:  python benchmarks/localize.py [--quick] [--scenario PATH] [--bfgs-wall SECONDS]
+Run:  python benchmarks/localize.py [--quick] [--accounting-only] [--scenario PATH] [--bfgs-wall SECONDS]
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import statistics
 import time
@@ -39,7 +44,7 @@ import scipy
 from scipy.optimize import minimize
 
 from featloc.estimation.localization import localize
-from featloc.estimation.problem import DEFAULT_SUBSTEPS, build_problem
+from featloc.estimation.problem import DEFAULT_SUBSTEPS, LocalizationProblem, build_problem
 from featloc.estimation.reference import make_reference, scenario_reference
 from featloc.io.scenario_toml import load_scenario
 from featloc.simulation.simulate import simulate_trace
@@ -118,12 +123,17 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="fewer repeats, shorter BFGS guard")
     ap.add_argument("--scenario", default=str(DEFAULT_SCENARIO))
     ap.add_argument("--bfgs-wall", type=float, default=None, help="BFGS wall-time guard, s (60; quick 15)")
+    ap.add_argument("--accounting-only", action="store_true", help="section (i) alone")
     args = ap.parse_args(argv)
     repeat = 1 if args.quick else 3
     wall = args.bfgs_wall if args.bfgs_wall is not None else (15.0 if args.quick else 60.0)
     t_start = time.perf_counter()
 
     sc = load_scenario(args.scenario)
+    if args.accounting_only:
+        fit_accounting(sc, n_seeds=2 if args.quick else 6)
+        print(f"\n(total benchmark time {time.perf_counter() - t_start:.0f} s)")
+        return 0
     trace, truth = simulate_trace(sc, sc.simulation.tau, noise=0.0)
     duration = float(trace.t[-1] - trace.t[0])
     ref = make_reference(trace, sc.robot)
@@ -250,6 +260,7 @@ def main(argv=None) -> int:
 
     rows_g = speed_on_noise(sc, TAU0, n_seeds=1 if args.quick else 3)
     rows_h = pipeline_speed(sc, n_seeds=1 if args.quick else 3)
+    rows_i = fit_accounting(sc, n_seeds=2 if args.quick else 6)
 
     total = time.perf_counter() - t_start
     # summary -----------------------------------------------------------------------------------------------
@@ -286,6 +297,10 @@ def main(argv=None) -> int:
         print(f"| (h) pipeline (no sequence) on a {v['duration']:.2f} s trace, sigma {noise:g}: time / duration, "
               f"detect / geometric stage alone / geometric + windows | {v['rtf']:.2f} / {v['rtf_geometric']:.2f} / "
               f"{v['rtf_windows']:.2f} | – | – |")
+    for noise, v in rows_i.items():
+        print(f"| (i) sigma {noise:g}, geometric start: real-time factor = simulations + Gauss-Newton + exact + rest; "
+              f"floors: derivatives free / each one gradient | {v['rtf']:.2f} = {v['sim']:.2f} + {v['gn']:.2f} + "
+              f"{v['exact']:.2f} + {v['rest']:.2f}; {v['free']:.2f} / {v['gradient']:.2f} | – | – |")
     print(f"\n(total benchmark time {total:.0f} s)")
     return 0
 
@@ -405,6 +420,88 @@ def pipeline_speed(sc, n_seeds: int) -> dict:
               f"{', '.join(f'{v[2]:.2f}' for v in vals)}; sequence right {sum(v[3] for v in vals)}/{len(vals)}; "
               f"model max|tau err| whole {', '.join(f'{v[5]:.2f}' for v in vals)} ms, windows "
               f"{', '.join(f'{v[6]:.2f}' for v in vals)} ms")
+    return rows
+
+
+@contextlib.contextmanager
+def _counted(times: dict, counts: dict):
+    """Time and count every simulation and every gradient + Hessian evaluation of the LocalizationProblems
+    solved inside (by the Hessian model evaluated); the methods are restored on exit."""
+    cls = LocalizationProblem
+    trajectory, derivatives = cls.trajectory, cls.derivatives
+
+    def add(key, t0):
+        times[key] = times.get(key, 0.0) + time.perf_counter() - t0
+        counts[key] = counts.get(key, 0) + 1
+
+    def timed_trajectory(self, p, ws=None):
+        t0 = time.perf_counter()
+        out = trajectory(self, p, ws)
+        add("sim", t0)
+        return out
+
+    def timed_derivatives(self, p, hessian=True, ws=None, traj=None):
+        if traj is None:  # its simulation counts as one
+            traj = timed_trajectory(self, p, ws)
+        t0 = time.perf_counter()
+        out = derivatives(self, p, hessian, ws, traj)
+        add("exact" if self.hessian_model in ("exact", "auto") else "gn", t0)
+        return out
+
+    cls.trajectory, cls.derivatives = timed_trajectory, timed_derivatives
+    try:
+        yield
+    finally:
+        cls.trajectory, cls.derivatives = trajectory, derivatives
+
+
+def fit_accounting(sc, n_seeds: int) -> dict:
+    """(i): the default fit from the geometric start on the Section III trace, its wall time split into the
+    simulations, the Gauss-Newton and exact gradient + Hessian evaluations and the rest (the geometric stage,
+    setup, Newton steps, standard errors, features); and the floors at the same iteration counts: the
+    simulations and the rest alone, and with each evaluation costing one gradient (psi's sweep, no Omega),
+    measured on each trace at its result.  Medians over the seeds, as shares of the trace's duration."""
+    from featloc.detection.geometric import fit_geometry
+    from featloc.model.scenario import MeasurementSpec
+
+    print(f"\n(i) where the default fit's time goes, the geometric start, {n_seeds} seeds per noise level "
+          "(shares of the trace's duration)")
+    rows = {}
+    for noise in (0.0, 0.005, 0.05):
+        scn = sc.replace(measurement=MeasurementSpec(smoothing_sigma=5.0 if noise else 0.0))
+        vals = []
+        for seed in range(n_seeds if noise else 1):
+            tr, _th = simulate_trace(scn, scn.simulation.tau, noise=noise, seed=seed)
+            duration = float(tr.t[-1] - tr.t[0])
+            times: dict = {}
+            counts: dict = {}
+            w0 = time.perf_counter()
+            with _counted(times, counts):
+                r = localize(scn, tr, tau0=fit_geometry(scn, tr, sequence="scenario").tau)
+            wall = time.perf_counter() - w0
+            pb = r.problem
+            p = pb.pack(r.tau, r.delta, r.x0)
+            ws = pb.system.workspace()
+            traj = pb.trajectory(p, ws)
+            t_grad, _ = timed(lambda: pb.derivatives(p, hessian=False, ws=ws, traj=traj), 5)
+            sim, gn, ex = (times.get(k, 0.0) for k in ("sim", "gn", "exact"))
+            n_der = counts.get("gn", 0) + counts.get("exact", 0)
+            rest = wall - sim - gn - ex
+            vals.append({"rtf": wall / duration, "sim": sim / duration, "gn": gn / duration, "exact": ex / duration,
+                         "rest": rest / duration, "free": (sim + rest) / duration,
+                         "gradient": (sim + rest + n_der * t_grad) / duration, "iterations": r.iterations,
+                         "n_sim": counts.get("sim", 0), "n_gn": counts.get("gn", 0), "n_exact": counts.get("exact", 0)})
+            v = vals[-1]
+            print(f"  sigma {noise:<5g} seed {seed}: rtf {v['rtf']:.3f} in {v['iterations']} iterations = "
+                  f"{v['n_sim']} simulations {v['sim']:.3f} + {v['n_gn']} Gauss-Newton {v['gn']:.3f} + "
+                  f"{v['n_exact']} exact {v['exact']:.3f} + rest {v['rest']:.3f}; one gradient "
+                  f"{t_grad * 1e3:.2f} ms, one Gauss-Newton {1e3 * gn / max(v['n_gn'], 1):.2f} ms, one exact "
+                  f"{1e3 * ex / max(v['n_exact'], 1):.2f} ms, one simulation {1e3 * sim / max(v['n_sim'], 1):.2f} ms")
+        rows[noise] = {k: statistics.median(v[k] for v in vals) for k in vals[0]}
+        m = rows[noise]
+        print(f"  sigma {noise:<5g} median: rtf {m['rtf']:.3f} = simulations {m['sim']:.3f} + Gauss-Newton "
+              f"{m['gn']:.3f} + exact {m['exact']:.3f} + rest {m['rest']:.3f}; at these iteration counts, "
+              f"derivatives free {m['free']:.3f}, each derivative one gradient {m['gradient']:.3f}")
     return rows
 
 
