@@ -654,16 +654,22 @@ def _misassigned(path: np.ndarray, cuts, n: int, guard: int, end_guard: int, noi
     return out
 
 
+def _held_travel(path: np.ndarray, min_seg: int) -> float:
+    """How far along its line a face must carry the tip: :data:`_HELD_FRACTION` of the path a minimum segment
+    covers at the median speed (less is a tip held still)."""
+    return _HELD_FRACTION * min_seg * float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+
+
 def _held(path: np.ndarray, bounds: Sequence[int], angles: Sequence[float | None], min_seg: int) -> list[int]:
-    """Segments whose samples ``[bounds[k], bounds[k+1])`` span less than :data:`_HELD_FRACTION` of the path a
-    minimum segment covers at the median speed, along their line: the tip stood (nearly) still there."""
-    ds = float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    """Segments whose samples ``[bounds[k], bounds[k+1])`` span less than :func:`_held_travel` along their line:
+    the tip stood (nearly) still there."""
+    travel = _held_travel(path, min_seg)
     out = []
     for k, ang in enumerate(angles):
         if ang is None:
             continue
         s = path[bounds[k]:bounds[k + 1]] @ np.array([math.cos(ang), math.sin(ang)])
-        if s.size and float(s.max() - s.min()) < _HELD_FRACTION * min_seg * ds:
+        if s.size and float(s.max() - s.min()) < travel:
             out.append(k)
     return out
 
@@ -1169,12 +1175,11 @@ def fit_geometry(scenario: Scenario, trace: Trace, *, sequence: Sequence[str] | 
     if seq is not None:
         # A tip held still (a start from rest, the controller settling) is jitter that a line of any angle fits
         # for free, so with the sequence given a face could be put there, and the face it stands for fitted
-        # nowhere: each face must carry the tip at least as far as _held asks of a face found with no sequence.
+        # nowhere: each face must carry the tip at least _held_travel, as _held asks of a face found with no sequence.
         # Where the trace is too slow for that (the whole sequence cannot be placed so), it is fitted without it.
-        ds = float(np.median(np.linalg.norm(np.diff(path, axis=0), axis=1)))
         try:
             cuts, cost = _dp_sequence(dataclasses.replace(pr, travel_path=path,
-                                                          min_travel=_HELD_FRACTION * min_seg * ds), seg_angles)
+                                                          min_travel=_held_travel(path, min_seg)), seg_angles)
         except GeometricError:
             cuts, cost = _dp_sequence(pr, seg_angles)
         bic = cost + pen * len(seg_labels)
